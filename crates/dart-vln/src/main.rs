@@ -1,0 +1,61 @@
+//! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
+//! controls, and compare the controls on R2R and REVERIE.
+
+mod score;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "dart-vln", version, about = "Rust-native VLN navigator and evaluator with DART test-time control (R2R, REVERIE)")]
+#[command(propagate_version = true)]
+struct Cli {
+    /// Benchmark data folder (default: $DART_VLN_DATA, else ../shared/data).
+    #[arg(long, global = true, value_name = "DIR")]
+    data: Option<PathBuf>,
+    /// Print only results and errors.
+    #[arg(long, short, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Score a trajectory file against a split (TL, NE, SR, OSR, SPL, nDTW, SDTW, CLS / RGS, RGSPL).
+    ///
+    /// Reads DUET-style `[[vp], [vp, vp], …]` and leaderboard `[[vp, heading, elevation], …]`
+    /// trajectories; REVERIE files carry `predObjId`.
+    Score(score::ScoreArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let level = if cli.quiet { "warn" } else { "info" };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).without_time().init();
+    let ctx = Ctx { data: cli.data, quiet: cli.quiet };
+    let result = match cli.command {
+        Command::Score(a) => score::run(&ctx, a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Options every subcommand shares.
+pub struct Ctx {
+    pub data: Option<PathBuf>,
+    pub quiet: bool,
+}
+
+impl Ctx {
+    pub fn data_dir(&self) -> anyhow::Result<vln_data::DataDir> {
+        Ok(vln_data::DataDir::locate(self.data.as_deref())?)
+    }
+}
