@@ -1,0 +1,214 @@
+//! Latency of the model on this machine: builds a model of the given config (default: the
+//! full upstream size) with random weights and times each call (median of a few runs).
+//!
+//! Navigation is timed two ways: `upstream` re-projects every stored patch each step as the
+//! PyTorch code does; `cached` reuses per-patch projections kept across steps and projects only
+//! the 588 patches of the newest observation (included in the time), with the instruction
+//! context precomputed once per episode.
+
+use std::fmt::Write as _;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+
+use crate::error::Result;
+use crate::model::{GridFeatures, GridItem, NavigationInputs, PanoramaInputs};
+use crate::{GridMM, GridMMConfig, GridPatches};
+
+/// Patches per observation (12 views × 7 × 7).
+pub const PATCHES_PER_STEP: usize = 588;
+
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    pub config: GridMMConfig,
+    pub batches: Vec<usize>,
+    /// Navigation steps t to time: 1 + 4t graph nodes, 588·t grid patches.
+    pub steps: Vec<usize>,
+    pub runs: usize,
+    pub txt_len: usize,
+    pub pano_len: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self { config: GridMMConfig::full(), batches: vec![1, 8], steps: vec![1, 7], runs: 5, txt_len: 80, pano_len: 40 }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct BenchRow {
+    pub call: String,
+    pub batch: usize,
+    pub median_ms: f64,
+    pub min_ms: f64,
+    pub runs: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    pub parameters: usize,
+    pub threads: usize,
+    pub rows: Vec<BenchRow>,
+}
+
+impl BenchReport {
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "GridMM latency ({:.1} M parameters, {} threads, f32 CPU)", self.parameters as f64 / 1e6, self.threads);
+        let _ = writeln!(s, "{:<34} {:>5} {:>11} {:>9}", "call", "batch", "median ms", "min ms");
+        for r in &self.rows {
+            let _ = writeln!(s, "{:<34} {:>5} {:>11.1} {:>9.1}", r.call, r.batch, r.median_ms, r.min_ms);
+        }
+        s
+    }
+
+    pub fn get(&self, call: &str, batch: usize) -> Option<&BenchRow> {
+        self.rows.iter().find(|r| r.call == call && r.batch == batch)
+    }
+}
+
+fn time<F: FnMut() -> Result<()>>(runs: usize, mut f: F) -> Result<(f64, f64)> {
+    f()?; // warm-up
+    let mut ms = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        f()?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(|a, b| a.total_cmp(b));
+    Ok((ms[ms.len() / 2], ms[0]))
+}
+
+/// Deterministic pseudo-random values in [-1, 1) (keeps the bench free of RNG deps).
+fn pseudo(n: usize, seed: u64) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn rand_t(shape: &[usize], seed: u64, dev: &Device) -> Result<Tensor> {
+    let n = shape.iter().product();
+    Ok(Tensor::from_vec(pseudo(n, seed), shape, dev)?)
+}
+
+/// An inference model of `cfg` with upstream-style random initialisation (N(0, 0.02)), and its
+/// parameter count. The weights are detached (no autograd tape).
+pub fn random_model(cfg: &GridMMConfig, dev: &Device) -> Result<(GridMM, usize)> {
+    let vm = VarMap::new();
+    GridMM::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, dev))?;
+    let tensors: std::collections::HashMap<String, Tensor> = vm
+        .data()
+        .lock()
+        .expect("varmap poisoned")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let params = tensors.values().map(|t| t.elem_count()).sum();
+    let model = GridMM::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, dev))?;
+    Ok((model, params))
+}
+
+pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
+    let dev = Device::Cpu;
+    let cfg = &opts.config;
+    let (model, parameters) = random_model(cfg, &dev)?;
+    let mut rows = Vec::new();
+    let h = cfg.hidden_size;
+    for &b in &opts.batches {
+        let l = opts.txt_len;
+        let ids: Vec<u32> = pseudo(b * l, 1).iter().map(|x| ((x + 1.0) * 0.5 * (cfg.vocab_size - 1) as f32) as u32).collect();
+        let ids = Tensor::from_vec(ids, (b, l), &dev)?;
+        let masks = Tensor::ones((b, l), DType::U8, &dev)?;
+        let mut txt = None;
+        let (med, min) = time(opts.runs, || {
+            txt = Some(model.forward_language(&ids, &masks)?.detach());
+            Ok(())
+        })?;
+        rows.push(BenchRow { call: format!("language ({l} tokens)"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+        let txt = txt.expect("ran");
+
+        let np = opts.pano_len;
+        let pano_in = PanoramaInputs {
+            view_img_fts: rand_t(&[b, np, cfg.image_feat_size], 2, &dev)?,
+            obj_img_fts: None,
+            loc_fts: rand_t(&[b, np, cfg.angle_feat_size + 3], 3, &dev)?,
+            nav_types: Tensor::from_vec((0..b * np).map(|i| (i % np < 4) as u32).collect::<Vec<_>>(), (b, np), &dev)?,
+            view_lens: vec![np; b],
+            obj_lens: vec![],
+        };
+        let mut pano = None;
+        let (med, min) = time(opts.runs, || {
+            pano = Some(model.forward_panorama(&pano_in)?.0.detach());
+            Ok(())
+        })?;
+        rows.push(BenchRow { call: format!("panorama ({np} tokens)"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+        let pano = pano.expect("ran");
+
+        let text = model.text_context(&txt, &masks)?;
+        for &t in &opts.steps {
+            let n_g = 1 + 4 * t;
+            let n_p = PATCHES_PER_STEP * t;
+            let nv = np + 1;
+            let grid_fts: Vec<Tensor> = (0..b).map(|i| rand_t(&[n_p, cfg.grid_feat_size], 10 + i as u64, &dev)).collect::<Result<_>>()?;
+            let cells: Vec<Vec<i64>> = (0..b)
+                .map(|i| pseudo(n_p, 20 + i as u64).iter().map(|x| if *x < -0.95 { -1 } else { ((x + 1.0) * 0.5 * (cfg.grid_cells as f32 - 1.0)) as i64 }).collect())
+                .collect();
+            let weights: Vec<Vec<f32>> = (0..b).map(|i| pseudo(n_p, 30 + i as u64).iter().map(|x| 0.35 + 0.3 * (x + 1.0)).collect()).collect();
+            let visited: Vec<u8> = (0..b * n_g).map(|k| { let j = k % n_g; (j >= 1 && j <= t) as u8 }).collect();
+            let gmap_vpids: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..n_g).map(|j| if j == 0 { None } else { Some(format!("n{j}")) }).collect()).collect();
+            let vp_cand: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..nv).map(|j| if (1..=4).contains(&j) { Some(format!("n{}", n_g - j)) } else { None }).collect()).collect();
+            let vp_img = Tensor::cat(&[&Tensor::zeros((b, 1, h), DType::F32, &dev)?, &pano], 1)?;
+            let nav_mask: Vec<u8> = (0..b * nv).map(|k| { let j = k % nv; (j <= 4) as u8 }).collect();
+            let base = NavigationInputs {
+                gmap_img_embeds: rand_t(&[b, n_g, h], 40, &dev)?,
+                gmap_step_ids: Tensor::from_vec((0..b * n_g).map(|k| ((k % n_g).min(t)) as u32).collect::<Vec<_>>(), (b, n_g), &dev)?,
+                gmap_pos_fts: rand_t(&[b, n_g, cfg.angle_feat_size + 3], 41, &dev)?,
+                gmap_masks: Tensor::ones((b, n_g), DType::U8, &dev)?,
+                gmap_visited_masks: Tensor::from_vec(visited, (b, n_g), &dev)?,
+                gmap_vpids,
+                vp_img_embeds: vp_img,
+                vp_pos_fts: rand_t(&[b, nv, 2 * cfg.angle_feat_size + 6], 42, &dev)?,
+                vp_masks: Tensor::ones((b, nv), DType::U8, &dev)?,
+                vp_nav_masks: Tensor::from_vec(nav_mask, (b, nv), &dev)?,
+                vp_obj_masks: None,
+                vp_cand_vpids: vp_cand,
+                grid: Vec::new(),
+                gridmap_pos_fts: rand_t(&[b, cfg.grid_cells, 5], 43, &dev)?,
+            };
+            // Upstream-style: raw features, everything re-projected.
+            let mut raw = base.clone();
+            raw.grid = (0..b)
+                .map(|i| GridItem { features: GridFeatures::Raw(grid_fts[i].clone()), cell_ids: cells[i].clone(), memory_weights: Some(weights[i].clone()) })
+                .collect();
+            let (med, min) = time(opts.runs, || {
+                model.forward_navigation(&text, &raw)?;
+                Ok(())
+            })?;
+            rows.push(BenchRow { call: format!("navigation t={t} upstream"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+
+            // Cached: projections of the first t−1 observations are kept; only the newest
+            // observation is projected inside the timed region.
+            let old = n_p - PATCHES_PER_STEP;
+            let kept: Vec<GridPatches> = (0..b)
+                .map(|i| model.project_grid_patches(&text, i, &grid_fts[i].narrow(0, 0, old)?))
+                .collect::<Result<_>>()?;
+            let (med, min) = time(opts.runs, || {
+                let mut inp = base.clone();
+                for i in 0..b {
+                    let mut g = kept[i].clone();
+                    g.append(&model.project_grid_patches(&text, i, &grid_fts[i].narrow(0, old, PATCHES_PER_STEP)?)?)?;
+                    inp.grid.push(GridItem { features: GridFeatures::Projected(g), cell_ids: cells[i].clone(), memory_weights: Some(weights[i].clone()) });
+                }
+                model.forward_navigation(&text, &inp)?;
+                Ok(())
+            })?;
+            rows.push(BenchRow { call: format!("navigation t={t} cached"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+        }
+    }
+    Ok(BenchReport { parameters, threads: candle_core::utils::get_num_threads(), rows })
+}

@@ -1,0 +1,196 @@
+//! Model configuration, with the upstream (bert-base sized) and CI-tiny presets.
+
+use serde::Deserialize;
+
+use crate::error::{GridMMError, Result};
+
+/// Hyper-parameters of `GlocalTextPathNavCMT`. Field names follow the upstream config (and the
+/// `config` object of the parity fixture's `meta.json`), so a JSON config deserialises directly;
+/// unknown keys are ignored. Upstream's literal 768s are `grid_feat_size` (the CLIP patch width
+/// that `text_proj` maps into and `grid_proj` maps from) and `hidden_size` (the zero buffers).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct GridMMConfig {
+    pub hidden_size: usize,
+    pub num_attention_heads: usize,
+    pub intermediate_size: usize,
+    pub vocab_size: usize,
+    pub max_position_embeddings: usize,
+    #[serde(default = "default_type_vocab")]
+    pub type_vocab_size: usize,
+    /// eps of the BERT-style LayerNorms (embeddings, BERT/LXRT layer outputs).
+    #[serde(default = "default_ln_eps")]
+    pub layer_norm_eps: f64,
+    /// Width of the raw grid (CLIP patch) features; 768 upstream.
+    pub grid_feat_size: usize,
+    /// Number of egocentric grid cells (14 x 14 upstream); cell ids are `0..grid_cells`.
+    #[serde(default = "default_grid_cells")]
+    pub grid_cells: usize,
+    /// Size of the `gmap_step_embeddings` table.
+    pub max_action_steps: usize,
+    pub image_feat_size: usize,
+    pub angle_feat_size: usize,
+    /// 0 disables objects (R2R); > 0 adds `og_head` (REVERIE).
+    #[serde(default)]
+    pub obj_feat_size: usize,
+    pub num_l_layers: usize,
+    pub num_pano_layers: usize,
+    pub num_x_layers: usize,
+    /// Upstream builds `global_encoder.sprel_linear` iff set (GridMM never uses it).
+    #[serde(default = "default_true")]
+    pub graph_sprels: bool,
+    /// Upstream builds `sap_fuse_linear` iff set (dynamic fusion); otherwise the weight is 0.5.
+    #[serde(default = "default_true")]
+    pub glocal_fuse: bool,
+    /// Must be false: the language branch of the x-layers is not part of GridMM checkpoints.
+    #[serde(default)]
+    pub use_lang2visn_attn: bool,
+    // DART read-side decay parameters (used by `decay::MemoryDecayParams::from_config`).
+    #[serde(default)]
+    pub dynamic_memory_enabled: bool,
+    #[serde(default = "default_mode")]
+    pub dynamic_memory_mode: String,
+    #[serde(default)]
+    pub dynamic_memory_decay_enabled: bool,
+    #[serde(default = "default_repeat_w")]
+    pub dynamic_memory_repeat_weight: f64,
+    #[serde(default = "default_lambda")]
+    pub dynamic_memory_decay_lambda: f64,
+    #[serde(default = "default_min_w")]
+    pub dynamic_memory_min_mem_weight: f64,
+    #[serde(default = "default_max_w")]
+    pub dynamic_memory_max_mem_weight: f64,
+}
+
+fn default_type_vocab() -> usize {
+    2
+}
+fn default_ln_eps() -> f64 {
+    1e-12
+}
+fn default_grid_cells() -> usize {
+    196
+}
+fn default_true() -> bool {
+    true
+}
+fn default_mode() -> String {
+    "off".to_string()
+}
+fn default_repeat_w() -> f64 {
+    0.15
+}
+fn default_lambda() -> f64 {
+    0.12
+}
+fn default_min_w() -> f64 {
+    0.35
+}
+fn default_max_w() -> f64 {
+    1.0
+}
+
+impl GridMMConfig {
+    /// The released R2R GridMM: bert-base sizes, 9 text / 2 pano / 4 cross layers, 161 M params.
+    pub fn full() -> Self {
+        Self {
+            hidden_size: 768,
+            num_attention_heads: 12,
+            intermediate_size: 3072,
+            vocab_size: 30522,
+            max_position_embeddings: 512,
+            type_vocab_size: 2,
+            layer_norm_eps: 1e-12,
+            grid_feat_size: 768,
+            grid_cells: 196,
+            max_action_steps: 100,
+            image_feat_size: 768,
+            angle_feat_size: 4,
+            obj_feat_size: 0,
+            num_l_layers: 9,
+            num_pano_layers: 2,
+            num_x_layers: 4,
+            graph_sprels: true,
+            glocal_fuse: true,
+            use_lang2visn_attn: false,
+            dynamic_memory_enabled: false,
+            dynamic_memory_mode: default_mode(),
+            dynamic_memory_decay_enabled: false,
+            dynamic_memory_repeat_weight: default_repeat_w(),
+            dynamic_memory_decay_lambda: default_lambda(),
+            dynamic_memory_min_mem_weight: default_min_w(),
+            dynamic_memory_max_mem_weight: default_max_w(),
+        }
+    }
+
+    /// The REVERIE variant: as `full()` plus 768-d object features and `og_head`.
+    pub fn full_reverie() -> Self {
+        Self { obj_feat_size: 768, ..Self::full() }
+    }
+
+    /// The CI-sized model of the design spec (section 6): same code path, tiny widths.
+    pub fn tiny() -> Self {
+        Self {
+            hidden_size: 32,
+            num_attention_heads: 2,
+            intermediate_size: 64,
+            vocab_size: 128,
+            max_position_embeddings: 64,
+            grid_feat_size: 16,
+            max_action_steps: 16,
+            image_feat_size: 16,
+            num_l_layers: 1,
+            num_pano_layers: 1,
+            num_x_layers: 1,
+            ..Self::full()
+        }
+    }
+
+    /// Parses a JSON config object (unknown keys ignored).
+    pub fn from_json_value(v: &serde_json::Value) -> Result<Self> {
+        let cfg: Self = serde_json::from_value(v.clone())
+            .map_err(|e| GridMMError::Config(format!("cannot parse config: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks the invariants the module graph relies on.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(GridMMError::Config(m));
+        if self.hidden_size == 0 || self.num_attention_heads == 0 {
+            return bad("hidden_size and num_attention_heads must be > 0".into());
+        }
+        if self.hidden_size % self.num_attention_heads != 0 {
+            return bad(format!(
+                "hidden_size {} is not divisible by num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            ));
+        }
+        if self.type_vocab_size < 2 {
+            return bad("type_vocab_size must be >= 2 (panorama tokens use token type 1)".into());
+        }
+        if self.use_lang2visn_attn {
+            return bad("use_lang2visn_attn=true is not supported (GridMM does not use it)".into());
+        }
+        if self.grid_cells == 0 {
+            return bad("grid_cells must be > 0".into());
+        }
+        Ok(())
+    }
+
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+
+    /// Whether the model has an object-grounding head (REVERIE).
+    pub fn has_objects(&self) -> bool {
+        self.obj_feat_size > 0
+    }
+
+    /// Whether upstream would enable the read-side decay for this config
+    /// (`dynamic_memory_enabled and (mode in {decay_only, full} or decay_enabled)`).
+    pub fn decay_enabled(&self) -> bool {
+        self.dynamic_memory_enabled
+            && (matches!(self.dynamic_memory_mode.as_str(), "decay_only" | "full")
+                || self.dynamic_memory_decay_enabled)
+    }
+}
