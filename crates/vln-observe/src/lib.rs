@@ -1,0 +1,99 @@
+//! What the agent perceives at a viewpoint.
+//!
+//! One interface, [`ObservationSource`], serves every observation setting so the navigator
+//! loop is one loop for all of them:
+//!
+//! * upstream image features — the GridMM/DUET HDF5 files read unchanged ([`hdf5`]):
+//!   36 view features, `clip_p32` grid patches projected to the floor plane with depth,
+//!   REVERIE object features;
+//! * the project's "semantic perception" features built from object annotations,
+//!   detections and geometry (added with the small backbone).
+//!
+//! Observations are plain `f32` arrays (no tensors): the model crate decides how to batch.
+
+use std::path::PathBuf;
+
+pub mod hdf5;
+pub mod synthetic;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ObserveError {
+    #[error("cannot read {path}: {msg}")]
+    Io { path: PathBuf, msg: String },
+    #[error("{path}: no entry {key:?}")]
+    MissingKey { path: PathBuf, key: String },
+    #[error("{path}: {key}: expected shape {expected}, got {got:?}")]
+    Shape { path: PathBuf, key: String, expected: String, got: Vec<usize> },
+    #[error("{path}: {key}: {msg}")]
+    Invalid { path: PathBuf, key: String, msg: String },
+    #[error("{0}")]
+    Scan(#[from] vln_scans::ScanError),
+}
+
+/// Grid-memory patches observed at one viewpoint, already placed in the world.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Patches {
+    /// `len × dim`, row-major.
+    pub feats: Vec<f32>,
+    pub dim: usize,
+    /// World x, y of each patch (scan frame, metres).
+    pub xy: Vec<[f32; 2]>,
+    /// False where the patch has no valid position (e.g. zero depth).
+    pub valid: Vec<bool>,
+}
+
+impl Patches {
+    pub fn len(&self) -> usize {
+        self.xy.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.xy.is_empty()
+    }
+}
+
+/// Object candidates (REVERIE grounding) seen at one viewpoint.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Objects {
+    /// `len × dim`, row-major.
+    pub feats: Vec<f32>,
+    pub dim: usize,
+    /// Absolute heading and elevation of each object, radians.
+    pub directions: Vec<[f32; 2]>,
+    /// Box width and height in pixels of a 640×480 view.
+    pub sizes: Vec<[f32; 2]>,
+    /// Object ids as the benchmark names them (REVERIE objId).
+    pub ids: Vec<String>,
+}
+
+impl Objects {
+    pub fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.ids.is_empty()
+    }
+}
+
+/// Everything perceived at one viewpoint.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Observation {
+    /// 36 views × `view_dim`, row-major, view index as in `vln_scans::geometry`.
+    pub views: Vec<f32>,
+    pub view_dim: usize,
+    pub patches: Patches,
+    pub objects: Option<Objects>,
+}
+
+/// A source of observations (feature files, caches, synthetic generators).
+pub trait ObservationSource: Send + Sync {
+    /// Human-readable name of the observation setting, printed in every output.
+    fn setting(&self) -> String;
+    fn view_dim(&self) -> usize;
+    fn grid_dim(&self) -> usize;
+    /// Object feature width, if this source provides object candidates.
+    fn obj_dim(&self) -> Option<usize>;
+    /// What the agent perceives at `vp` of `scan`.
+    fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError>;
+}
