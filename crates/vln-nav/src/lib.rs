@@ -1,0 +1,258 @@
+//! The navigator loop: frozen, argmax GridMM inference with DART test-time control.
+//!
+//! Data flows one way per decision step (upstream `GMapNavAgent.rollout`):
+//! observation ([`vln_observe`]) → graph map and slot memory ([`GraphMap`], [`dart::SlotMemory`])
+//! → GridMM panorama + navigation ([`gridmm`]) → DART anti-loop ([`dart::AntiLoop`]) → argmax →
+//! move along the explored-graph path. The text is encoded once per episode
+//! ([`Navigator::encode_text`]) so that variants can share it.
+//!
+//! Episodes run one at a time through the model (batch 1): upstream's grid relevance takes the
+//! max over *padded* text tokens, so batching would make one episode's actions depend on its
+//! batch mates. Throughput comes from running episodes in parallel instead.
+
+pub mod env;
+pub mod graph_map;
+mod step;
+
+pub use graph_map::GraphMap;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use dart::{AntiLoop, AntiLoopCounters, AntiLoopState, DartConfig, SlotMemory};
+use env::{Extent, GRID_CELLS};
+use gridmm::{GridFeatures, GridItem, GridMM, GridPatches, NavigationInputs, PanoramaInputs, TextContext};
+use std::time::Instant;
+use vln_observe::{Observation, ObservationSource};
+use vln_scans::{Scan, ScanSet};
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+#[derive(Debug, thiserror::Error)]
+pub enum NavError {
+    #[error("{instr_id}: {source}")]
+    Model { instr_id: String, source: gridmm::GridMMError },
+    #[error("{instr_id}: {source}")]
+    Tensor { instr_id: String, source: candle_core::Error },
+    #[error("{instr_id}: observation: {source}")]
+    Observe { instr_id: String, source: vln_observe::ObserveError },
+    #[error("{instr_id}: {source}")]
+    Scan { instr_id: String, source: vln_scans::ScanError },
+    #[error("{instr_id}: DART: {source}")]
+    Dart { instr_id: String, source: dart::DartError },
+    #[error("{instr_id}: {msg}")]
+    Input { instr_id: String, msg: String },
+}
+
+/// Settings of the loop (upstream `max_action_len`, `max_instr_len`) and the DART controls.
+#[derive(Debug, Clone)]
+pub struct NavConfig {
+    pub max_action_len: usize,
+    pub max_instr_len: usize,
+    pub dart: DartConfig,
+}
+
+impl Default for NavConfig {
+    fn default() -> Self {
+        NavConfig { max_action_len: 15, max_instr_len: 200, dart: DartConfig::default() }
+    }
+}
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    Stop,
+    NoNodeLeft,
+    MaxSteps,
+}
+
+/// One navigated episode.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EpisodeResult {
+    pub instr_id: String,
+    /// Flattened trajectory, one viewpoint per hop, start first.
+    pub path: Vec<String>,
+    /// Heading/elevation after each hop (leaderboard triples), aligned with `path`.
+    pub headings: Vec<(f64, f64)>,
+    #[serde(rename = "predObjId", skip_serializing_if = "Option::is_none")]
+    pub pred_obj_id: Option<String>,
+    pub decisions: usize,
+    pub stop_reason: StopReason,
+    pub anti_loop: AntiLoopCounters,
+    /// Seconds spent in this episode's model loop (text encoding excluded).
+    pub seconds: f64,
+    /// Wall time of each decision step, seconds.
+    pub step_seconds: Vec<f64>,
+}
+
+/// Encoded instruction of one episode (shared by every variant).
+pub struct EncodedText {
+    pub ctx: TextContext,
+}
+
+/// Runs episodes with one model, observation source and configuration.
+pub struct Navigator<'a> {
+    pub model: &'a GridMM,
+    pub scans: &'a ScanSet,
+    pub observations: &'a dyn ObservationSource,
+    pub tokenizer: &'a InstructionTokenizer,
+    pub cfg: NavConfig,
+}
+
+impl<'a> Navigator<'a> {
+    fn device(&self) -> &Device {
+        self.model.device()
+    }
+
+    /// Tokenizes and encodes the instruction once (language encoder + cached text projections).
+    pub fn encode_text(&self, ep: &Episode) -> Result<EncodedText, NavError> {
+        let e = |source| NavError::Model { instr_id: ep.instr_id.clone(), source };
+        let t = |source| NavError::Tensor { instr_id: ep.instr_id.clone(), source };
+        let max_pos = self.model.config().max_position_embeddings;
+        let ids = self
+            .tokenizer
+            .encode(&ep.instruction, Some(self.cfg.max_instr_len.min(max_pos)))
+            .map_err(|err| NavError::Input { instr_id: ep.instr_id.clone(), msg: err.to_string() })?;
+        let vocab = self.model.config().vocab_size as u32;
+        if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
+            return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: format!("token id {bad} is outside the model's vocabulary ({vocab})") });
+        }
+        let n = ids.len();
+        let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
+        let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
+        let embeds = self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?;
+        let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
+        Ok(EncodedText { ctx })
+    }
+
+    /// Navigates one episode with an already encoded instruction.
+    pub fn run(&self, ep: &Episode, text: &EncodedText) -> Result<EpisodeResult, NavError> {
+        let id = || ep.instr_id.clone();
+        let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan { instr_id: id(), source })?;
+        Rollout::new(self, ep, &scan, text)?.run()
+    }
+}
+
+/// Per-episode state of the loop.
+struct Rollout<'n, 'a> {
+    nav: &'n Navigator<'a>,
+    ep: &'n Episode,
+    scan: &'n Scan,
+    text: &'n EncodedText,
+    gmap: GraphMap,
+    memory: SlotMemory,
+    patches: Option<GridPatches>,
+    extent: Extent,
+    anti_loop: AntiLoop,
+    loop_state: AntiLoopState<usize>,
+    counters: AntiLoopCounters,
+    cur: usize,
+    heading: f64,
+    elevation: f64,
+    path: Vec<usize>,
+    headings: Vec<(f64, f64)>,
+}
+
+impl<'n, 'a> Rollout<'n, 'a> {
+    fn new(nav: &'n Navigator<'a>, ep: &'n Episode, scan: &'n Scan, text: &'n EncodedText) -> Result<Self, NavError> {
+        let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan { instr_id: ep.instr_id.clone(), source })?;
+        let memory = SlotMemory::new(nav.observations.grid_dim(), &nav.cfg.dart).map_err(|source| NavError::Dart { instr_id: ep.instr_id.clone(), source })?;
+        // The simulator snaps the start heading to the nearest of the 12 view columns.
+        let (heading, elevation) = env::view_angles(env::view_index(ep.heading, 0.0));
+        Ok(Rollout {
+            nav,
+            ep,
+            scan,
+            text,
+            gmap: GraphMap::new(start),
+            memory,
+            patches: None,
+            extent: Extent::default(),
+            anti_loop: AntiLoop::from_config(&nav.cfg.dart),
+            loop_state: AntiLoopState::new(),
+            counters: AntiLoopCounters::default(),
+            cur: start,
+            heading,
+            elevation,
+            path: vec![start],
+            headings: vec![(heading, elevation)],
+        })
+    }
+
+    fn t_err(&self, source: candle_core::Error) -> NavError {
+        NavError::Tensor { instr_id: self.ep.instr_id.clone(), source }
+    }
+
+    fn m_err(&self, source: gridmm::GridMMError) -> NavError {
+        NavError::Model { instr_id: self.ep.instr_id.clone(), source }
+    }
+
+    fn pos(&self, vp: usize) -> [f64; 3] {
+        let p = self.scan.viewpoint(vp).pos;
+        [p.x, p.y, p.z]
+    }
+
+    fn run(mut self) -> Result<EpisodeResult, NavError> {
+        let t_start = Instant::now();
+        let mut reason = StopReason::MaxSteps;
+        let mut decisions = 0;
+        let mut step_seconds = Vec::new();
+        for t in 0..self.nav.cfg.max_action_len {
+            let t_step = Instant::now();
+            decisions += 1;
+            let outcome = self.step(t)?;
+            step_seconds.push(t_step.elapsed().as_secs_f64());
+            match outcome {
+                Step::Move(target) => self.move_to(target),
+                Step::End(r) => {
+                    reason = r;
+                    break;
+                }
+            }
+        }
+        // On ending, go to the visited node with the best stop probability.
+        let mut pred = None;
+        if let Some((best, og)) = self.gmap.best_stop() {
+            pred = og;
+            if best != self.cur {
+                self.move_to(best);
+            }
+        }
+        let vp = |i: &usize| self.scan.viewpoint(*i).id.clone();
+        Ok(EpisodeResult {
+            instr_id: self.ep.instr_id.clone(),
+            path: self.path.iter().map(vp).collect(),
+            headings: self.headings.clone(),
+            pred_obj_id: pred,
+            decisions,
+            stop_reason: reason,
+            anti_loop: self.counters,
+            seconds: t_start.elapsed().as_secs_f64(),
+            step_seconds,
+        })
+    }
+}
+
+/// What one decision step decided.
+enum Step {
+    Move(usize),
+    End(StopReason),
+}
+
+impl<'n, 'a> Rollout<'n, 'a> {
+    /// Moves along the explored-graph path to `target`, recording one viewpoint per hop and the
+    /// view heading the simulator would face on arrival.
+    fn move_to(&mut self, target: usize) {
+        let hops = self.gmap.path(self.cur, target);
+        self.loop_state.record_move(&self.gmap.graph, &self.cur, &target);
+        let mut prev = self.cur;
+        for &h in &hops {
+            let view = self.scan.candidates(prev).into_iter().find(|c| c.viewpoint == h).map(|c| c.view);
+            let (hd, el) = view.map(env::view_angles).unwrap_or((self.heading, self.elevation));
+            self.heading = hd;
+            self.elevation = el;
+            self.path.push(h);
+            self.headings.push((hd, el));
+            prev = h;
+        }
+        self.cur = target;
+    }
+}
