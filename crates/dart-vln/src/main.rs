@@ -1,6 +1,7 @@
 //! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
 //! controls, and compare the controls on R2R and REVERIE.
 
+mod model_cmds;
 mod score;
 
 use clap::{Parser, Subcommand};
@@ -28,6 +29,13 @@ enum Command {
     /// Reads DUET-style `[[vp], [vp, vp], …]` and leaderboard `[[vp, heading, elevation], …]`
     /// trajectories; REVERIE files carry `predObjId`.
     Score(score::ScoreArgs),
+    /// Check GridMM against upstream PyTorch outputs (a parity fixture); exit 0 only if all ≤ 1e-4.
+    Parity(model_cmds::ParityArgs),
+    /// Convert an official .pt checkpoint to safetensors (inference weights only).
+    Convert(model_cmds::ConvertArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(model_cmds::BenchCmd),
 }
 
 fn main() -> ExitCode {
@@ -38,6 +46,9 @@ fn main() -> ExitCode {
     let ctx = Ctx { data: cli.data, quiet: cli.quiet };
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
+        Command::Parity(a) => model_cmds::parity(a),
+        Command::Convert(a) => model_cmds::convert(a),
+        Command::Bench(c) => model_cmds::bench(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
