@@ -26,7 +26,7 @@ fn parity_passes_on_the_official_format_checkpoint_and_after_convert() {
     let f = fixture();
     let (ok, out, err) = dart_vln(&["parity".as_ref(), f.as_os_str()]);
     assert!(ok, "{out}\n{err}");
-    assert!(out.contains("PASS") && out.contains("fused_logits"), "{out}");
+    assert!(out.contains("PASS") && out.contains("fused_logits") && out.contains("[DART formula]"), "{out}");
     let st = tmp("convert").join("tiny.safetensors");
     let (ok, out, err) = dart_vln(&["convert".as_ref(), f.join("gridmm_tiny_best.pt").as_os_str(), st.as_os_str()]);
     assert!(ok && out.contains("wrote"), "{out}\n{err}");

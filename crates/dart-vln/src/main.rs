@@ -1,6 +1,8 @@
 //! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
 //! controls, and compare the controls on R2R and REVERIE.
 
+mod dart_args;
+mod eval;
 mod model_cmds;
 mod score;
 
@@ -29,6 +31,8 @@ enum Command {
     /// Reads DUET-style `[[vp], [vp, vp], …]` and leaderboard `[[vp, heading, elevation], …]`
     /// trajectories; REVERIE files carry `predObjId`.
     Score(score::ScoreArgs),
+    /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
+    Eval(eval::EvalArgs),
     /// Check GridMM against upstream PyTorch outputs (a parity fixture); exit 0 only if all ≤ 1e-4.
     Parity(model_cmds::ParityArgs),
     /// Convert an official .pt checkpoint to safetensors (inference weights only).
@@ -46,6 +50,7 @@ fn main() -> ExitCode {
     let ctx = Ctx { data: cli.data, quiet: cli.quiet };
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
+        Command::Eval(a) => eval::run(&ctx, a),
         Command::Parity(a) => model_cmds::parity(a),
         Command::Convert(a) => model_cmds::convert(a),
         Command::Bench(c) => model_cmds::bench(c),

@@ -8,7 +8,7 @@ use crate::error::{GridMMError, Result};
 /// `config` object of the parity fixture's `meta.json`), so a JSON config deserialises directly;
 /// unknown keys are ignored. Upstream's literal 768s are `grid_feat_size` (the CLIP patch width
 /// that `text_proj` maps into and `grid_proj` maps from) and `hidden_size` (the zero buffers).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 pub struct GridMMConfig {
     pub hidden_size: usize,
     pub num_attention_heads: usize,
@@ -44,7 +44,8 @@ pub struct GridMMConfig {
     /// Must be false: the language branch of the x-layers is not part of GridMM checkpoints.
     #[serde(default)]
     pub use_lang2visn_attn: bool,
-    // DART read-side decay parameters (used by `decay::MemoryDecayParams::from_config`).
+    // DART read-side decay parameters as upstream's config carries them (the model only
+    // consumes per-patch weights; the formula lives in the `dart` crate).
     #[serde(default)]
     pub dynamic_memory_enabled: bool,
     #[serde(default = "default_mode")]

@@ -13,7 +13,6 @@
 //! * [`weights`] — reading official zip-format `.pt` checkpoints (without executing pickle
 //!   code) and `.safetensors`, strict key/shape/dtype/NaN checks, and `.pt` → safetensors
 //!   conversion.
-//! * [`decay`] — DART's read-side memory-weight formula (the model only consumes the weights).
 //! * [`parity`] — the check against upstream PyTorch outputs (`shared/fixtures/gridmm-parity`).
 //! * [`bench`] — latency of the full-size model on this machine.
 //!
@@ -22,7 +21,6 @@
 
 pub mod bench;
 pub mod config;
-pub mod decay;
 pub mod error;
 pub mod grid;
 pub mod model;
@@ -31,7 +29,6 @@ pub mod parity;
 pub mod weights;
 
 pub use config::GridMMConfig;
-pub use decay::{dart_memory_weights, MemoryDecayParams};
 pub use error::{GridMMError, Result, ShapeMismatch, WeightReport};
 pub use grid::{GridPatches, GridReadout};
 pub use model::{

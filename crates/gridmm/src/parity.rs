@@ -15,7 +15,12 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::error::{GridMMError, Result};
 use crate::model::{GridFeatures, GridItem, NavigationInputs, NavigationOutputs, PanoramaInputs};
-use crate::{dart_memory_weights, GridMM, GridMMConfig, MemoryDecayParams};
+use crate::{GridMM, GridMMConfig};
+
+/// A read-side decay formula to check against upstream's per-patch weights:
+/// `(age, visit_count, novelty_ema) -> weights`, one value per patch. The model crate does not
+/// own DART; the caller passes DART's formula in.
+pub type DecayFormula<'a> = &'a dyn Fn(&[f32], &[f32], &[f32]) -> Vec<f32>;
 
 /// Tolerance on max |Δ| for every compared tensor.
 pub const PARITY_TOLERANCE: f32 = 1e-4;
@@ -184,7 +189,7 @@ fn fixture_checkpoint(dir: &Path) -> Result<PathBuf> {
 }
 
 /// Runs the fixture through the model and compares every `output.*` tensor.
-pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>) -> Result<ParityReport> {
+pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Option<DecayFormula<'_>>) -> Result<ParityReport> {
     let meta_path = fixture_dir.join("meta.json");
     let meta_txt = std::fs::read_to_string(&meta_path).map_err(|e| GridMMError::io(&meta_path, e))?;
     let meta: serde_json::Value =
@@ -255,8 +260,7 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>) -> Result
         gridmap_pos_fts: io.get("input.gridmap_pos_fts")?.clone(),
     };
 
-    // Our decay formula against upstream's per-patch weights.
-    let params = MemoryDecayParams::from_config(&cfg);
+    // The caller's decay formula against upstream's per-patch weights.
     let mut upstream_w = Vec::with_capacity(b);
     for i in 0..b {
         let key = format!("output.memory_weights.{i}");
@@ -266,16 +270,15 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>) -> Result
         };
         upstream_w.push(Some(w.to_dtype(DType::F32)?.to_vec1::<f32>()?));
         let age = format!("input.grid_age.{i}");
-        if io.opt(&age).is_some() {
-            let ours = dart_memory_weights(
+        if let (Some(formula), Some(_)) = (decay, io.opt(&age)) {
+            let ours = formula(
                 &io.f32s(&age)?,
                 &io.f32s(&format!("input.grid_visit_count.{i}"))?,
                 &io.f32s(&format!("input.grid_novelty_ema.{i}"))?,
-                &params,
-            )?;
+            );
             let n = ours.len();
             let ours = Tensor::from_vec(ours, n, &dev)?;
-            cmp(&format!("memory_weights.{i} [own formula]"), Some(&ours))?;
+            cmp(&format!("memory_weights.{i} [DART formula]"), Some(&ours))?;
         }
     }
 

@@ -6,7 +6,7 @@ use gridmm::parity::run_parity;
 #[test]
 fn parity_on_shared_fixture() {
     let dir = common::fixture_dir();
-    let report = run_parity(&dir, None).expect("parity run");
+    let report = run_parity(&dir, None, None).expect("parity run");
     println!("{}", report.table());
     assert!(report.diffs.len() >= 17, "too few tensors compared:\n{}", report.table());
     assert!(report.passed(), "parity failed:\n{}", report.table());
@@ -24,7 +24,7 @@ fn convert_to_safetensors_then_parity() {
     // Only inference weights, names stripped of `module.vln_bert.`.
     let sd = gridmm::read_state_dict(&out).unwrap();
     assert!(sd.keys().all(|k| !k.starts_with("module.") && !k.starts_with("vln_bert.") && !k.starts_with("state2value")));
-    let report = run_parity(&dir, Some(&out)).expect("parity run on safetensors");
+    let report = run_parity(&dir, Some(&out), None).expect("parity run on safetensors");
     assert!(report.passed(), "parity failed on converted weights:\n{}", report.table());
 }
 

@@ -1,0 +1,215 @@
+//! `dart-vln eval`: run one DART variant of a navigator over a split and write its trajectories.
+
+use crate::dart_args::DartArgs;
+use crate::score::write_atomic;
+use crate::Ctx;
+use anyhow::{bail, Context};
+use candle_core::Device;
+use dart::Variant;
+use gridmm::{GridMM, GridMMConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Deserialize;
+use serde_json::json;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use vln_data::Task;
+use vln_nav::{EpisodeResult, NavConfig, Navigator};
+use vln_observe::ObservationSource;
+use vln_scans::ScanSet;
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+/// A navigator folder: `config.json` + `model.safetensors` (+ a model card).
+#[derive(Debug, Clone, Deserialize)]
+pub struct ModelPackage {
+    pub model: GridMMConfig,
+    #[serde(default = "default_max_action_len")]
+    pub max_action_len: usize,
+    #[serde(default = "default_max_instr_len")]
+    pub max_instr_len: usize,
+    /// Observation setting the model was trained on (`synthetic:SEED`, `upstream:DIR`, ...).
+    #[serde(default)]
+    pub features: Option<String>,
+    #[serde(skip)]
+    pub dir: PathBuf,
+}
+
+fn default_max_action_len() -> usize {
+    15
+}
+
+fn default_max_instr_len() -> usize {
+    200
+}
+
+impl ModelPackage {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join("config.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read model config {}", path.display()))?;
+        let mut p: ModelPackage = serde_json::from_str(&text).with_context(|| format!("{}: malformed model config", path.display()))?;
+        p.dir = dir.to_path_buf();
+        Ok(p)
+    }
+
+    pub fn load(&self) -> anyhow::Result<GridMM> {
+        let w = self.dir.join("model.safetensors");
+        GridMM::load(&self.model, &w, &Device::Cpu).with_context(|| format!("loading {}", w.display()))
+    }
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[arg(long, default_value = "r2r")]
+    pub task: Task,
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// DART variant: baseline, update-only, decay-only, full-mode, decay+anti-loop, anti-loop.
+    #[arg(long, default_value = "baseline")]
+    pub variant: Variant,
+    /// Navigator folder (config.json + model.safetensors).
+    #[arg(long, value_name = "DIR")]
+    pub model: PathBuf,
+    /// Observations: `synthetic[:SEED]` or `upstream:DIR` (default: what the model's config names).
+    #[arg(long)]
+    pub features: Option<String>,
+    /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER or ../shared/models/minilm-l6).
+    #[arg(long, value_name = "DIR")]
+    pub text_encoder: Option<PathBuf>,
+    /// Leaderboard-format trajectories are written here.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Only the first N episodes of the split.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    #[command(flatten)]
+    pub dart: DartArgs,
+}
+
+/// Builds the observation source named by `spec`.
+pub fn observations(spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMConfig) -> anyhow::Result<Box<dyn ObservationSource>> {
+    let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
+    match kind {
+        "synthetic" => {
+            let seed = if arg.is_empty() { 0 } else { arg.parse().with_context(|| format!("bad synthetic seed {arg:?}"))? };
+            Ok(Box::new(vln_observe::synthetic::SyntheticObservations {
+                scans: scans.clone(),
+                view_dim: cfg.image_feat_size,
+                grid_dim: cfg.grid_feat_size,
+                obj_dim: (cfg.obj_feat_size > 0).then_some(cfg.obj_feat_size),
+                seed,
+            }))
+        }
+        "upstream" => {
+            if arg.is_empty() {
+                bail!("--features upstream:DIR needs the folder of the upstream HDF5 files");
+            }
+            let opts = vln_observe::hdf5::UpstreamOptions {
+                view_dim: cfg.image_feat_size,
+                grid_dim: cfg.grid_feat_size,
+                obj_dim: cfg.obj_feat_size.max(1),
+                scans: Some(scans.clone()),
+                ..Default::default()
+            };
+            Ok(Box::new(vln_observe::hdf5::UpstreamFeatures::open(Path::new(arg), opts)?))
+        }
+        other => bail!("unknown observation setting {other:?}: expected synthetic[:SEED] or upstream:DIR"),
+    }
+}
+
+/// Everything a run of one or more variants shares.
+pub struct Session {
+    pub episodes: Vec<Episode>,
+    pub scans: Arc<ScanSet>,
+    pub model: GridMM,
+    pub package: ModelPackage,
+    pub observations: Box<dyn ObservationSource>,
+    pub tokenizer: InstructionTokenizer,
+}
+
+impl Session {
+    pub fn open(ctx: &Ctx, task: Task, split: &str, model_dir: &Path, features: Option<&str>, text_encoder: Option<&Path>, limit: Option<usize>) -> anyhow::Result<Self> {
+        let data = ctx.data_dir()?;
+        let mut episodes = vln_tasks::load_split(&data, task, split)?;
+        if let Some(n) = limit {
+            episodes.truncate(n);
+        }
+        let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
+        let package = ModelPackage::open(model_dir)?;
+        let model = package.load()?;
+        let spec = features.map(String::from).or_else(|| package.features.clone()).unwrap_or_else(|| "synthetic".into());
+        let observations = observations(&spec, &scans, &package.model)?;
+        let enc = vln_data::locate_text_encoder(text_encoder)?;
+        let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
+        Ok(Session { episodes, scans, model, package, observations, tokenizer })
+    }
+
+    pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
+        Navigator {
+            model: &self.model,
+            scans: &self.scans,
+            observations: self.observations.as_ref(),
+            tokenizer: &self.tokenizer,
+            cfg: NavConfig { max_action_len: self.package.max_action_len, max_instr_len: self.package.max_instr_len, dart },
+        }
+    }
+
+    /// Runs every episode (in parallel), returning results in split order.
+    pub fn run(&self, nav: &Navigator<'_>, label: &str, quiet: bool) -> anyhow::Result<Vec<EpisodeResult>> {
+        let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(self.episodes.len() as u64) };
+        bar.set_style(ProgressStyle::with_template("{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}").expect("valid template").progress_chars("=> "));
+        bar.set_message(label.to_string());
+        let out: Result<Vec<EpisodeResult>, vln_nav::NavError> = self
+            .episodes
+            .par_iter()
+            .map(|ep| {
+                let text = nav.encode_text(ep)?;
+                let r = nav.run(ep, &text);
+                bar.inc(1);
+                r
+            })
+            .collect();
+        bar.finish_and_clear();
+        Ok(out?)
+    }
+}
+
+/// Leaderboard submission: `[{instr_id, trajectory: [[vp, heading, elevation], …], predObjId?}]`.
+pub fn leaderboard_json(results: &[EpisodeResult]) -> serde_json::Value {
+    serde_json::Value::Array(
+        results
+            .iter()
+            .map(|r| {
+                let traj: Vec<_> = r.path.iter().zip(&r.headings).map(|(vp, (h, e))| json!([vp, h, e])).collect();
+                let mut o = json!({"instr_id": r.instr_id, "trajectory": traj});
+                if let Some(obj) = &r.pred_obj_id {
+                    o["predObjId"] = json!(obj);
+                }
+                o
+            })
+            .collect(),
+    )
+}
+
+pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
+    let session = Session::open(ctx, a.task, &a.split, &a.model, a.features.as_deref(), a.text_encoder.as_deref(), a.limit)?;
+    let cfg = a.dart.config(a.variant)?;
+    let nav = session.navigator(cfg);
+    let t0 = std::time::Instant::now();
+    let results = session.run(&nav, &a.variant.to_string(), ctx.quiet)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let text = serde_json::to_vec(&leaderboard_json(&results))?;
+    write_atomic(&a.out, &text)?;
+    if !ctx.quiet {
+        eprintln!(
+            "{} episodes of {} {} with variant {} ({}) in {:.1} s; trajectories in {}",
+            results.len(),
+            a.task,
+            a.split,
+            a.variant,
+            session.observations.setting(),
+            secs,
+            a.out.display()
+        );
+    }
+    Ok(())
+}
