@@ -1,5 +1,5 @@
-//! The latency bench: a quick run on the tiny config (always), the full-size one on demand:
-//! `CARGO_TARGET_DIR=/work/tgt-gridmm cargo test -p gridmm --release --test bench -- --ignored --nocapture`
+//! The latency bench harness on the tiny config; the full-size figures come from
+//! `dart-vln bench model` (a benchmark, not a timed test).
 use gridmm::bench::{run_bench, BenchOptions};
 use gridmm::GridMMConfig;
 
@@ -12,10 +12,3 @@ fn bench_runs_on_tiny_config() {
     assert!(r.get("navigation t=3 cached", 2).is_some());
 }
 
-#[test]
-#[ignore = "full-size model: slow, run in release"]
-fn bench_full_size() {
-    let r = run_bench(&BenchOptions::default()).unwrap();
-    println!("{}", r.table());
-    assert!(r.get("navigation t=7 cached", 1).is_some());
-}
