@@ -33,6 +33,12 @@ pub struct GridMMConfig {
     #[serde(default)]
     pub obj_feat_size: usize,
     pub num_l_layers: usize,
+    /// When > 0 the instruction arrives as features of a frozen external text encoder (e.g.
+    /// MiniLM, 384) instead of token ids: `text_in` maps them to the hidden size before the
+    /// position/type embeddings and `num_l_layers` (see [`crate::GridMM::forward_text_features`]).
+    /// Not an upstream field; 0 for official checkpoints.
+    #[serde(default)]
+    pub text_feature_size: usize,
     pub num_pano_layers: usize,
     pub num_x_layers: usize,
     /// Upstream builds `global_encoder.sprel_linear` iff set (GridMM never uses it).
@@ -108,6 +114,7 @@ impl GridMMConfig {
             angle_feat_size: 4,
             obj_feat_size: 0,
             num_l_layers: 9,
+            text_feature_size: 0,
             num_pano_layers: 2,
             num_x_layers: 4,
             graph_sprels: true,

@@ -103,6 +103,8 @@ pub struct GridMM {
     cfg: GridMMConfig,
     device: Device,
     embeddings: TextEmbeddings,
+    /// Projection of external text-encoder features (only when `text_feature_size > 0`).
+    text_in: Option<Linear>,
     lang_encoder: Vec<BertLayer>,
     img_embeddings: ImageEmbeddings,
     local_encoder: LocalEncoder,
@@ -270,6 +272,7 @@ impl GridMM {
             cfg: cfg.clone(),
             device: vb.device().clone(),
             embeddings: TextEmbeddings::load(cfg, vb.pp("embeddings"))?,
+            text_in: if cfg.text_feature_size > 0 { Some(Linear::load(cfg.text_feature_size, h, vb.pp("text_in"))?) } else { None },
             lang_encoder,
             img_embeddings: ImageEmbeddings::load(cfg, vb.pp("img_embeddings"))?,
             local_encoder: LocalEncoder {
@@ -316,9 +319,37 @@ impl GridMM {
         if txt_masks.dims() != [b, l] {
             return Err(GridMMError::Input(format!("txt_masks {:?} vs txt_ids {:?}", txt_masks.dims(), txt_ids.dims())));
         }
+        let words = self.embeddings.word_embeddings.forward_ids(txt_ids)?;
+        self.encode_text_tokens(words, txt_masks)
+    }
+
+    /// Like [`Self::forward_language`] for a model whose instruction comes from a frozen
+    /// external encoder: `feats` `(B, L, text_feature_size)` replace the word embeddings.
+    pub fn forward_text_features(&self, feats: &Tensor, txt_masks: &Tensor) -> Result<Tensor> {
+        let Some(text_in) = &self.text_in else {
+            return Err(GridMMError::Input("this model takes token ids (text_feature_size = 0)".into()));
+        };
+        let (b, l, f) = feats.dims3()?;
+        if f != self.cfg.text_feature_size || txt_masks.dims() != [b, l] {
+            return Err(GridMMError::Input(format!(
+                "text features {:?} / masks {:?} do not fit text_feature_size {}",
+                feats.dims(),
+                txt_masks.dims(),
+                self.cfg.text_feature_size
+            )));
+        }
+        if l > self.cfg.max_position_embeddings {
+            return Err(GridMMError::Input(format!("{l} tokens exceed max_position_embeddings {}", self.cfg.max_position_embeddings)));
+        }
+        self.encode_text_tokens(text_in.forward(feats)?, txt_masks)
+    }
+
+    /// Position + type embeddings, LayerNorm and the language layers over token vectors.
+    fn encode_text_tokens(&self, tokens: Tensor, txt_masks: &Tensor) -> Result<Tensor> {
+        let l = tokens.dim(1)?;
         let e = &self.embeddings;
         let pos = Tensor::arange(0u32, l as u32, &self.device)?;
-        let x = e.word_embeddings.forward_ids(txt_ids)?
+        let x = tokens
             .broadcast_add(&e.position_embeddings.forward_ids(&pos)?.unsqueeze(0)?)?
             .broadcast_add(&e.token_type_embeddings.table().get(0)?)?;
         let mut x = e.layer_norm.forward(&x)?;

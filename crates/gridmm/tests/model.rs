@@ -138,3 +138,23 @@ fn forward_pass_is_differentiable() {
         assert!(n.is_finite() && n > 0.0, "{name}: |grad|² = {n}");
     }
 }
+
+#[test]
+fn text_features_replace_word_embeddings() {
+    let mut cfg = gridmm::GridMMConfig::tiny();
+    cfg.text_feature_size = 24;
+    cfg.vocab_size = 1;
+    let names: Vec<String> = gridmm::weights::expected_weights(&cfg).unwrap().into_iter().map(|(n, _)| n).collect();
+    assert!(names.iter().any(|n| n == "text_in.weight"), "text_in is a weight of this config");
+    let (model, _) = gridmm::bench::random_model(&cfg, &candle_core::Device::Cpu).unwrap();
+    let dev = candle_core::Device::Cpu;
+    let feats = candle_core::Tensor::randn(0f32, 1.0, (2, 7, 24), &dev).unwrap();
+    let masks = candle_core::Tensor::ones((2, 7), candle_core::DType::U8, &dev).unwrap();
+    let out = model.forward_text_features(&feats, &masks).unwrap();
+    assert_eq!(out.dims(), [2, 7, cfg.hidden_size]);
+    let wrong = candle_core::Tensor::randn(0f32, 1.0, (2, 7, 23), &dev).unwrap();
+    let err = model.forward_text_features(&wrong, &masks).unwrap_err().to_string();
+    assert!(err.contains("text_feature_size 24"), "{err}");
+    let (ids_model, _) = gridmm::bench::random_model(&gridmm::GridMMConfig::tiny(), &dev).unwrap();
+    assert!(ids_model.forward_text_features(&feats, &masks).is_err(), "an ids model has no text_in");
+}
