@@ -1,0 +1,113 @@
+//! # vln-semantic — observations without images ("semantic perception")
+//!
+//! No image features exist for this project, so the agent perceives *what is where*: REVERIE's
+//! annotated objects placed at their world positions, the connectivity graph's geometry, and
+//! object names embedded by the frozen MiniLM-L6 text encoder. This crate
+//!
+//! * [`minilm`] — MiniLM-L6 (6-layer BERT, hidden 384) in candle: [`MiniLm::load`],
+//!   [`MiniLm::encode`] (`last_hidden_state`), [`MiniLm::sentence_embeddings`] (masked mean +
+//!   L2 norm, the sentence-transformers pooling);
+//! * [`build`] — [`build_cache`]: one deterministic safetensors file for all scans;
+//! * [`source`] — [`SemanticFeatures`], the [`vln_observe::ObservationSource`] over that file.
+//!
+//! ## What is perceived at viewpoint `v`
+//!
+//! * **Line-of-sight (LOS) objects**: the union, deduplicated by objId, of the objects annotated
+//!   in `REVERIE/BBoxes.json` at `v` and at every viewpoint in `v`'s connectivity `visible`
+//!   list, each placed at its `REVERIE/objpos.json` world position. Direction from `v`'s camera:
+//!   heading `atan2(dx, dy)` (clockwise from +y), elevation `atan2(dz, hypot(dx, dy))`, 3-D
+//!   distance. The nearest [`BuildOptions::los_cap`] (40) are kept (ties by objId). Each
+//!   object lies in the view [`vln_scans::geometry::closest_view`] of its direction; objects
+//!   annotated at `v` itself additionally lie in every view of their `visible_pos` list (the
+//!   annotators' views), since a nearby object spans several views.
+//! * **Navigable neighbours** (the graph's `unobstructed` edges): view, distance, height change.
+//! * **REVERIE object candidates**: the objects annotated at `v` itself (~2 m range), nearest
+//!   [`BuildOptions::obj_cap`] (20), with objpos directions and the largest 2-D box.
+//!
+//! Object names (`#` → space) are embedded once each with MiniLM sentence embeddings
+//! (`e(name)`, 384-d, unit norm), one name per forward pass.
+//!
+//! ## Feature layout (f32, assembled by `SemanticFeatures`' [`observe`](vln_observe::ObservationSource::observe) from the cache)
+//!
+//! **Views** `36 × VIEW_DIM` with [`VIEW_DIM`] = 776, view index as in `vln_scans::geometry`:
+//!
+//! | cols | meaning |
+//! |---|---|
+//! | `0..384` | Σ over objects in the view of `w·e(name)`, `w = exp(−d/σ)`, σ = [`SIGMA_M`] = 3 m |
+//! | `384..768` | `e(name)` of the nearest object in the view (0 if none) |
+//! | 768 | `ln(1 + n)`, n objects in the view |
+//! | 769 | `exp(−d_nearest/σ)` (0 if none) |
+//! | 770 | nearest object's height above the camera, m (0 if none) |
+//! | 771 | 1 if a navigable neighbour lies in the view |
+//! | 772 | distance to the nearest such neighbour, m (0 if none) |
+//! | 773 | its height change (z_neighbour − z_here), m (0 if none) |
+//! | 774 | number of navigable neighbours in the view |
+//! | 775 | Σ w over the view's objects |
+//!
+//! **Grid patches** (one slot per LOS object, `valid = true`, `xy` = object world x, y),
+//! [`GRID_DIM`] = 386: `e(name)` (384), height above the camera (m), distance from `v` (m).
+//!
+//! **Objects** ([`OBJ_DIM`] = 386): `e(name)`, distance (m), height above the camera (m);
+//! `directions` = absolute [heading, elevation] (rad) of the objpos centre from `v`; `sizes` =
+//! the largest `bbox2d` `[w, h]` (pixels of 640×480); `ids` = REVERIE objIds.
+//!
+//! GroundingDINO detections (`objects/<scan>.json`) are **not** used: their headings showed no
+//! direction signal against the REVERIE objects of the same name under any tested convention
+//! (see [`build`] and [`BuildOptions::detections`]).
+//!
+//! ## Full build (90 scans, 10,567 viewpoints; 2 CPU cores)
+//!
+//! ~20 s (of which ~19 s embed the 1,322 distinct names), 13.8 MB, byte-identical across
+//! builds; 23.4 line-of-sight objects per viewpoint before the 40 cap, 21.3 after (max 165);
+//! 122 viewpoints (1.2 %) see no annotated object; 3.6 REVERIE candidates per viewpoint;
+//! `observe` ≈ 11–33 µs. Run `cargo run -p vln-semantic --release --example
+//! build_semantic_cache -- OUT.safetensors` to rebuild and print these.
+
+pub mod build;
+pub mod minilm;
+pub mod source;
+
+use std::path::{Path, PathBuf};
+
+pub use build::{build_cache, BuildOptions, CacheReport};
+pub use minilm::{MiniLm, MINILM_DIM};
+pub use source::SemanticFeatures;
+
+/// Distance scale of the view pooling weights `exp(−d/σ)`, metres.
+pub const SIGMA_M: f32 = 3.0;
+/// Width of a view feature.
+pub const VIEW_DIM: usize = 2 * MINILM_DIM + 8;
+/// Width of a grid-memory slot feature.
+pub const GRID_DIM: usize = MINILM_DIM + 2;
+/// Width of a REVERIE object-candidate feature.
+pub const OBJ_DIM: usize = MINILM_DIM + 2;
+/// Cache file name used by [`build_cache`] when given a directory.
+pub const CACHE_FILE: &str = "semantic-features.safetensors";
+/// Cache format version, checked on open.
+pub const CACHE_VERSION: u32 = 1;
+/// The observation setting, printed in every output.
+pub const SETTING: &str = "semantic perception (REVERIE line-of-sight objects at objpos positions + connectivity geometry, MiniLM-L6 name embeddings; no images)";
+
+#[derive(Debug, thiserror::Error)]
+pub enum SemanticError {
+    #[error("cannot read {path}: {msg}")]
+    Io { path: PathBuf, msg: String },
+    #[error("{what} not found: expected {path}")]
+    Missing { what: String, path: PathBuf },
+    #[error("{path}: {msg}")]
+    Malformed { path: PathBuf, msg: String },
+    #[error("text encoder: {0}")]
+    Encoder(String),
+    #[error("{0}")]
+    Data(#[from] vln_data::DataError),
+    #[error("{0}")]
+    Scan(#[from] vln_scans::ScanError),
+    #[error("{0}")]
+    Task(#[from] vln_tasks::TaskError),
+}
+
+impl SemanticError {
+    pub(crate) fn io(path: &Path, e: std::io::Error) -> Self {
+        SemanticError::Io { path: path.to_path_buf(), msg: e.to_string() }
+    }
+}
