@@ -69,7 +69,7 @@ pub struct EvalArgs {
     /// Navigator folder (config.json + model.safetensors).
     #[arg(long, value_name = "DIR")]
     pub model: PathBuf,
-    /// Observations: `synthetic[:SEED]` or `upstream:DIR` (default: what the model's config names).
+    /// Observations: `semantic[:FILE]`, `synthetic[:SEED]` or `upstream:DIR` (default: what the model's config names).
     #[arg(long)]
     pub features: Option<String>,
     /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER or ../shared/models/minilm-l6).
@@ -86,7 +86,7 @@ pub struct EvalArgs {
 }
 
 /// Builds the observation source named by `spec`.
-pub fn observations(spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMConfig) -> anyhow::Result<Box<dyn ObservationSource>> {
+pub fn observations(ctx: &Ctx, spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMConfig) -> anyhow::Result<Box<dyn ObservationSource>> {
     let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
     match kind {
         "synthetic" => {
@@ -112,7 +112,11 @@ pub fn observations(spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMConfig) -> any
             };
             Ok(Box::new(vln_observe::hdf5::UpstreamFeatures::open(Path::new(arg), opts)?))
         }
-        other => bail!("unknown observation setting {other:?}: expected synthetic[:SEED] or upstream:DIR"),
+        "semantic" => {
+            let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
+            Ok(Box::new(crate::features::open_semantic(ctx, path.as_deref())?))
+        }
+        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], synthetic[:SEED] or upstream:DIR"),
     }
 }
 
@@ -137,7 +141,7 @@ impl Session {
         let package = ModelPackage::open(model_dir)?;
         let model = package.load()?;
         let spec = features.map(String::from).or_else(|| package.features.clone()).unwrap_or_else(|| "synthetic".into());
-        let observations = observations(&spec, &scans, &package.model)?;
+        let observations = observations(ctx, &spec, &scans, &package.model)?;
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
         Ok(Session { episodes, scans, model, package, observations, tokenizer })
@@ -149,6 +153,7 @@ impl Session {
             scans: &self.scans,
             observations: self.observations.as_ref(),
             tokenizer: &self.tokenizer,
+            text_features: None,
             cfg: NavConfig { max_action_len: self.package.max_action_len, max_instr_len: self.package.max_instr_len, dart },
         }
     }

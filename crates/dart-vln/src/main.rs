@@ -3,6 +3,7 @@
 
 mod dart_args;
 mod eval;
+mod features;
 mod model_cmds;
 mod score;
 
@@ -33,6 +34,9 @@ enum Command {
     Score(score::ScoreArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
+    /// Observation feature caches.
+    #[command(subcommand)]
+    Features(features::FeaturesCmd),
     /// Check GridMM against upstream PyTorch outputs (a parity fixture); exit 0 only if all ≤ 1e-4.
     Parity(model_cmds::ParityArgs),
     /// Convert an official .pt checkpoint to safetensors (inference weights only).
@@ -51,6 +55,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
+        Command::Features(c) => features::run(&ctx, c),
         Command::Parity(a) => model_cmds::parity(a),
         Command::Convert(a) => model_cmds::convert(a),
         Command::Bench(c) => model_cmds::bench(c),

@@ -166,6 +166,24 @@ impl DataDir {
     }
 }
 
+/// Environment variable for derived files (feature caches).
+pub const CACHE_ENV: &str = "DART_VLN_CACHE";
+
+/// Where derived, rebuildable files live: `$DART_VLN_CACHE`, else `$XDG_CACHE_HOME/dart-vln`,
+/// else `~/.cache/dart-vln`, else `./.dart-vln-cache`.
+pub fn cache_dir() -> PathBuf {
+    if let Some(p) = std::env::var_os(CACHE_ENV) {
+        return PathBuf::from(p);
+    }
+    if let Some(p) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(p).join("dart-vln");
+    }
+    if let Some(h) = std::env::var_os("HOME") {
+        return PathBuf::from(h).join(".cache/dart-vln");
+    }
+    PathBuf::from(".dart-vln-cache")
+}
+
 /// Locates the MiniLM text-encoder folder (`tokenizer.json`, `config.json`, `model.safetensors`).
 pub fn locate_text_encoder(explicit: Option<&Path>) -> Result<PathBuf, DataError> {
     if let Some(p) = explicit {

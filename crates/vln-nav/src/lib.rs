@@ -88,12 +88,45 @@ pub struct EncodedText {
     pub ctx: TextContext,
 }
 
+/// A frozen external text encoder for models with `text_feature_size > 0` (e.g. MiniLM).
+pub trait TextFeatures: Send + Sync {
+    /// Token features `(1, L, text_feature_size)` of an instruction, `[CLS] … [SEP]` included.
+    fn features(&self, text: &str, max_len: usize) -> Result<Tensor, String>;
+}
+
+/// What a [`Policy`] sees at one decision step.
+pub struct StepView<'s> {
+    /// 0-based decision step.
+    pub t: usize,
+    pub cur: usize,
+    pub scan: &'s Scan,
+    pub episode: &'s Episode,
+    /// Graph nodes in score order: score index `j + 1` is `nodes[j]` (index 0 is STOP).
+    pub nodes: &'s [usize],
+    pub visited: &'s [usize],
+    /// `(1, 1 + nodes)` fused scores, −inf where not selectable (differentiable in training).
+    pub fused_logits: &'s Tensor,
+    /// REVERIE object scores `(1, M)`, object tokens from `obj_token_start`.
+    pub obj_logits: Option<&'s Tensor>,
+    pub obj_token_start: usize,
+    pub obj_ids: &'s [String],
+    pub graph: &'s GraphMap,
+}
+
+/// Chooses actions instead of DART's argmax (e.g. an expert or a sampler during training).
+pub trait Policy {
+    /// The score index to take (0 = STOP); must be selectable.
+    fn choose(&mut self, step: &StepView<'_>) -> Result<usize, NavError>;
+}
+
 /// Runs episodes with one model, observation source and configuration.
 pub struct Navigator<'a> {
     pub model: &'a GridMM,
     pub scans: &'a ScanSet,
     pub observations: &'a dyn ObservationSource,
     pub tokenizer: &'a InstructionTokenizer,
+    /// Required when the model takes text features (`text_feature_size > 0`).
+    pub text_features: Option<&'a dyn TextFeatures>,
     pub cfg: NavConfig,
 }
 
@@ -116,24 +149,46 @@ impl<'a> Navigator<'a> {
             return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: format!("token id {bad} is outside the model's vocabulary ({vocab})") });
         }
         let n = ids.len();
-        let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
         let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
-        let embeds = self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?;
+        let embeds = if self.model.config().text_feature_size > 0 {
+            let Some(enc) = self.text_features else {
+                return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: "the model takes text-encoder features but no text encoder was given".into() });
+            };
+            let feats = enc
+                .features(&ep.instruction, self.cfg.max_instr_len.min(max_pos))
+                .map_err(|msg| NavError::Input { instr_id: ep.instr_id.clone(), msg })?;
+            let l = feats.dim(1).map_err(t)?;
+            let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;
+            let embeds = self.model.forward_text_features(&feats, &masks).map_err(e)?;
+            return Ok(EncodedText { ctx: self.model.text_context(&embeds, &masks).map_err(e)? });
+        } else {
+            let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
+            self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?
+        };
         let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
         Ok(EncodedText { ctx })
     }
 
-    /// Navigates one episode with an already encoded instruction.
+    /// Navigates one episode with an already encoded instruction (DART argmax decoding).
     pub fn run(&self, ep: &Episode, text: &EncodedText) -> Result<EpisodeResult, NavError> {
+        self.run_with(ep, text, None)
+    }
+
+    /// As [`Self::run`], with actions chosen by `policy` when given (DART's anti-loop is then
+    /// not applied; the memory controls still are).
+    pub fn run_with<'p>(&self, ep: &Episode, text: &EncodedText, policy: Option<&mut (dyn Policy + 'p)>) -> Result<EpisodeResult, NavError> {
         let id = || ep.instr_id.clone();
         let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan { instr_id: id(), source })?;
-        Rollout::new(self, ep, &scan, text)?.run()
+        let mut r = Rollout::new(self, ep, &scan, text)?;
+        r.policy = policy;
+        r.run()
     }
 }
 
 /// Per-episode state of the loop.
-struct Rollout<'n, 'a> {
+struct Rollout<'n, 'a, 'p> {
     nav: &'n Navigator<'a>,
+    policy: Option<&'n mut (dyn Policy + 'p)>,
     ep: &'n Episode,
     scan: &'n Scan,
     text: &'n EncodedText,
@@ -151,7 +206,7 @@ struct Rollout<'n, 'a> {
     headings: Vec<(f64, f64)>,
 }
 
-impl<'n, 'a> Rollout<'n, 'a> {
+impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     fn new(nav: &'n Navigator<'a>, ep: &'n Episode, scan: &'n Scan, text: &'n EncodedText) -> Result<Self, NavError> {
         let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan { instr_id: ep.instr_id.clone(), source })?;
         let memory = SlotMemory::new(nav.observations.grid_dim(), &nav.cfg.dart).map_err(|source| NavError::Dart { instr_id: ep.instr_id.clone(), source })?;
@@ -159,6 +214,7 @@ impl<'n, 'a> Rollout<'n, 'a> {
         let (heading, elevation) = env::view_angles(env::view_index(ep.heading, 0.0));
         Ok(Rollout {
             nav,
+            policy: None,
             ep,
             scan,
             text,
@@ -237,7 +293,7 @@ enum Step {
     End(StopReason),
 }
 
-impl<'n, 'a> Rollout<'n, 'a> {
+impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     /// Moves along the explored-graph path to `target`, recording one viewpoint per hop and the
     /// view heading the simulator would face on arrival.
     fn move_to(&mut self, target: usize) {

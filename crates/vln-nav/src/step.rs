@@ -10,7 +10,7 @@ struct Local {
     obj_ids: Vec<String>,
 }
 
-impl<'n, 'a> Rollout<'n, 'a> {
+impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     pub(crate) fn step(&mut self, t: usize) -> Result<Step, NavError> {
         let nav = self.nav;
         let cfg = nav.model.config();
@@ -133,13 +133,37 @@ impl<'n, 'a> Rollout<'n, 'a> {
         };
         self.gmap.record_stop(cur, probs[0], og);
 
-        let candidates: Vec<Option<usize>> = std::iter::once(None).chain(nodes.iter().map(|&v| Some(v))).collect();
-        let outcome = self
-            .anti_loop
-            .apply(&probs, &selectable, &candidates, &self.gmap.graph, &cur, &self.loop_state, t)
-            .map_err(|source| NavError::Dart { instr_id: self.ep.instr_id.clone(), source })?;
-        self.counters.record(&outcome);
-        let a = outcome.action;
+        let a = match self.policy.as_deref_mut() {
+            Some(policy) => {
+                let view = StepView {
+                    t,
+                    cur,
+                    scan: self.scan,
+                    episode: self.ep,
+                    nodes: &nodes,
+                    visited: &visited,
+                    fused_logits: &out.fused_logits,
+                    obj_logits: out.obj_logits.as_ref(),
+                    obj_token_start: 1 + local.view_len,
+                    obj_ids: &local.obj_ids,
+                    graph: &self.gmap,
+                };
+                let a = policy.choose(&view)?;
+                if a >= probs.len() || (a > 0 && !selectable[a]) {
+                    return Err(NavError::Input { instr_id: self.ep.instr_id.clone(), msg: format!("policy chose {a}, not a selectable node") });
+                }
+                a
+            }
+            None => {
+                let candidates: Vec<Option<usize>> = std::iter::once(None).chain(nodes.iter().map(|&v| Some(v))).collect();
+                let outcome = self
+                    .anti_loop
+                    .apply(&probs, &selectable, &candidates, &self.gmap.graph, &cur, &self.loop_state, t)
+                    .map_err(|source| NavError::Dart { instr_id: self.ep.instr_id.clone(), source })?;
+                self.counters.record(&outcome);
+                outcome.action
+            }
+        };
         Ok(if a == 0 {
             Step::End(StopReason::Stop)
         } else if no_vp_left {

@@ -35,7 +35,7 @@ fn run_task(task: Task, n: usize) {
     let mut baseline_paths = None;
     let mut moved = 0.0;
     for v in Variant::ALL {
-        let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, cfg: NavConfig { dart: DartConfig::for_variant(v), ..NavConfig::default() } };
+        let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, text_features: None, cfg: NavConfig { dart: DartConfig::for_variant(v), ..NavConfig::default() } };
         let mut trajs = Vec::new();
         for ep in &episodes {
             let text = nav.encode_text(ep).unwrap();
@@ -58,7 +58,7 @@ fn run_task(task: Task, n: usize) {
     }
     assert!(moved > 0.0, "no variant ever moved the agent");
     // Re-running the baseline gives the same trajectories (no hidden state across runs).
-    let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, cfg: NavConfig::default() };
+    let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, text_features: None, cfg: NavConfig::default() };
     let again: Vec<_> = episodes.iter().map(|ep| nav.run(ep, &nav.encode_text(ep).unwrap()).unwrap().path).collect();
     assert_eq!(Some(again), baseline_paths);
 }
