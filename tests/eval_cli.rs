@@ -1,36 +1,8 @@
 //! `dart-vln eval` with a tiny random GridMM on real scan graphs and synthetic features:
 //! every variant's trajectories must be accepted by `dart-vln score`.
 
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
-use std::path::{Path, PathBuf};
-use std::process::Command;
-
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dart-vln-eval-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-/// Writes a navigator folder with random tiny weights.
-fn tiny_model(dir: &Path, reverie: bool) {
-    let mut cfg = gridmm::GridMMConfig::tiny();
-    cfg.vocab_size = 30522;
-    cfg.max_position_embeddings = 128;
-    if reverie {
-        cfg.obj_feat_size = 16;
-    }
-    let vm = VarMap::new();
-    gridmm::GridMM::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    vm.save(dir.join("model.safetensors")).unwrap();
-    let pkg = serde_json::json!({"model": cfg, "features": "synthetic:11", "max_action_len": 15});
-    std::fs::write(dir.join("config.json"), pkg.to_string()).unwrap();
-}
-
-fn dart_vln(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dart-vln")).args(args).output().unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
-}
+mod common;
+use common::{dart_vln, tiny_model, tmp};
 
 fn every_variant_scores(task: &str) {
     let d = tmp(task);

@@ -14,7 +14,7 @@ use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use vln_data::Task;
-use vln_nav::{EpisodeResult, NavConfig, Navigator};
+use vln_nav::{EncodedText, EpisodeResult, NavConfig, Navigator};
 use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
@@ -158,17 +158,22 @@ impl Session {
         }
     }
 
-    /// Runs every episode (in parallel), returning results in split order.
-    pub fn run(&self, nav: &Navigator<'_>, label: &str, quiet: bool) -> anyhow::Result<Vec<EpisodeResult>> {
+    /// Encodes every instruction once (in parallel), in split order.
+    pub fn encode_all(&self, nav: &Navigator<'_>) -> anyhow::Result<Vec<EncodedText>> {
+        Ok(self.episodes.par_iter().map(|ep| nav.encode_text(ep)).collect::<Result<Vec<_>, _>>()?)
+    }
+
+    /// Runs every episode (in parallel) with pre-encoded instructions, in split order.
+    pub fn run(&self, nav: &Navigator<'_>, texts: &[EncodedText], label: &str, quiet: bool) -> anyhow::Result<Vec<EpisodeResult>> {
         let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(self.episodes.len() as u64) };
         bar.set_style(ProgressStyle::with_template("{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}").expect("valid template").progress_chars("=> "));
         bar.set_message(label.to_string());
         let out: Result<Vec<EpisodeResult>, vln_nav::NavError> = self
             .episodes
             .par_iter()
-            .map(|ep| {
-                let text = nav.encode_text(ep)?;
-                let r = nav.run(ep, &text);
+            .zip(texts.par_iter())
+            .map(|(ep, text)| {
+                let r = nav.run(ep, text);
                 bar.inc(1);
                 r
             })
@@ -200,7 +205,8 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
     let cfg = a.dart.config(a.variant)?;
     let nav = session.navigator(cfg);
     let t0 = std::time::Instant::now();
-    let results = session.run(&nav, &a.variant.to_string(), ctx.quiet)?;
+    let texts = session.encode_all(&nav)?;
+    let results = session.run(&nav, &texts, &a.variant.to_string(), ctx.quiet)?;
     let secs = t0.elapsed().as_secs_f64();
     let text = serde_json::to_vec(&leaderboard_json(&results))?;
     write_atomic(&a.out, &text)?;

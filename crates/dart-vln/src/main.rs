@@ -1,6 +1,7 @@
 //! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
 //! controls, and compare the controls on R2R and REVERIE.
 
+mod compare;
 mod dart_args;
 mod eval;
 mod features;
@@ -32,6 +33,8 @@ enum Command {
     /// Reads DUET-style `[[vp], [vp, vp], …]` and leaderboard `[[vp, heading, elevation], …]`
     /// trajectories; REVERIE files carry `predObjId`.
     Score(score::ScoreArgs),
+    /// The main job: every DART variant on a split, the paper's tables and bootstrap CIs.
+    Compare(compare::CompareArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
     /// Observation feature caches.
@@ -54,6 +57,7 @@ fn main() -> ExitCode {
     let ctx = Ctx { data: cli.data, quiet: cli.quiet };
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
+        Command::Compare(a) => compare::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Parity(a) => model_cmds::parity(a),

@@ -5,6 +5,7 @@
 //! ids) and produces per-episode rows ([`EpisodeScore`], kept for paired tests) and the
 //! means ([`Summary`], rates ×100, lengths in metres).
 
+pub mod bootstrap;
 pub mod measures;
 pub mod trajectory;
 

@@ -1,0 +1,245 @@
+//! `dart-vln compare`: every DART variant on the same episodes, the paper's tables, and paired
+//! bootstrap intervals of each variant's difference from the baseline.
+
+use crate::dart_args::DartArgs;
+use crate::eval::{leaderboard_json, Session};
+use crate::score::write_atomic;
+use crate::Ctx;
+use anyhow::{bail, Context};
+use dart::{AntiLoopCounters, Variant};
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use vln_data::Task;
+use vln_metrics::bootstrap::{self, Delta, Statistic};
+use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
+
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    #[arg(long, default_value = "r2r")]
+    pub task: Task,
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// Variants to run (comma-separated); the first is the reference of the deltas unless
+    /// `baseline` is among them.
+    #[arg(long, value_delimiter = ',', default_value = "baseline,update-only,decay-only,full-mode,decay+anti-loop")]
+    pub variants: Vec<Variant>,
+    /// Navigator folder (default: models/<task>-semantic-small).
+    #[arg(long, value_name = "DIR")]
+    pub model: Option<PathBuf>,
+    /// Observations (default: what the model's config names).
+    #[arg(long)]
+    pub features: Option<String>,
+    #[arg(long, value_name = "DIR")]
+    pub text_encoder: Option<PathBuf>,
+    /// Results folder (default: results/<task>-<split>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Only the first N episodes.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Bootstrap resamples.
+    #[arg(long, default_value_t = 10_000)]
+    pub resamples: usize,
+    /// Bootstrap seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print summary.json to stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Print mean ms per decision step by step index for each variant.
+    #[arg(long)]
+    pub profile: bool,
+    #[command(flatten)]
+    pub dart: DartArgs,
+}
+
+/// The shipped model of a task: `models/<task>-semantic-small` beside the working directory or
+/// in the checkout this binary was built from.
+pub fn default_model(task: Task) -> PathBuf {
+    let name = format!("{}-semantic-small", task.name());
+    let here = PathBuf::from("models").join(&name);
+    if here.is_dir() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name)
+}
+
+#[derive(Serialize)]
+struct VariantReport {
+    variant: String,
+    summary: serde_json::Value,
+    /// Wall time of the model loop over all episodes, text encoding excluded.
+    runtime_s: f64,
+    anti_loop: AntiLoopCounters,
+    deltas: Vec<Delta>,
+    /// Mean ms per decision step, by 0-based step index.
+    ms_per_step: Vec<f64>,
+}
+
+#[derive(Serialize)]
+struct CompareSummary {
+    task: String,
+    split: String,
+    episodes: usize,
+    observations: String,
+    model: String,
+    text_encoding_s: f64,
+    reference: String,
+    bootstrap: serde_json::Value,
+    variants: Vec<VariantReport>,
+}
+
+fn stats_for(task: Task) -> Vec<(&'static str, Statistic)> {
+    let mut s: Vec<(&str, Statistic)> = vec![
+        ("SR", bootstrap::stat_sr),
+        ("SPL", bootstrap::stat_spl),
+        ("TL", bootstrap::stat_tl),
+        ("NE", bootstrap::stat_ne),
+        ("backtrack_rate", bootstrap::stat_backtrack),
+    ];
+    if task == Task::Reverie {
+        s.push(("RGSPL", bootstrap::stat_rgspl));
+    }
+    s
+}
+
+pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
+    if a.variants.is_empty() {
+        bail!("--variants is empty");
+    }
+    let model_dir = a.model.clone().unwrap_or_else(|| default_model(a.task));
+    let session = Session::open(ctx, a.task, &a.split, &model_dir, a.features.as_deref(), a.text_encoder.as_deref(), a.limit)?;
+    let out_dir = a.out.clone().unwrap_or_else(|| PathBuf::from("results").join(format!("{}-{}", a.task, a.split)));
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("cannot create {}", out_dir.display()))?;
+
+    // Text is encoded once and shared, so variants are compared on the model loop alone.
+    let t_text = Instant::now();
+    let texts = session.encode_all(&session.navigator(dart::DartConfig::default()))?;
+    let text_encoding_s = t_text.elapsed().as_secs_f64();
+
+    let mut runs = Vec::new();
+    for &v in &a.variants {
+        let nav = session.navigator(a.dart.config(v)?);
+        let t0 = Instant::now();
+        let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet)?;
+        let runtime = t0.elapsed().as_secs_f64();
+        write_atomic(&out_dir.join(format!("{v}.json")), &serde_json::to_vec(&leaderboard_json(&results))?)?;
+        let trajs: Vec<Trajectory> = results.iter().map(|r| Trajectory { instr_id: r.instr_id.clone(), path: r.path.clone(), pred_obj_id: r.pred_obj_id.clone() }).collect();
+        let ev = vln_metrics::score(a.task, &session.episodes, &trajs, &session.scans, &format!("{v}"), &ScoreOptions { allow_partial: a.limit.is_some() })?;
+        let counters: AntiLoopCounters = results.iter().map(|r| r.anti_loop).sum();
+        let mut per_step: Vec<(f64, usize)> = Vec::new();
+        for r in &results {
+            for (k, s) in r.step_seconds.iter().enumerate() {
+                if per_step.len() <= k {
+                    per_step.push((0.0, 0));
+                }
+                per_step[k].0 += s * 1e3;
+                per_step[k].1 += 1;
+            }
+        }
+        let ms_per_step: Vec<f64> = per_step.iter().map(|(s, n)| s / *n as f64).collect();
+        if !ctx.quiet {
+            eprintln!("{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s", ev.summary.sr, ev.summary.spl, ev.summary.tl, runtime);
+        }
+        runs.push((v, ev, runtime, counters, ms_per_step));
+    }
+
+    let reference = a.variants.iter().position(|&v| v == Variant::Baseline).unwrap_or(0);
+    let stats = stats_for(a.task);
+    let mut reports = Vec::new();
+    for (k, (v, ev, runtime, counters, ms)) in runs.iter().enumerate() {
+        let deltas = if k == reference { Vec::new() } else { bootstrap::paired_bootstrap(&runs[reference].1.per_episode, &ev.per_episode, &stats, a.resamples, a.seed).map_err(anyhow::Error::msg)? };
+        reports.push(VariantReport { variant: v.to_string(), summary: ev.summary.to_json(), runtime_s: *runtime, anti_loop: *counters, deltas, ms_per_step: ms.clone() });
+    }
+    let summary = CompareSummary {
+        task: a.task.to_string(),
+        split: a.split.clone(),
+        episodes: session.episodes.len(),
+        observations: session.observations.setting(),
+        model: model_dir.display().to_string(),
+        text_encoding_s,
+        reference: a.variants[reference].to_string(),
+        bootstrap: serde_json::json!({"resamples": a.resamples, "seed": a.seed, "interval": "95% percentile, paired over instructions"}),
+        variants: reports,
+    };
+    let summaries: Vec<&Summary> = runs.iter().map(|r| &r.1.summary).collect();
+    let tables = tables_md(&summary, &summaries);
+    write_atomic(&out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;
+    let rows: Vec<(String, &[EpisodeScore])> = runs.iter().map(|r| (r.0.to_string(), r.1.per_episode.as_slice())).collect();
+    write_atomic(&out_dir.join("per_episode.csv"), per_episode_csv(&rows).as_bytes())?;
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print!("{tables}");
+    }
+    if a.profile {
+        for r in &summary.variants {
+            let cells: Vec<String> = r.ms_per_step.iter().enumerate().map(|(k, ms)| format!("t{k}: {ms:.1}")).collect();
+            eprintln!("{} ms/step: {}", r.variant, cells.join("  "));
+        }
+    }
+    if !ctx.quiet {
+        eprintln!("results in {}", out_dir.display());
+    }
+    Ok(())
+}
+
+fn delta_cell(r: &VariantReport, metric: &str) -> String {
+    match r.deltas.iter().find(|d| d.metric == metric) {
+        None => String::new(),
+        Some(d) => format!(" ({:+.2} [{:+.2}, {:+.2}]{})", d.delta, d.ci_low, d.ci_high, if d.significant { "*" } else { "" }),
+    }
+}
+
+fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
+    let mut t = String::new();
+    let _ = writeln!(t, "# {} {} — {} episodes\n", s.task.to_uppercase(), s.split, s.episodes);
+    let _ = writeln!(t, "Observations: {}. Model: {}. Text encoding (shared): {:.1} s.", s.observations, s.model, s.text_encoding_s);
+    let _ = writeln!(t, "Δ vs {} with 95% paired-bootstrap CI ({} resamples, seed {}); * = CI excludes 0.\n", s.reference, s.bootstrap["resamples"], s.bootstrap["seed"]);
+    let is_r2r = s.task == "r2r";
+    if is_r2r {
+        let _ = writeln!(t, "## Table I — R2R\n\n| variant | TL | NE | SR | SPL | runtime (s) |\n|---|---|---|---|---|---|");
+        for (r, m) in s.variants.iter().zip(sums) {
+            let _ = writeln!(t, "| {} | {:.2}{} | {:.2}{} | {:.2}{} | {:.2}{} | {:.1} |", r.variant, m.tl, delta_cell(r, "TL"), m.ne, delta_cell(r, "NE"), m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), r.runtime_s);
+        }
+        let _ = writeln!(t, "\n## Table I (extended)\n\n| variant | OSR | nDTW | SDTW | CLS |\n|---|---|---|---|---|");
+        for (r, m) in s.variants.iter().zip(sums) {
+            let _ = writeln!(t, "| {} | {:.2} | {:.2} | {:.2} | {:.2} |", r.variant, m.osr, m.ndtw, m.sdtw, m.cls);
+        }
+    } else {
+        let _ = writeln!(t, "## Table II — REVERIE\n\n| variant | TL | OSR | SR | SPL | RGS | RGSPL | runtime (s) |\n|---|---|---|---|---|---|---|---|");
+        for (r, m) in s.variants.iter().zip(sums) {
+            let _ = writeln!(t, "| {} | {:.2}{} | {:.2} | {:.2}{} | {:.2}{} | {:.2} | {:.2}{} | {:.1} |", r.variant, m.tl, delta_cell(r, "TL"), m.osr, m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), m.rgs, m.rgspl, delta_cell(r, "RGSPL"), r.runtime_s);
+        }
+    }
+    let _ = writeln!(t, "\n## Table III — behaviour\n\n| variant | backtrack rate (%) | avg steps | avg TL | anti-loop triggers | backtrack penalties | revisit penalties | actions changed |\n|---|---|---|---|---|---|---|---|");
+    for (r, m) in s.variants.iter().zip(sums) {
+        let c = &r.anti_loop;
+        let _ = writeln!(
+            t,
+            "| {} | {:.2}{} | {:.2} | {:.2} | {} | {} | {} | {} |",
+            r.variant, m.backtrack_rate, delta_cell(r, "backtrack_rate"), m.steps, m.tl, c.anti_loop_trigger_count, c.backtrack_penalty_count, c.revisit_penalty_count, c.action_changed_count
+        );
+    }
+    t
+}
+
+fn per_episode_csv(runs: &[(String, &[EpisodeScore])]) -> String {
+    let mut out = String::new();
+    for (k, (v, rows)) in runs.iter().enumerate() {
+        let csv = vln_metrics::per_episode_csv(rows);
+        for (i, line) in csv.lines().enumerate() {
+            if i == 0 {
+                if k == 0 {
+                    let _ = writeln!(out, "variant,{line}");
+                }
+            } else {
+                let _ = writeln!(out, "{v},{line}");
+            }
+        }
+    }
+    out
+}
