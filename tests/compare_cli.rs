@@ -42,6 +42,7 @@ fn compare_writes_tables_and_is_deterministic_across_thread_counts() {
         for x in v["variants"].as_array_mut().unwrap() {
             x["runtime_s"] = serde_json::Value::Null;
             x["ms_per_step"] = serde_json::Value::Null;
+            x["episode_seconds_sum"] = serde_json::Value::Null;
         }
         v["text_encoding_s"] = serde_json::Value::Null;
         v

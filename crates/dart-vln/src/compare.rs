@@ -17,8 +17,10 @@ use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
 
 #[derive(clap::Args)]
 pub struct CompareArgs {
+    /// Benchmark: r2r or reverie.
     #[arg(long, default_value = "r2r")]
     pub task: Task,
+    /// Split: val_seen, val_unseen (or train).
     #[arg(long, default_value = "val_unseen")]
     pub split: String,
     /// Variants to run (comma-separated); the first is the reference of the deltas unless
@@ -31,6 +33,7 @@ pub struct CompareArgs {
     /// Observations (default: what the model's config names).
     #[arg(long)]
     pub features: Option<String>,
+    /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER or ../shared/models/minilm-l6).
     #[arg(long, value_name = "DIR")]
     pub text_encoder: Option<PathBuf>,
     /// Results folder (default: results/<task>-<split>).
@@ -72,6 +75,10 @@ struct VariantReport {
     summary: serde_json::Value,
     /// Wall time of the model loop over all episodes, text encoding excluded.
     runtime_s: f64,
+    /// Sum of per-episode model-loop times (independent of threads; survives resumes).
+    episode_seconds_sum: f64,
+    /// Episodes taken from the journal of an interrupted run (their wall time is not in runtime_s).
+    resumed_episodes: usize,
     anti_loop: AntiLoopCounters,
     deltas: Vec<Delta>,
     /// Mean ms per decision step, by 0-based step index.
@@ -123,7 +130,9 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
     for &v in &a.variants {
         let nav = session.navigator(a.dart.config(v)?);
         let t0 = Instant::now();
-        let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet)?;
+        let journal = out_dir.join(format!("{v}.jsonl"));
+        let resumed = std::fs::read_to_string(&journal).map(|t| t.lines().filter(|l| !l.trim().is_empty()).count()).unwrap_or(0);
+        let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet, Some(&journal))?;
         let runtime = t0.elapsed().as_secs_f64();
         write_atomic(&out_dir.join(format!("{v}.json")), &serde_json::to_vec(&leaderboard_json(&results))?)?;
         let trajs: Vec<Trajectory> = results.iter().map(|r| Trajectory { instr_id: r.instr_id.clone(), path: r.path.clone(), pred_obj_id: r.pred_obj_id.clone() }).collect();
@@ -143,15 +152,16 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         if !ctx.quiet {
             eprintln!("{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s", ev.summary.sr, ev.summary.spl, ev.summary.tl, runtime);
         }
-        runs.push((v, ev, runtime, counters, ms_per_step));
+        runs.push((v, ev, runtime, counters, ms_per_step, resumed.min(session.episodes.len())));
     }
 
     let reference = a.variants.iter().position(|&v| v == Variant::Baseline).unwrap_or(0);
     let stats = stats_for(a.task);
     let mut reports = Vec::new();
-    for (k, (v, ev, runtime, counters, ms)) in runs.iter().enumerate() {
+    for (k, (v, ev, runtime, counters, ms, resumed)) in runs.iter().enumerate() {
         let deltas = if k == reference { Vec::new() } else { bootstrap::paired_bootstrap(&runs[reference].1.per_episode, &ev.per_episode, &stats, a.resamples, a.seed).map_err(anyhow::Error::msg)? };
-        reports.push(VariantReport { variant: v.to_string(), summary: ev.summary.to_json(), runtime_s: *runtime, anti_loop: *counters, deltas, ms_per_step: ms.clone() });
+        let episode_seconds_sum = results_seconds(&out_dir, v);
+        reports.push(VariantReport { variant: v.to_string(), summary: ev.summary.to_json(), runtime_s: *runtime, episode_seconds_sum, resumed_episodes: *resumed, anti_loop: *counters, deltas, ms_per_step: ms.clone() });
     }
     let summary = CompareSummary {
         task: a.task.to_string(),
@@ -187,6 +197,20 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Σ of per-episode model-loop seconds recorded in a variant's journal.
+fn results_seconds(out_dir: &Path, v: &Variant) -> f64 {
+    let text = std::fs::read_to_string(out_dir.join(format!("{v}.jsonl"))).unwrap_or_default();
+    text.lines().filter_map(|l| serde_json::from_str::<vln_nav::EpisodeResult>(l).ok()).map(|r| r.seconds).sum()
+}
+
+fn runtime_cell(r: &VariantReport) -> String {
+    if r.resumed_episodes > 0 {
+        format!("{:.1} (resumed {} episodes)", r.runtime_s, r.resumed_episodes)
+    } else {
+        format!("{:.1}", r.runtime_s)
+    }
+}
+
 fn delta_cell(r: &VariantReport, metric: &str) -> String {
     match r.deltas.iter().find(|d| d.metric == metric) {
         None => String::new(),
@@ -203,7 +227,7 @@ fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
     if is_r2r {
         let _ = writeln!(t, "## Table I — R2R\n\n| variant | TL | NE | SR | SPL | runtime (s) |\n|---|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
-            let _ = writeln!(t, "| {} | {:.2}{} | {:.2}{} | {:.2}{} | {:.2}{} | {:.1} |", r.variant, m.tl, delta_cell(r, "TL"), m.ne, delta_cell(r, "NE"), m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), r.runtime_s);
+            let _ = writeln!(t, "| {} | {:.2}{} | {:.2}{} | {:.2}{} | {:.2}{} | {} |", r.variant, m.tl, delta_cell(r, "TL"), m.ne, delta_cell(r, "NE"), m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), runtime_cell(r));
         }
         let _ = writeln!(t, "\n## Table I (extended)\n\n| variant | OSR | nDTW | SDTW | CLS |\n|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
@@ -212,7 +236,7 @@ fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
     } else {
         let _ = writeln!(t, "## Table II — REVERIE\n\n| variant | TL | OSR | SR | SPL | RGS | RGSPL | runtime (s) |\n|---|---|---|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
-            let _ = writeln!(t, "| {} | {:.2}{} | {:.2} | {:.2}{} | {:.2}{} | {:.2} | {:.2}{} | {:.1} |", r.variant, m.tl, delta_cell(r, "TL"), m.osr, m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), m.rgs, m.rgspl, delta_cell(r, "RGSPL"), r.runtime_s);
+            let _ = writeln!(t, "| {} | {:.2}{} | {:.2} | {:.2}{} | {:.2}{} | {:.2} | {:.2}{} | {} |", r.variant, m.tl, delta_cell(r, "TL"), m.osr, m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), m.rgs, m.rgspl, delta_cell(r, "RGSPL"), runtime_cell(r));
         }
     }
     let _ = writeln!(t, "\n## Table III — behaviour\n\n| variant | backtrack rate (%) | avg steps | avg TL | anti-loop triggers | backtrack penalties | revisit penalties | actions changed |\n|---|---|---|---|---|---|---|---|");

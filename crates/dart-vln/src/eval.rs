@@ -59,8 +59,10 @@ impl ModelPackage {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
+    /// Benchmark: r2r or reverie.
     #[arg(long, default_value = "r2r")]
     pub task: Task,
+    /// Split: val_seen, val_unseen (or train).
     #[arg(long, default_value = "val_unseen")]
     pub split: String,
     /// DART variant: baseline, update-only, decay-only, full-mode, decay+anti-loop, anti-loop.
@@ -72,6 +74,7 @@ pub struct EvalArgs {
     /// Observations: `semantic[:FILE]`, `synthetic[:SEED]` or `upstream:DIR` (default: what the model's config names).
     #[arg(long)]
     pub features: Option<String>,
+    /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER or ../shared/models/minilm-l6).
     /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER or ../shared/models/minilm-l6).
     #[arg(long, value_name = "DIR")]
     pub text_encoder: Option<PathBuf>,
@@ -164,22 +167,37 @@ impl Session {
     }
 
     /// Runs every episode (in parallel) with pre-encoded instructions, in split order.
-    pub fn run(&self, nav: &Navigator<'_>, texts: &[EncodedText], label: &str, quiet: bool) -> anyhow::Result<Vec<EpisodeResult>> {
+    ///
+    /// With a `journal`, each finished episode is appended to it as one JSON line (flushed), and
+    /// episodes already in it are not run again: an interrupted run resumes where it stopped.
+    pub fn run(&self, nav: &Navigator<'_>, texts: &[EncodedText], label: &str, quiet: bool, journal: Option<&Path>) -> anyhow::Result<Vec<EpisodeResult>> {
+        let done = match journal {
+            Some(p) => crate::journal::resume(p, &self.episodes)?,
+            None => Default::default(),
+        };
+        let writer = journal.map(crate::journal::Appender::open).transpose()?;
+        let todo: Vec<usize> = (0..self.episodes.len()).filter(|&i| !done.contains_key(&self.episodes[i].instr_id)).collect();
         let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(self.episodes.len() as u64) };
         bar.set_style(ProgressStyle::with_template("{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}").expect("valid template").progress_chars("=> "));
         bar.set_message(label.to_string());
-        let out: Result<Vec<EpisodeResult>, vln_nav::NavError> = self
-            .episodes
+        bar.set_position(done.len() as u64);
+        let new: Vec<EpisodeResult> = todo
             .par_iter()
-            .zip(texts.par_iter())
-            .map(|(ep, text)| {
-                let r = nav.run(ep, text);
+            .map(|&i| -> anyhow::Result<EpisodeResult> {
+                let r = nav.run(&self.episodes[i], &texts[i])?;
+                if let Some(w) = &writer {
+                    w.append(&r)?;
+                }
                 bar.inc(1);
-                r
+                Ok(r)
             })
-            .collect();
+            .collect::<anyhow::Result<_>>()?;
         bar.finish_and_clear();
-        Ok(out?)
+        let mut by_id = done;
+        for r in new {
+            by_id.insert(r.instr_id.clone(), r);
+        }
+        Ok(self.episodes.iter().map(|e| by_id.remove(&e.instr_id).expect("every episode ran")).collect())
     }
 }
 
@@ -206,7 +224,8 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
     let nav = session.navigator(cfg);
     let t0 = std::time::Instant::now();
     let texts = session.encode_all(&nav)?;
-    let results = session.run(&nav, &texts, &a.variant.to_string(), ctx.quiet)?;
+    let journal = a.out.with_extension("jsonl");
+    let results = session.run(&nav, &texts, &a.variant.to_string(), ctx.quiet, Some(&journal))?;
     let secs = t0.elapsed().as_secs_f64();
     let text = serde_json::to_vec(&leaderboard_json(&results))?;
     write_atomic(&a.out, &text)?;

@@ -5,6 +5,7 @@ mod compare;
 mod dart_args;
 mod eval;
 mod features;
+mod journal;
 mod model_cmds;
 mod score;
 

@@ -56,7 +56,7 @@ impl Default for NavConfig {
 }
 
 /// Why an episode ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StopReason {
     Stop,
@@ -65,14 +65,14 @@ pub enum StopReason {
 }
 
 /// One navigated episode.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub instr_id: String,
     /// Flattened trajectory, one viewpoint per hop, start first.
     pub path: Vec<String>,
     /// Heading/elevation after each hop (leaderboard triples), aligned with `path`.
     pub headings: Vec<(f64, f64)>,
-    #[serde(rename = "predObjId", skip_serializing_if = "Option::is_none")]
+    #[serde(rename = "predObjId", default, skip_serializing_if = "Option::is_none")]
     pub pred_obj_id: Option<String>,
     pub decisions: usize,
     pub stop_reason: StopReason,
