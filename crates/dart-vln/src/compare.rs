@@ -14,6 +14,8 @@ use std::time::Instant;
 use vln_data::Task;
 use vln_metrics::bootstrap::{self, Delta, Statistic};
 use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
+use vln_nav::EpisodeResult;
+use crate::eval::Shard;
 
 #[derive(clap::Args)]
 pub struct CompareArgs {
@@ -48,6 +50,9 @@ pub struct CompareArgs {
     /// Bootstrap seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Run only shard K of N (0 ≤ K < N): episodes whose split index ≡ K mod N. Combine with `merge`.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
     /// Print summary.json to stdout.
     #[arg(long)]
     pub json: bool,
@@ -69,33 +74,36 @@ pub fn default_model(task: Task) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name)
 }
 
-#[derive(Serialize)]
-struct VariantReport {
-    variant: String,
-    summary: serde_json::Value,
+#[derive(Serialize, serde::Deserialize)]
+pub struct VariantReport {
+    pub variant: String,
+    pub summary: serde_json::Value,
     /// Wall time of the model loop over all episodes, text encoding excluded.
-    runtime_s: f64,
+    pub runtime_s: f64,
     /// Sum of per-episode model-loop times (independent of threads; survives resumes).
-    episode_seconds_sum: f64,
+    pub episode_seconds_sum: f64,
     /// Episodes taken from the journal of an interrupted run (their wall time is not in runtime_s).
-    resumed_episodes: usize,
-    anti_loop: AntiLoopCounters,
-    deltas: Vec<Delta>,
+    pub resumed_episodes: usize,
+    pub anti_loop: AntiLoopCounters,
+    pub deltas: Vec<Delta>,
     /// Mean ms per decision step, by 0-based step index.
-    ms_per_step: Vec<f64>,
+    pub ms_per_step: Vec<f64>,
 }
 
-#[derive(Serialize)]
-struct CompareSummary {
-    task: String,
-    split: String,
-    episodes: usize,
-    observations: String,
-    model: String,
-    text_encoding_s: f64,
-    reference: String,
-    bootstrap: serde_json::Value,
-    variants: Vec<VariantReport>,
+#[derive(Serialize, serde::Deserialize)]
+pub struct CompareSummary {
+    pub task: String,
+    pub split: String,
+    pub episodes: usize,
+    pub observations: String,
+    pub model: String,
+    pub text_encoding_s: f64,
+    pub reference: String,
+    /// `K/N` when this folder holds one shard of a run.
+    #[serde(default)]
+    pub shard: Option<String>,
+    pub bootstrap: serde_json::Value,
+    pub variants: Vec<VariantReport>,
 }
 
 fn stats_for(task: Task) -> Vec<(&'static str, Statistic)> {
@@ -117,7 +125,7 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         bail!("--variants is empty");
     }
     let model_dir = a.model.clone().unwrap_or_else(|| default_model(a.task));
-    let session = Session::open(ctx, a.task, &a.split, &model_dir, a.features.as_deref(), a.text_encoder.as_deref(), a.limit)?;
+    let session = Session::open(ctx, a.task, &a.split, &model_dir, a.features.as_deref(), a.text_encoder.as_deref(), a.limit, a.shard)?;
     let out_dir = a.out.clone().unwrap_or_else(|| PathBuf::from("results").join(format!("{}-{}", a.task, a.split)));
     std::fs::create_dir_all(&out_dir).with_context(|| format!("cannot create {}", out_dir.display()))?;
 
@@ -134,52 +142,20 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         let resumed = std::fs::read_to_string(&journal).map(|t| t.lines().filter(|l| !l.trim().is_empty()).count()).unwrap_or(0);
         let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet, Some(&journal))?;
         let runtime = t0.elapsed().as_secs_f64();
-        write_atomic(&out_dir.join(format!("{v}.json")), &serde_json::to_vec(&leaderboard_json(&results))?)?;
-        let trajs: Vec<Trajectory> = results.iter().map(|r| Trajectory { instr_id: r.instr_id.clone(), path: r.path.clone(), pred_obj_id: r.pred_obj_id.clone() }).collect();
-        let ev = vln_metrics::score(a.task, &session.episodes, &trajs, &session.scans, &format!("{v}"), &ScoreOptions { allow_partial: a.limit.is_some() })?;
-        let counters: AntiLoopCounters = results.iter().map(|r| r.anti_loop).sum();
-        let mut per_step: Vec<(f64, usize)> = Vec::new();
-        for r in &results {
-            for (k, s) in r.step_seconds.iter().enumerate() {
-                if per_step.len() <= k {
-                    per_step.push((0.0, 0));
-                }
-                per_step[k].0 += s * 1e3;
-                per_step[k].1 += 1;
-            }
-        }
-        let ms_per_step: Vec<f64> = per_step.iter().map(|(s, n)| s / *n as f64).collect();
-        if !ctx.quiet {
-            eprintln!("{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s", ev.summary.sr, ev.summary.spl, ev.summary.tl, runtime);
-        }
-        runs.push((v, ev, runtime, counters, ms_per_step, resumed.min(session.episodes.len())));
+        runs.push(VariantRun { variant: v, results, runtime_s: runtime, resumed: resumed.min(session.episodes.len()) });
     }
-
-    let reference = a.variants.iter().position(|&v| v == Variant::Baseline).unwrap_or(0);
-    let stats = stats_for(a.task);
-    let mut reports = Vec::new();
-    for (k, (v, ev, runtime, counters, ms, resumed)) in runs.iter().enumerate() {
-        let deltas = if k == reference { Vec::new() } else { bootstrap::paired_bootstrap(&runs[reference].1.per_episode, &ev.per_episode, &stats, a.resamples, a.seed).map_err(anyhow::Error::msg)? };
-        let episode_seconds_sum = results_seconds(&out_dir, v);
-        reports.push(VariantReport { variant: v.to_string(), summary: ev.summary.to_json(), runtime_s: *runtime, episode_seconds_sum, resumed_episodes: *resumed, anti_loop: *counters, deltas, ms_per_step: ms.clone() });
-    }
-    let summary = CompareSummary {
-        task: a.task.to_string(),
+    let meta = RunMeta {
+        task: a.task,
         split: a.split.clone(),
-        episodes: session.episodes.len(),
-        observations: session.observations.setting(),
         model: model_dir.display().to_string(),
+        observations: session.observations.setting(),
         text_encoding_s,
-        reference: a.variants[reference].to_string(),
-        bootstrap: serde_json::json!({"resamples": a.resamples, "seed": a.seed, "interval": "95% percentile, paired over instructions"}),
-        variants: reports,
+        resamples: a.resamples,
+        seed: a.seed,
+        shard: a.shard.map(|s| s.to_string()),
     };
-    let summaries: Vec<&Summary> = runs.iter().map(|r| &r.1.summary).collect();
-    let tables = tables_md(&summary, &summaries);
-    write_atomic(&out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
-    write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;
-    let rows: Vec<(String, &[EpisodeScore])> = runs.iter().map(|r| (r.0.to_string(), r.1.per_episode.as_slice())).collect();
-    write_atomic(&out_dir.join("per_episode.csv"), per_episode_csv(&rows).as_bytes())?;
+    let full = a.limit.is_none() && a.shard.is_none();
+    let (summary, tables) = finish(&meta, &session.episodes, &session.scans, &runs, &out_dir, !full, ctx.quiet)?;
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -197,10 +173,86 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Σ of per-episode model-loop seconds recorded in a variant's journal.
-fn results_seconds(out_dir: &Path, v: &Variant) -> f64 {
-    let text = std::fs::read_to_string(out_dir.join(format!("{v}.jsonl"))).unwrap_or_default();
-    text.lines().filter_map(|l| serde_json::from_str::<vln_nav::EpisodeResult>(l).ok()).map(|r| r.seconds).sum()
+/// One variant's finished episodes, in split order.
+pub struct VariantRun {
+    pub variant: Variant,
+    pub results: Vec<EpisodeResult>,
+    pub runtime_s: f64,
+    pub resumed: usize,
+}
+
+/// What describes a run besides its episodes.
+pub struct RunMeta {
+    pub task: Task,
+    pub split: String,
+    pub model: String,
+    pub observations: String,
+    pub text_encoding_s: f64,
+    pub resamples: usize,
+    pub seed: u64,
+    pub shard: Option<String>,
+}
+
+/// Scores every variant, bootstraps the deltas and writes the results folder (trajectories,
+/// summary.json, tables.md, per_episode.csv). Shared by `compare` and `merge`, so a merged run
+/// is computed exactly as a single one.
+pub fn finish(meta: &RunMeta, episodes: &[vln_tasks::Episode], scans: &vln_scans::ScanSet, runs: &[VariantRun], out_dir: &Path, partial: bool, quiet: bool) -> anyhow::Result<(CompareSummary, String)> {
+    let mut scored = Vec::new();
+    for run in runs {
+        let v = run.variant;
+        write_atomic(&out_dir.join(format!("{v}.json")), &serde_json::to_vec(&leaderboard_json(&run.results))?)?;
+        let trajs: Vec<Trajectory> = run.results.iter().map(|r| Trajectory { instr_id: r.instr_id.clone(), path: r.path.clone(), pred_obj_id: r.pred_obj_id.clone() }).collect();
+        let ev = vln_metrics::score(meta.task, episodes, &trajs, scans, &format!("{v}"), &ScoreOptions { allow_partial: partial })?;
+        if !quiet {
+            eprintln!("{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s", ev.summary.sr, ev.summary.spl, ev.summary.tl, run.runtime_s);
+        }
+        scored.push(ev);
+    }
+    let reference = runs.iter().position(|r| r.variant == Variant::Baseline).unwrap_or(0);
+    let stats = stats_for(meta.task);
+    let mut reports = Vec::new();
+    for (k, (run, ev)) in runs.iter().zip(&scored).enumerate() {
+        let deltas = if k == reference { Vec::new() } else { bootstrap::paired_bootstrap(&scored[reference].per_episode, &ev.per_episode, &stats, meta.resamples, meta.seed).map_err(anyhow::Error::msg)? };
+        let mut per_step: Vec<(f64, usize)> = Vec::new();
+        for r in &run.results {
+            for (i, s) in r.step_seconds.iter().enumerate() {
+                if per_step.len() <= i {
+                    per_step.push((0.0, 0));
+                }
+                per_step[i].0 += s * 1e3;
+                per_step[i].1 += 1;
+            }
+        }
+        reports.push(VariantReport {
+            variant: run.variant.to_string(),
+            summary: ev.summary.to_json(),
+            runtime_s: run.runtime_s,
+            episode_seconds_sum: run.results.iter().map(|r| r.seconds).sum(),
+            resumed_episodes: run.resumed,
+            anti_loop: run.results.iter().map(|r| r.anti_loop).sum(),
+            deltas,
+            ms_per_step: per_step.iter().map(|(s, n)| s / *n as f64).collect(),
+        });
+    }
+    let summary = CompareSummary {
+        task: meta.task.to_string(),
+        split: meta.split.clone(),
+        episodes: scored.first().map(|e| e.summary.episodes).unwrap_or(0),
+        observations: meta.observations.clone(),
+        model: meta.model.clone(),
+        text_encoding_s: meta.text_encoding_s,
+        reference: runs[reference].variant.to_string(),
+        shard: meta.shard.clone(),
+        bootstrap: serde_json::json!({"resamples": meta.resamples, "seed": meta.seed, "interval": "95% percentile, paired over instructions"}),
+        variants: reports,
+    };
+    let summaries: Vec<&Summary> = scored.iter().map(|e| &e.summary).collect();
+    let tables = tables_md(&summary, &summaries);
+    write_atomic(&out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;
+    let rows: Vec<(String, &[EpisodeScore])> = runs.iter().zip(&scored).map(|(r, e)| (r.variant.to_string(), e.per_episode.as_slice())).collect();
+    write_atomic(&out_dir.join("per_episode.csv"), per_episode_csv(&rows).as_bytes())?;
+    Ok((summary, tables))
 }
 
 fn runtime_cell(r: &VariantReport) -> String {

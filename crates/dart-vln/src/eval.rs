@@ -84,6 +84,9 @@ pub struct EvalArgs {
     /// Only the first N episodes of the split.
     #[arg(long)]
     pub limit: Option<usize>,
+    /// Run only shard K of N (0 ≤ K < N): episodes whose split index ≡ K mod N.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
     #[command(flatten)]
     pub dart: DartArgs,
 }
@@ -123,6 +126,32 @@ pub fn observations(ctx: &Ctx, spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMCon
     }
 }
 
+/// `K/N`: the episodes whose index in the split is ≡ K (mod N), 0 ≤ K < N.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub k: usize,
+    pub n: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("bad shard {s:?}: expected K/N with 0 <= K < N, e.g. 0/4");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let (k, n): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if n == 0 || k >= n {
+            return Err(bad());
+        }
+        Ok(Shard { k, n })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.k, self.n)
+    }
+}
+
 /// Everything a run of one or more variants shares.
 pub struct Session {
     pub episodes: Vec<Episode>,
@@ -134,11 +163,15 @@ pub struct Session {
 }
 
 impl Session {
-    pub fn open(ctx: &Ctx, task: Task, split: &str, model_dir: &Path, features: Option<&str>, text_encoder: Option<&Path>, limit: Option<usize>) -> anyhow::Result<Self> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn open(ctx: &Ctx, task: Task, split: &str, model_dir: &Path, features: Option<&str>, text_encoder: Option<&Path>, limit: Option<usize>, shard: Option<Shard>) -> anyhow::Result<Self> {
         let data = ctx.data_dir()?;
         let mut episodes = vln_tasks::load_split(&data, task, split)?;
         if let Some(n) = limit {
             episodes.truncate(n);
+        }
+        if let Some(s) = shard {
+            episodes = episodes.into_iter().enumerate().filter(|(i, _)| i % s.n == s.k).map(|(_, e)| e).collect();
         }
         let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
         let package = ModelPackage::open(model_dir)?;
@@ -219,7 +252,7 @@ pub fn leaderboard_json(results: &[EpisodeResult]) -> serde_json::Value {
 }
 
 pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
-    let session = Session::open(ctx, a.task, &a.split, &a.model, a.features.as_deref(), a.text_encoder.as_deref(), a.limit)?;
+    let session = Session::open(ctx, a.task, &a.split, &a.model, a.features.as_deref(), a.text_encoder.as_deref(), a.limit, a.shard)?;
     let cfg = a.dart.config(a.variant)?;
     let nav = session.navigator(cfg);
     let t0 = std::time::Instant::now();

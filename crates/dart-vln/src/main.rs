@@ -6,6 +6,7 @@ mod dart_args;
 mod eval;
 mod features;
 mod journal;
+mod merge;
 mod model_cmds;
 mod score;
 
@@ -36,6 +37,8 @@ enum Command {
     Score(score::ScoreArgs),
     /// The main job: every DART variant on a split, the paper's tables and bootstrap CIs.
     Compare(compare::CompareArgs),
+    /// Combine the result folders of `compare --shard K/N` runs into one run's results.
+    Merge(merge::MergeArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
     /// Observation feature caches.
@@ -60,6 +63,7 @@ fn main() -> ExitCode {
         Command::Score(a) => score::run(&ctx, a),
         Command::Compare(a) => compare::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
+        Command::Merge(a) => merge::run(&ctx, a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Parity(a) => model_cmds::parity(a),
         Command::Convert(a) => model_cmds::convert(a),

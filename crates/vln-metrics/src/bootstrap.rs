@@ -47,7 +47,7 @@ fn mean(it: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// The difference `variant − baseline` of one statistic with its 95 % interval.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct Delta {
     pub metric: String,
     pub delta: f64,
