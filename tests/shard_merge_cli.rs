@@ -35,6 +35,14 @@ fn merged_shards_equal_a_single_run() {
         assert_eq!(a["variants"][k]["summary"], b["variants"][k]["summary"]);
         assert_eq!(a["variants"][k]["deltas"], b["variants"][k]["deltas"], "bootstrap CIs are recomputed identically");
     }
+    // The exported submission scores back to the same numbers.
+    let sub = d.join("submission.json");
+    let (ok, _, err) = dart_vln(&["export", "--results", merged.to_str().unwrap(), "--variant", "decay+anti-loop", "--out", sub.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let (ok, js, err) = dart_vln(&["score", "--allow-partial", "--json", sub.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    let scored: serde_json::Value = serde_json::from_str(js.trim()).unwrap();
+    assert_eq!(scored, b["variants"][2]["summary"], "score reads the export back identically");
     // Overlapping shards are refused.
     let (ok, _, err) = dart_vln(&["merge", "--out", d.join("bad").to_str().unwrap(), s0.to_str().unwrap(), s0.to_str().unwrap()]);
     assert!(!ok && err.contains("more than one shard"), "{err}");

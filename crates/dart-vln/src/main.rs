@@ -4,6 +4,7 @@
 mod compare;
 mod dart_args;
 mod eval;
+mod export;
 mod features;
 mod journal;
 mod merge;
@@ -37,6 +38,8 @@ enum Command {
     Score(score::ScoreArgs),
     /// The main job: every DART variant on a split, the paper's tables and bootstrap CIs.
     Compare(compare::CompareArgs),
+    /// Write a leaderboard submission (R2R triples; REVERIE with predObjId) from a variant's journal.
+    Export(export::ExportArgs),
     /// Combine the result folders of `compare --shard K/N` runs into one run's results.
     Merge(merge::MergeArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
@@ -64,6 +67,7 @@ fn main() -> ExitCode {
         Command::Compare(a) => compare::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
+        Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Parity(a) => model_cmds::parity(a),
         Command::Convert(a) => model_cmds::convert(a),

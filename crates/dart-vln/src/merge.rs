@@ -62,7 +62,14 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
             Some(c) if *c != ids => bail!("variant {name} covers other episodes than {}", variants[0]),
             _ => {}
         }
-        let results = all.iter().filter_map(|e| by_id.remove(&e.instr_id)).collect();
+        let results: Vec<_> = all.iter().filter_map(|e| by_id.remove(&e.instr_id)).collect();
+        // The merged folder is a complete results folder: its journal too.
+        let mut lines = String::new();
+        for r in &results {
+            lines.push_str(&serde_json::to_string(r)?);
+            lines.push('\n');
+        }
+        crate::score::write_atomic(&a.out.join(format!("{name}.jsonl")), lines.as_bytes())?;
         let runtime_s = sums.iter().map(|s| s.variants[vi].runtime_s).sum();
         let resumed = sums.iter().map(|s| s.variants[vi].resumed_episodes).sum();
         runs.push(VariantRun { variant, results, runtime_s, resumed });
