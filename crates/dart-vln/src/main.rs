@@ -3,6 +3,7 @@
 
 mod compare;
 mod dart_args;
+mod data_cmd;
 mod eval;
 mod export;
 mod features;
@@ -44,6 +45,9 @@ enum Command {
     Merge(merge::MergeArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
+    /// Benchmark data: verify a folder against the checksum manifest.
+    #[command(subcommand)]
+    Data(data_cmd::DataCmd),
     /// Observation feature caches.
     #[command(subcommand)]
     Features(features::FeaturesCmd),
@@ -69,6 +73,7 @@ fn main() -> ExitCode {
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
+        Command::Data(c) => data_cmd::run(&ctx, c),
         Command::Parity(a) => model_cmds::parity(a),
         Command::Convert(a) => model_cmds::convert(a),
         Command::Bench(c) => model_cmds::bench(c),
