@@ -140,17 +140,8 @@ impl<'a> Navigator<'a> {
         let e = |source| NavError::Model { instr_id: ep.instr_id.clone(), source };
         let t = |source| NavError::Tensor { instr_id: ep.instr_id.clone(), source };
         let max_pos = self.model.config().max_position_embeddings;
-        let ids = self
-            .tokenizer
-            .encode(&ep.instruction, Some(self.cfg.max_instr_len.min(max_pos)))
-            .map_err(|err| NavError::Input { instr_id: ep.instr_id.clone(), msg: err.to_string() })?;
-        let vocab = self.model.config().vocab_size as u32;
-        if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
-            return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: format!("token id {bad} is outside the model's vocabulary ({vocab})") });
-        }
-        let n = ids.len();
-        let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
-        let embeds = if self.model.config().text_feature_size > 0 {
+        if self.model.config().text_feature_size > 0 {
+            // The instruction comes from a frozen external encoder; no token ids are involved.
             let Some(enc) = self.text_features else {
                 return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: "the model takes text-encoder features but no text encoder was given".into() });
             };
@@ -161,10 +152,19 @@ impl<'a> Navigator<'a> {
             let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;
             let embeds = self.model.forward_text_features(&feats, &masks).map_err(e)?;
             return Ok(EncodedText { ctx: self.model.text_context(&embeds, &masks).map_err(e)? });
-        } else {
-            let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
-            self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?
-        };
+        }
+        let ids = self
+            .tokenizer
+            .encode(&ep.instruction, Some(self.cfg.max_instr_len.min(max_pos)))
+            .map_err(|err| NavError::Input { instr_id: ep.instr_id.clone(), msg: err.to_string() })?;
+        let vocab = self.model.config().vocab_size as u32;
+        if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
+            return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: format!("token id {bad} is outside the model's vocabulary ({vocab})") });
+        }
+        let n = ids.len();
+        let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
+        let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
+        let embeds = self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?;
         let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
         Ok(EncodedText { ctx })
     }
