@@ -1,10 +1,15 @@
 //! Latency of the model on this machine: builds a model of the given config (default: the
 //! full upstream size) with random weights and times each call (median of a few runs).
 //!
-//! Navigation is timed two ways: `upstream` re-projects every stored patch each step as the
-//! PyTorch code does; `cached` reuses per-patch projections kept across steps and projects only
-//! the 588 patches of the newest observation (included in the time), with the instruction
-//! context precomputed once per episode.
+//! Navigation is timed two ways: `upstream` passes raw patch features, so every stored patch is
+//! scored against the instruction again each step, as the PyTorch code does; `cached` keeps the
+//! per-patch relevance across steps ([`GridPatches`]) and scores only the 588 patches of the
+//! newest observation (included in the time). Both use the instruction context precomputed once
+//! per episode, and both project the aggregated cells rather than every patch (see
+//! [`crate::grid`]), so the two differ only by the relevance matmul over the old patches.
+//!
+//! For a per-module breakdown run the `nav_step` example with `GRIDMM_PROFILE=1`
+//! ([`crate::prof`]).
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -113,12 +118,36 @@ pub fn random_model(cfg: &GridMMConfig, dev: &Device) -> Result<(GridMM, usize)>
     Ok((model, params))
 }
 
+/// Like [`random_model`] but a pure function of `seed`: matrices get pseudo-random values of
+/// upstream's scale (±0.02·√3, the std of N(0, 0.02)), LayerNorm gains stay 1 and biases 0.
+/// Tests use it so that a random model behaves the same on every run.
+pub fn seeded_model(cfg: &GridMMConfig, dev: &Device, seed: u64) -> Result<GridMM> {
+    let vm = VarMap::new();
+    GridMM::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, dev))?;
+    let data = vm.data().lock().expect("varmap poisoned");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut tensors = std::collections::HashMap::new();
+    for (i, name) in names.into_iter().enumerate() {
+        let t = data[name].as_tensor();
+        let v = if t.rank() >= 2 {
+            let n = t.elem_count();
+            let vals: Vec<f32> = pseudo(n, seed.wrapping_add(i as u64 * 7919)).into_iter().map(|x| x * 0.02 * 3f32.sqrt()).collect();
+            Tensor::from_vec(vals, t.shape(), dev)?
+        } else {
+            t.detach()
+        };
+        tensors.insert(name.clone(), v);
+    }
+    drop(data);
+    Ok(GridMM::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, dev))?)
+}
+
 pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     let dev = Device::Cpu;
     let cfg = &opts.config;
     let (model, parameters) = random_model(cfg, &dev)?;
     let mut rows = Vec::new();
-    let h = cfg.hidden_size;
     for &b in &opts.batches {
         let l = opts.txt_len;
         let ids: Vec<u32> = pseudo(b * l, 1).iter().map(|x| ((x + 1.0) * 0.5 * (cfg.vocab_size - 1) as f32) as u32).collect();
@@ -151,64 +180,114 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
 
         let text = model.text_context(&txt, &masks)?;
         for &t in &opts.steps {
-            let n_g = 1 + 4 * t;
-            let n_p = PATCHES_PER_STEP * t;
-            let nv = np + 1;
-            let grid_fts: Vec<Tensor> = (0..b).map(|i| rand_t(&[n_p, cfg.grid_feat_size], 10 + i as u64, &dev)).collect::<Result<_>>()?;
-            let cells: Vec<Vec<i64>> = (0..b)
-                .map(|i| pseudo(n_p, 20 + i as u64).iter().map(|x| if *x < -0.95 { -1 } else { ((x + 1.0) * 0.5 * (cfg.grid_cells as f32 - 1.0)) as i64 }).collect())
-                .collect();
-            let weights: Vec<Vec<f32>> = (0..b).map(|i| pseudo(n_p, 30 + i as u64).iter().map(|x| 0.35 + 0.3 * (x + 1.0)).collect()).collect();
-            let visited: Vec<u8> = (0..b * n_g).map(|k| { let j = k % n_g; (j >= 1 && j <= t) as u8 }).collect();
-            let gmap_vpids: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..n_g).map(|j| if j == 0 { None } else { Some(format!("n{j}")) }).collect()).collect();
-            let vp_cand: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..nv).map(|j| if (1..=4).contains(&j) { Some(format!("n{}", n_g - j)) } else { None }).collect()).collect();
-            let vp_img = Tensor::cat(&[&Tensor::zeros((b, 1, h), DType::F32, &dev)?, &pano], 1)?;
-            let nav_mask: Vec<u8> = (0..b * nv).map(|k| { let j = k % nv; (j <= 4) as u8 }).collect();
-            let base = NavigationInputs {
-                gmap_img_embeds: rand_t(&[b, n_g, h], 40, &dev)?,
-                gmap_step_ids: Tensor::from_vec((0..b * n_g).map(|k| ((k % n_g).min(t)) as u32).collect::<Vec<_>>(), (b, n_g), &dev)?,
-                gmap_pos_fts: rand_t(&[b, n_g, cfg.angle_feat_size + 3], 41, &dev)?,
-                gmap_masks: Tensor::ones((b, n_g), DType::U8, &dev)?,
-                gmap_visited_masks: Tensor::from_vec(visited, (b, n_g), &dev)?,
-                gmap_vpids,
-                vp_img_embeds: vp_img,
-                vp_pos_fts: rand_t(&[b, nv, 2 * cfg.angle_feat_size + 6], 42, &dev)?,
-                vp_masks: Tensor::ones((b, nv), DType::U8, &dev)?,
-                vp_nav_masks: Tensor::from_vec(nav_mask, (b, nv), &dev)?,
-                vp_obj_masks: None,
-                vp_cand_vpids: vp_cand,
-                grid: Vec::new(),
-                gridmap_pos_fts: rand_t(&[b, cfg.grid_cells, 5], 43, &dev)?,
-            };
-            // Upstream-style: raw features, everything re-projected.
-            let mut raw = base.clone();
-            raw.grid = (0..b)
-                .map(|i| GridItem { features: GridFeatures::Raw(grid_fts[i].clone()), cell_ids: cells[i].clone(), memory_weights: Some(weights[i].clone()) })
-                .collect();
+            let case = NavCase::new(&model, &text, &pano, t)?;
             let (med, min) = time(opts.runs, || {
-                model.forward_navigation(&text, &raw)?;
+                model.forward_navigation(&text, &case.upstream_inputs())?;
                 Ok(())
             })?;
             rows.push(BenchRow { call: format!("navigation t={t} upstream"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
-
-            // Cached: projections of the first t−1 observations are kept; only the newest
-            // observation is projected inside the timed region.
-            let old = n_p - PATCHES_PER_STEP;
-            let kept: Vec<GridPatches> = (0..b)
-                .map(|i| model.project_grid_patches(&text, i, &grid_fts[i].narrow(0, 0, old)?))
-                .collect::<Result<_>>()?;
             let (med, min) = time(opts.runs, || {
-                let mut inp = base.clone();
-                for i in 0..b {
-                    let mut g = kept[i].clone();
-                    g.append(&model.project_grid_patches(&text, i, &grid_fts[i].narrow(0, old, PATCHES_PER_STEP)?)?)?;
-                    inp.grid.push(GridItem { features: GridFeatures::Projected(g), cell_ids: cells[i].clone(), memory_weights: Some(weights[i].clone()) });
-                }
-                model.forward_navigation(&text, &inp)?;
+                case.run_cached(&model, &text)?;
                 Ok(())
             })?;
             rows.push(BenchRow { call: format!("navigation t={t} cached"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
         }
     }
     Ok(BenchReport { parameters, threads: candle_core::utils::get_num_threads(), rows })
+}
+
+/// Navigation inputs of upstream size at step `t` (1 + 4t graph nodes, 588·t patches) for a
+/// batch of `pano.dim(0)`, with the projections of the first t−1 observations already cached.
+pub struct NavCase {
+    pub t: usize,
+    pub base: NavigationInputs,
+    pub grid_fts: Vec<Tensor>,
+    pub cells: Vec<Vec<i64>>,
+    pub weights: Vec<Vec<f32>>,
+    /// Cached projections of the first t−1 observations, per item.
+    pub kept: Vec<GridPatches>,
+}
+
+impl NavCase {
+    /// `pano`: `(B, pano_len, H)` panorama embeddings (the viewpoint tokens).
+    pub fn new(model: &GridMM, text: &crate::TextContext, pano: &Tensor, t: usize) -> Result<Self> {
+        let cfg = model.config();
+        let dev = model.device().clone();
+        let dev = &dev;
+        let h = cfg.hidden_size;
+        let (b, np, _) = pano.dims3()?;
+        let n_g = 1 + 4 * t;
+        let n_p = PATCHES_PER_STEP * t;
+        let nv = np + 1;
+        let grid_fts: Vec<Tensor> = (0..b).map(|i| rand_t(&[n_p, cfg.grid_feat_size], 10 + i as u64, dev)).collect::<Result<_>>()?;
+        let cells: Vec<Vec<i64>> = (0..b)
+            .map(|i| pseudo(n_p, 20 + i as u64).iter().map(|x| if *x < -0.95 { -1 } else { ((x + 1.0) * 0.5 * (cfg.grid_cells as f32 - 1.0)) as i64 }).collect())
+            .collect();
+        let weights: Vec<Vec<f32>> = (0..b).map(|i| pseudo(n_p, 30 + i as u64).iter().map(|x| 0.35 + 0.3 * (x + 1.0)).collect()).collect();
+        let visited: Vec<u8> = (0..b * n_g).map(|k| { let j = k % n_g; (j >= 1 && j <= t) as u8 }).collect();
+        let gmap_vpids: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..n_g).map(|j| if j == 0 { None } else { Some(format!("n{j}")) }).collect()).collect();
+        let vp_cand: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..nv).map(|j| if (1..=4).contains(&j) { Some(format!("n{}", n_g - j)) } else { None }).collect()).collect();
+        let vp_img = Tensor::cat(&[&Tensor::zeros((b, 1, h), DType::F32, dev)?, pano], 1)?;
+        let nav_mask: Vec<u8> = (0..b * nv).map(|k| { let j = k % nv; (j <= 4) as u8 }).collect();
+        let base = NavigationInputs {
+            gmap_img_embeds: rand_t(&[b, n_g, h], 40, dev)?,
+            gmap_step_ids: Tensor::from_vec((0..b * n_g).map(|k| ((k % n_g).min(t)) as u32).collect::<Vec<_>>(), (b, n_g), dev)?,
+            gmap_pos_fts: rand_t(&[b, n_g, cfg.angle_feat_size + 3], 41, dev)?,
+            gmap_masks: Tensor::ones((b, n_g), DType::U8, dev)?,
+            gmap_visited_masks: Tensor::from_vec(visited, (b, n_g), dev)?,
+            gmap_vpids,
+            vp_img_embeds: vp_img,
+            vp_pos_fts: rand_t(&[b, nv, 2 * cfg.angle_feat_size + 6], 42, dev)?,
+            vp_masks: Tensor::ones((b, nv), DType::U8, dev)?,
+            vp_nav_masks: Tensor::from_vec(nav_mask, (b, nv), dev)?,
+            vp_obj_masks: None,
+            vp_cand_vpids: vp_cand,
+            grid: Vec::new(),
+            gridmap_pos_fts: rand_t(&[b, cfg.grid_cells, 5], 43, dev)?,
+        };
+        let old = n_p - PATCHES_PER_STEP;
+        let kept: Vec<GridPatches> = (0..b)
+            .map(|i| model.project_grid_patches(text, i, &grid_fts[i].narrow(0, 0, old)?))
+            .collect::<Result<_>>()?;
+        Ok(Self { t, base, grid_fts, cells, weights, kept })
+    }
+
+    /// Upstream-style inputs: raw features, everything re-projected by the call.
+    pub fn upstream_inputs(&self) -> NavigationInputs {
+        let mut raw = self.base.clone();
+        raw.grid = (0..self.grid_fts.len())
+            .map(|i| GridItem {
+                features: GridFeatures::Raw(self.grid_fts[i].clone()),
+                cell_ids: self.cells[i].clone(),
+                memory_weights: Some(self.weights[i].clone()),
+            })
+            .collect();
+        raw
+    }
+
+    /// One cached step: projects only the newest observation's 588 patches per item, appends
+    /// them to the kept projections, then runs navigation.
+    pub fn run_cached(&self, model: &GridMM, text: &crate::TextContext) -> Result<crate::NavigationOutputs> {
+        let old = PATCHES_PER_STEP * (self.t - 1);
+        let mut inp = self.base.clone();
+        let sp = crate::prof::span("nav.project_new_patches");
+        for i in 0..self.grid_fts.len() {
+            let mut g = self.kept[i].clone();
+            g.append(&model.project_grid_patches(text, i, &self.grid_fts[i].narrow(0, old, PATCHES_PER_STEP)?)?)?;
+            inp.grid.push(GridItem { features: GridFeatures::Projected(g), cell_ids: self.cells[i].clone(), memory_weights: Some(self.weights[i].clone()) });
+        }
+        drop(sp);
+        let _sp = crate::prof::span("nav.total");
+        model.forward_navigation(text, &inp)
+    }
+}
+
+/// Random language + panorama outputs of bench size for batch `b` (for [`NavCase::new`]).
+pub fn bench_context(model: &GridMM, b: usize, txt_len: usize, pano_len: usize) -> Result<(crate::TextContext, Tensor)> {
+    let cfg = model.config();
+    let dev = model.device().clone();
+    let txt = rand_t(&[b, txt_len, cfg.hidden_size], 50, &dev)?;
+    let masks = Tensor::ones((b, txt_len), DType::U8, &dev)?;
+    let pano = rand_t(&[b, pano_len, cfg.hidden_size], 51, &dev)?;
+    Ok((model.text_context(&txt, &masks)?, pano))
 }

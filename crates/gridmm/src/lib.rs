@@ -22,10 +22,12 @@
 pub mod bench;
 pub mod config;
 pub mod error;
+pub mod fast;
 pub mod grid;
 pub mod model;
 pub mod nn;
 pub mod parity;
+pub mod prof;
 pub mod weights;
 
 pub use config::GridMMConfig;

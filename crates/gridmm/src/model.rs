@@ -174,12 +174,12 @@ impl TextContext {
     }
 }
 
-/// Grid memory of one batch item, as raw patch features or as cached projections.
+/// Grid memory of one batch item, as raw patch features or with their relevance cached.
 #[derive(Debug, Clone)]
 pub enum GridFeatures {
-    /// `(P, grid_feat_size)` raw (CLIP) patch features; projected on every call, like upstream.
+    /// `(P, grid_feat_size)` raw (CLIP) patch features; scored on every call, like upstream.
     Raw(Tensor),
-    /// Projections kept by the caller (see [`GridMM::project_grid_patches`]).
+    /// Features with their relevance, kept by the caller (see [`GridMM::project_grid_patches`]).
     Projected(GridPatches),
 }
 
@@ -443,9 +443,10 @@ impl GridMM {
         })
     }
 
-    /// `grid_proj(F)` and the relevance `max_tokens(F · text_keysᵀ)` of new patches `F`
-    /// `(P, grid_feat_size)` for batch item `item` of `text`; append the result to the item's
-    /// cached [`GridPatches`] instead of re-projecting the whole memory every step.
+    /// The relevance `max_tokens(F · text_keysᵀ)` of new patches `F` `(P, grid_feat_size)` for
+    /// batch item `item` of `text`, kept with `F`; append the result to the item's cached
+    /// [`GridPatches`] instead of re-scoring the whole memory every step. (`grid_proj` is
+    /// applied to the aggregated cells, see [`crate::grid`].)
     pub fn project_grid_patches(&self, text: &TextContext, item: usize, grid_fts: &Tensor) -> Result<GridPatches> {
         let fts = grid_fts.to_dtype(DType::F32)?;
         let (_p, g) = fts.dims2()?;
@@ -453,11 +454,11 @@ impl GridMM {
             return Err(GridMMError::Input(format!("grid_fts width {g} != grid_feat_size {}", self.cfg.grid_feat_size)));
         }
         if fts.dim(0)? == 0 {
-            return GridPatches::empty(self.cfg.hidden_size, fts.device());
+            return GridPatches::empty(self.cfg.grid_feat_size, fts.device());
         }
         let keys = text.text_keys.get(item)?; // (L, G)
         let relevance = fts.matmul(&keys.t()?)?.max(D::Minus1)?;
-        Ok(GridPatches { proj: self.grid_proj.forward(&fts)?, relevance })
+        GridPatches::new(fts, relevance)
     }
 
     /// Cell readout of the grid memory (kept cells, padded), without the rest of navigation.
@@ -476,7 +477,7 @@ impl GridMM {
             .map(|(it, p)| CellAssignment { patches: p.as_ref(), cell_ids: &it.cell_ids, memory_weights: it.memory_weights.as_deref() })
             .collect();
         let pos = self.grid_pos_embeddings.forward(gridmap_pos_fts)?;
-        aggregate_cells(&items, &pos, self.cfg.grid_cells)
+        aggregate_cells(&items, &pos, self.cfg.grid_cells, &self.grid_proj)
     }
 
     /// `forward_navigation_per_step`.
@@ -495,7 +496,9 @@ impl GridMM {
         let vp_masks = u8_mask(&inp.vp_masks)?;
         let vp_nav = u8_mask(&inp.vp_nav_masks)?;
 
+        let sp = crate::prof::span("nav.grid_readout");
         let grid = self.grid_readout(text, &inp.grid, &inp.gridmap_pos_fts)?;
+        drop(sp);
         let c = grid.embeds.dim(1)?;
 
         let ge = &self.global_encoder;
@@ -505,14 +508,19 @@ impl GridMM {
 
         let map_embeds = Tensor::cat(&[&grid.embeds, &gmap_embeds], 1)?;
         let map_masks = Tensor::cat(&[&grid.masks, &gmap_masks], 1)?;
+        let sp = crate::prof::span("nav.grid_encoder");
         let map_embeds = self.grid_encoder.forward(&map_embeds, &map_masks)?;
+        drop(sp);
+        let sp = crate::prof::span("nav.grid_txt_encoder");
         let map_embeds = self.grid_txt_encoder.forward(
             CrossContext::Cached(&text.grid_txt_kv),
             &text.txt_masks,
             &map_embeds,
             &map_masks,
         )?;
+        drop(sp);
         let gmap_x = map_embeds.narrow(1, c, n_g)?;
+        let sp = crate::prof::span("nav.fusion_encoder");
 
         // Fusion encoder: [graph nodes ; viewpoint tokens] attend to [map ; instruction].
         let kv_masks = Tensor::cat(&[&map_masks, &text.txt_masks], 1)?;
@@ -524,6 +532,8 @@ impl GridMM {
             &q,
             &q_masks,
         )?;
+        drop(sp);
+        let _sp = crate::prof::span("nav.heads");
         let gmap_out = q.narrow(1, 0, n_g)?;
         let vp_out = q.narrow(1, n_g, n_v)?;
 

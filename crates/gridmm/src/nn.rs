@@ -9,6 +9,8 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+use crate::fast::{self, Act};
+
 /// Upstream BERT initialisation (`init_weights`): N(0, 0.02) weights, zero biases, unit LN
 /// gains. Only used by builders that create variables (a `VarMap`); checkpoints ignore it.
 const W_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
@@ -19,9 +21,15 @@ fn tracks(ts: &[&Tensor]) -> bool {
 }
 
 /// `y = x Wᵀ + b` on the last dim. Leading dims are flattened so that a batch is one GEMM.
+///
+/// A weight that is not a variable (checkpoints, detached tensors) is stored transposed,
+/// `(in, out)` row-major, which the GEMM reads without repacking; `weight()` is then a view of
+/// it. Variables keep their own storage so that gradients reach them.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
+    /// `weightᵀ`: contiguous for constants, a transposed view of a variable.
+    weight_t: Tensor,
     bias: Option<Tensor>,
 }
 
@@ -29,11 +37,17 @@ impl Linear {
     pub fn load(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints((out_dim, in_dim), "weight", W_INIT)?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-        Ok(Self { weight, bias: Some(bias) })
+        Self::from_parts(weight, Some(bias))
     }
 
-    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        if weight.is_variable() {
+            let weight_t = weight.t()?;
+            Ok(Self { weight, weight_t, bias })
+        } else {
+            let weight_t = weight.t()?.contiguous()?;
+            Ok(Self { weight: weight_t.t()?, weight_t, bias })
+        }
     }
 
     pub fn weight(&self) -> &Tensor {
@@ -42,24 +56,45 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+    pub fn in_dim(&self) -> Result<usize> {
+        self.weight.dim(1)
+    }
     pub fn out_dim(&self) -> Result<usize> {
         self.weight.dim(0)
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl Linear {
+    /// `act(x Wᵀ + b + residual)`: one fused pass at inference, composed ops under autograd.
+    pub fn forward_fused(&self, x: &Tensor, residual: Option<&Tensor>, act: Act) -> Result<Tensor> {
+        if let Some(y) = fast::linear(x, &self.weight_t, self.bias.as_ref(), residual, act)? {
+            return Ok(y);
+        }
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("rank >= 1");
         let lead: usize = dims[..dims.len() - 1].iter().product();
-        let y = x.reshape((lead, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = x.reshape((lead, in_dim))?.matmul(&self.weight_t)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
         };
         let mut out = dims;
         *out.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
-        y.reshape(out)
+        let y = y.reshape(out)?;
+        let y = match residual {
+            Some(r) => (y + r)?,
+            None => y,
+        };
+        match act {
+            Act::None => Ok(y),
+            Act::GeluErf => y.gelu_erf(),
+        }
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_fused(x, None, Act::None)
     }
 }
 
@@ -84,6 +119,9 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(y) = fast::layer_norm(x, &self.weight, &self.bias, self.eps)? {
+            return Ok(y);
+        }
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -153,20 +191,25 @@ fn merge_heads(x: &Tensor) -> Result<Tensor> {
     x.transpose(1, 2)?.reshape((b, l, nh * d))
 }
 
-/// Scaled dot-product attention over already projected, head-split q, k, v; `mask` is additive
-/// and broadcast over heads and queries.
-pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+/// Multi-head scaled dot-product attention over projected q `(B, Lq, H)`, k, v `(B, Lk, H)`
+/// (heads are `H/heads` slices of the last dim); `mask` is additive `(B, 1, 1, Lk)`, broadcast
+/// over heads and queries. Returns the merged heads `(B, Lq, H)`.
+pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, heads: usize) -> Result<Tensor> {
+    if let Some(y) = fast::attention(q, k, v, mask, heads)? {
+        return Ok(y);
+    }
+    let (q, k, v) = (split_heads(q, heads)?, split_heads(k, heads)?, split_heads(v, heads)?);
     let d = q.dim(D::Minus1)?;
     let scores = (q.matmul(&k.t()?)? / (d as f64).sqrt())?;
     let scores = match mask {
         Some(m) => scores.broadcast_add(m)?,
         None => scores,
     };
-    softmax_last(&scores)?.matmul(v)
+    merge_heads(&softmax_last(&scores)?.matmul(&v)?)
 }
 
-/// Key/value projections of a context, head-split. Lets a caller project a fixed context (the
-/// instruction) once per episode and reuse it every step.
+/// Key/value projections of a context, `(B, L, H)` each. Lets a caller project a fixed context
+/// (the instruction) once per episode and reuse it every step.
 #[derive(Debug, Clone)]
 pub struct ProjectedKv {
     pub k: Tensor,
@@ -178,7 +221,7 @@ impl ProjectedKv {
     pub fn cat(parts: &[&ProjectedKv]) -> Result<ProjectedKv> {
         let ks: Vec<&Tensor> = parts.iter().map(|p| &p.k).collect();
         let vs: Vec<&Tensor> = parts.iter().map(|p| &p.v).collect();
-        Ok(ProjectedKv { k: Tensor::cat(&ks, 2)?, v: Tensor::cat(&vs, 2)? })
+        Ok(ProjectedKv { k: Tensor::cat(&ks, 1)?, v: Tensor::cat(&vs, 1)? })
     }
 }
 
@@ -202,15 +245,11 @@ impl QkvAttention {
     }
 
     pub fn project_kv(&self, ctx: &Tensor) -> Result<ProjectedKv> {
-        Ok(ProjectedKv {
-            k: split_heads(&self.key.forward(ctx)?, self.heads)?,
-            v: split_heads(&self.value.forward(ctx)?, self.heads)?,
-        })
+        Ok(ProjectedKv { k: self.key.forward(ctx)?, v: self.value.forward(ctx)? })
     }
 
     pub fn forward_kv(&self, x: &Tensor, kv: &ProjectedKv, mask: Option<&Tensor>) -> Result<Tensor> {
-        let q = split_heads(&self.query.forward(x)?, self.heads)?;
-        merge_heads(&sdpa(&q, &kv.k, &kv.v, mask)?)
+        sdpa(&self.query.forward(x)?, &kv.k, &kv.v, mask, self.heads)
     }
 
     pub fn forward(&self, x: &Tensor, ctx: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
@@ -233,7 +272,7 @@ impl DenseResidualLn {
         })
     }
     pub fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        self.ln.forward(&(self.dense.forward(x)? + residual)?)
+        self.ln.forward(&self.dense.forward_fused(x, Some(residual), Act::None)?)
     }
 }
 
@@ -280,7 +319,7 @@ impl BertFfn {
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.output.forward(&self.inter.forward(x)?.gelu_erf()?, x)
+        self.output.forward(&self.inter.forward_fused(x, None, Act::GeluErf)?, x)
     }
 }
 
@@ -327,8 +366,13 @@ impl GraphLxrtXLayer {
     }
     /// `ctx_kv`: projected context; `ctx_mask`/`visn_mask`: additive BERT masks.
     pub fn forward_kv(&self, ctx_kv: &ProjectedKv, ctx_mask: &Tensor, visn: &Tensor, visn_mask: &Tensor) -> Result<Tensor> {
+        let sp = crate::prof::span("xlayer.cross_att");
         let x = self.visual_attention.forward_kv(visn, ctx_kv, Some(ctx_mask))?;
+        drop(sp);
+        let sp = crate::prof::span("xlayer.self_att");
         let x = self.visn_self_att.forward(&x, &x, Some(visn_mask))?;
+        drop(sp);
+        let _sp = crate::prof::span("xlayer.ffn");
         self.visn_ffn.forward(&x)
     }
 }
@@ -380,6 +424,7 @@ impl CrossmodalEncoder {
                     if raw.dim(1)? == 0 {
                         kv.clone()
                     } else {
+                        let _sp = crate::prof::span("xlayer.ctx_kv_proj");
                         ProjectedKv::cat(&[&layer.project_ctx(raw)?, kv])?
                     }
                 }
@@ -413,7 +458,7 @@ impl PreNormEncoderLayer {
         let in_w = att.get_with_hints((3 * h, h), "in_proj_weight", W_INIT)?;
         let in_b = att.get_with_hints(3 * h, "in_proj_bias", Init::Const(0.0))?;
         Ok(Self {
-            in_proj: Linear::from_parts(in_w, Some(in_b)),
+            in_proj: Linear::from_parts(in_w, Some(in_b))?,
             out_proj: Linear::load(h, h, att.pp("out_proj"))?,
             linear1: Linear::load(h, i, vb.pp("linear1"))?,
             linear2: Linear::load(i, h, vb.pp("linear2"))?,
@@ -428,13 +473,13 @@ impl PreNormEncoderLayer {
         let h = x.dim(D::Minus1)?;
         let xn = self.norm1.forward(x)?;
         let qkv = self.in_proj.forward(&xn)?;
-        let q = split_heads(&qkv.narrow(D::Minus1, 0, h)?, self.heads)?;
-        let k = split_heads(&qkv.narrow(D::Minus1, h, h)?, self.heads)?;
-        let v = split_heads(&qkv.narrow(D::Minus1, 2 * h, h)?, self.heads)?;
-        let a = self.out_proj.forward(&merge_heads(&sdpa(&q, &k, &v, Some(kpm))?)?)?;
-        let x = (x + a)?;
-        let f = self.linear2.forward(&self.linear1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
-        x + f
+        let q = qkv.narrow(D::Minus1, 0, h)?;
+        let k = qkv.narrow(D::Minus1, h, h)?;
+        let v = qkv.narrow(D::Minus1, 2 * h, h)?;
+        let a = sdpa(&q, &k, &v, Some(kpm), self.heads)?;
+        let x = self.out_proj.forward_fused(&a, Some(x), Act::None)?;
+        let f = self.linear1.forward_fused(&self.norm2.forward(&x)?, None, Act::GeluErf)?;
+        self.linear2.forward_fused(&f, Some(&x), Act::None)
     }
 }
 

@@ -30,7 +30,8 @@ fn run_task(task: Task, n: usize) {
     let episodes: Vec<_> = vln_tasks::load_split(&data, task, "val_unseen").unwrap().into_iter().step_by(97).take(n).collect();
     let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
     let cfg = tiny_config(task == Task::Reverie);
-    let (model, _) = gridmm::bench::random_model(&cfg, &Device::Cpu).unwrap();
+    // Seeded weights: the same random model on every run.
+    let model = gridmm::bench::seeded_model(&cfg, &Device::Cpu, 5).unwrap();
     let obs = SyntheticObservations { scans: scans.clone(), view_dim: cfg.image_feat_size, grid_dim: cfg.grid_feat_size, obj_dim: (task == Task::Reverie).then_some(16), seed: 3 };
     let mut baseline_paths = None;
     let mut moved = 0.0;
