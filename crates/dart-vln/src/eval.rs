@@ -160,6 +160,8 @@ pub struct Session {
     pub package: ModelPackage,
     pub observations: Box<dyn ObservationSource>,
     pub tokenizer: InstructionTokenizer,
+    /// The frozen MiniLM encoder, for models that take text features.
+    pub text_features: Option<vln_train::MiniLmText>,
 }
 
 impl Session {
@@ -180,7 +182,8 @@ impl Session {
         let observations = observations(ctx, &spec, &scans, &package.model)?;
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
-        Ok(Session { episodes, scans, model, package, observations, tokenizer })
+        let text_features = if package.model.text_feature_size > 0 { Some(vln_train::MiniLmText::load(&enc).map_err(anyhow::Error::msg)?) } else { None };
+        Ok(Session { text_features, episodes, scans, model, package, observations, tokenizer })
     }
 
     pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
@@ -189,7 +192,7 @@ impl Session {
             scans: &self.scans,
             observations: self.observations.as_ref(),
             tokenizer: &self.tokenizer,
-            text_features: None,
+            text_features: self.text_features.as_ref().map(|t| t as &dyn vln_nav::TextFeatures),
             cfg: NavConfig { max_action_len: self.package.max_action_len, max_instr_len: self.package.max_instr_len, dart },
         }
     }

@@ -11,6 +11,7 @@ mod journal;
 mod merge;
 mod model_cmds;
 mod score;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -43,6 +44,8 @@ enum Command {
     Export(export::ExportArgs),
     /// Combine the result folders of `compare --shard K/N` runs into one run's results.
     Merge(merge::MergeArgs),
+    /// Train the project's small GridMM on semantic observations (imitation learning).
+    Train(train::TrainArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
     /// Benchmark data: verify a folder against the checksum manifest.
@@ -70,6 +73,7 @@ fn main() -> ExitCode {
         Command::Score(a) => score::run(&ctx, a),
         Command::Compare(a) => compare::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
+        Command::Train(a) => train::run(&ctx, a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),

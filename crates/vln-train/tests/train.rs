@@ -1,0 +1,150 @@
+//! Expert, loss decrease, determinism and checkpoint round-trip on real scans with synthetic
+//! observations and fixed fake text features (no feature cache or text encoder needed).
+
+use candle_core::{Device, Tensor};
+use gridmm::GridMMConfig;
+use std::sync::Arc;
+use vln_data::{DataDir, Task};
+use vln_nav::{NavConfig, TextFeatures};
+use vln_observe::synthetic::SyntheticObservations;
+use vln_scans::ScanSet;
+use vln_tasks::Episode;
+use vln_train::{expert, rng::Rng, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer};
+
+const TF: usize = 16;
+
+/// Deterministic pseudo-features of the instruction's words (hash → values).
+struct FakeText;
+impl TextFeatures for FakeText {
+    fn features(&self, text: &str, max_len: usize) -> Result<Tensor, String> {
+        let words: Vec<&str> = text.split_whitespace().take(max_len.saturating_sub(2)).collect();
+        let mut v = Vec::new();
+        for w in std::iter::once("[CLS]").chain(words.iter().copied()).chain(std::iter::once("[SEP]")) {
+            let h = w.bytes().fold(1469598103934665603u64, |h, b| (h ^ b as u64).wrapping_mul(1099511628211));
+            let mut r = Rng::new(h);
+            v.extend((0..TF).map(|_| r.normal() as f32));
+        }
+        let l = v.len() / TF;
+        Tensor::from_vec(v, (1, l, TF), &Device::Cpu).map_err(|e| e.to_string())
+    }
+}
+
+fn tiny() -> GridMMConfig {
+    GridMMConfig { vocab_size: 1, text_feature_size: TF, max_action_steps: 20, ..GridMMConfig::tiny() }
+}
+
+fn data() -> (DataDir, Arc<ScanSet>, Vec<Episode>) {
+    let d = DataDir::locate(None).expect("data folder");
+    let scans = Arc::new(ScanSet::new(d.connectivity_dir()));
+    let eps = vln_tasks::load_split(&d, Task::R2r, "val_seen").expect("split");
+    (d, scans, eps)
+}
+
+#[test]
+fn expert_stops_at_goal_and_follows_shortest_paths() {
+    let (_, scans, eps) = data();
+    let mut checked = 0;
+    for ep in eps.iter().take(30) {
+        let scan = scans.get(&ep.scan).unwrap();
+        let goals = expert::goal_indices(&scan, ep);
+        let goal = goals[0];
+        assert_eq!(expert::expert_action(&scan, goal, &[], &[], &goals), Some(0));
+        // At the start, with its neighbours as the (unvisited) graph nodes.
+        let start = scan.index_of(ep.start()).unwrap();
+        if start == goal {
+            continue;
+        }
+        let nodes: Vec<usize> = std::iter::once(start).chain(scan.neighbours(start)).collect();
+        let a = expert::expert_action(&scan, start, &nodes, &[start], &goals).expect("a node");
+        assert!(a > 1, "never STOP or the visited start");
+        let v = nodes[a - 1];
+        let d = scan.distance(start, v) + scan.distance(v, goal);
+        assert!((d - scan.distance(start, goal)).abs() < 1e-6, "{} lies on a shortest path", ep.instr_id);
+        checked += 1;
+    }
+    assert!(checked > 10);
+}
+
+struct Env {
+    scans: Arc<ScanSet>,
+    obs: SyntheticObservations,
+    tok: vln_tasks::tokenize::InstructionTokenizer,
+    eps: Vec<Episode>,
+}
+
+fn env() -> Env {
+    let (_, scans, eps) = data();
+    let cfg = tiny();
+    let obs = SyntheticObservations { scans: scans.clone(), view_dim: cfg.image_feat_size, grid_dim: cfg.grid_feat_size, obj_dim: None, seed: 1 };
+    Env { scans, obs, tok: zero_id_tokenizer().unwrap(), eps: eps.into_iter().take(4).collect() }
+}
+
+fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
+    TrainCtx {
+        scans: &e.scans,
+        observations: &e.obs,
+        tokenizer: &e.tok,
+        text,
+        nav: NavConfig { max_action_len: 8, max_instr_len: 40, dart: Default::default() },
+        hyper: Hyper { task_is_reverie: false, teacher_ratio, grounding_weight: 1.0, clip_norm: 10.0, seed: 5 },
+    }
+}
+
+fn losses(e: &Env, steps: usize, teacher_ratio: f64) -> (Trainer, Vec<f64>) {
+    let text = FakeText;
+    let c = ctx(e, &text, teacher_ratio);
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    let batch: Vec<(u64, &Episode)> = e.eps.iter().enumerate().map(|(i, ep)| (i as u64, ep)).collect();
+    let mut out = Vec::new();
+    for _ in 0..steps {
+        let s = t.batch_step(&c, &batch).unwrap();
+        out.push(s.nav_loss_sum / s.steps.max(1) as f64);
+    }
+    (t, out)
+}
+
+#[test]
+fn training_steps_decrease_the_loss() {
+    let e = env();
+    let (_, l) = losses(&e, 12, 1.0);
+    assert!(l.iter().all(|x| x.is_finite()), "{l:?}");
+    assert!(l[l.len() - 1] < 0.7 * l[0], "loss should fall on a handful of episodes: {l:?}");
+}
+
+#[test]
+fn same_seed_same_losses() {
+    let e = env();
+    let (_, a) = losses(&e, 3, 0.5);
+    let (_, b) = losses(&e, 3, 0.5);
+    assert_eq!(a, b);
+}
+
+#[test]
+fn checkpoint_resume_round_trip() {
+    let e = env();
+    let text = FakeText;
+    let c = ctx(&e, &text, 0.5);
+    let batch: Vec<(u64, &Episode)> = e.eps.iter().enumerate().map(|(i, ep)| (i as u64, ep)).collect();
+    // Reference: 3 uninterrupted steps.
+    let (_, reference) = losses(&e, 3, 0.5);
+    // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    for _ in 0..2 {
+        t.batch_step(&c, &batch).unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
+    let meta = PackageMeta { max_action_len: 8, max_instr_len: 40, features: "synthetic:1".into() };
+    let st = TrainState { epoch: 2, seed: 11, optimizer_steps: t.opt.step_t, stream_pos: 8, train_secs: 0.0, options: serde_json::Value::Null };
+    t.save(&dir, &meta, &st).unwrap();
+    let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
+    let back = r.load(&dir).unwrap();
+    assert_eq!((back.epoch, back.optimizer_steps, back.stream_pos), (2, 2, 8));
+    let s = r.batch_step(&c, &batch).unwrap();
+    let third = s.nav_loss_sum / s.steps.max(1) as f64;
+    assert!((third - reference[2]).abs() < 1e-5, "resumed {third} vs uninterrupted {}", reference[2]);
+    // The checkpoint is a loadable model package.
+    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
+    gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
