@@ -30,7 +30,10 @@ fn toy_dir() -> PathBuf {
                 "pose": [1, 0, 0, x, 0, 1, 0, y, 0, 0, 1, 0.0, 0, 0, 0, 1], "height": 1.5})
         })
         .collect();
-    let dir = std::env::temp_dir().join(format!("vln-metrics-toy-{}", std::process::id()));
+    // One folder per call: tests run in parallel and must not read a file another is writing.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    let dir = std::env::temp_dir().join(format!("vln-metrics-toy-{}-{n}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("toy_connectivity.json"), serde_json::to_string(&items).unwrap()).unwrap();
     dir

@@ -489,7 +489,10 @@ pub fn zero_id_tokenizer() -> Result<InstructionTokenizer> {
     let json = r#"{"version":"1.0","truncation":null,"padding":null,"added_tokens":[],"normalizer":null,
 "pre_tokenizer":{"type":"Whitespace"},"post_processor":null,"decoder":null,
 "model":{"type":"WordLevel","vocab":{"[UNK]":0},"unk_token":"[UNK]"}}"#;
-    let p = std::env::temp_dir().join(format!("vln-train-zero-tokenizer-{}.json", std::process::id()));
+    // A file per call: concurrent callers must not read a file another one is removing.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    let p = std::env::temp_dir().join(format!("vln-train-zero-tokenizer-{}-{n}.json", std::process::id()));
     std::fs::write(&p, json).map_err(|e| io_err(&p, e))?;
     let t = InstructionTokenizer::from_file(&p);
     let _ = std::fs::remove_file(&p);
