@@ -5,7 +5,10 @@ use common::{dart_vln, tmp};
 
 #[test]
 fn verify_names_missing_and_altered_files() {
-    let data = vln_data::DataDir::locate(None).expect("benchmark data is required").root().to_path_buf();
+    let data = vln_data::DataDir::locate(None)
+        .expect("benchmark data is required")
+        .root()
+        .to_path_buf();
     let (ok, out, err) = dart_vln(&["data", "verify", data.to_str().unwrap()]);
     assert!(ok && out.contains("all 192 files match"), "{out}\n{err}");
     // A mirror of symlinks with one file gone and one changed.
@@ -25,10 +28,20 @@ fn verify_names_missing_and_altered_files() {
     std::fs::write(d.join("REVERIE/objpos.json"), b"{}").unwrap();
     let (ok, _, err) = dart_vln(&["data", "verify", d.to_str().unwrap()]);
     assert!(!ok, "must fail");
-    assert!(err.contains("missing: R2R/R2R_val_seen.json") && err.contains("altered: REVERIE/objpos.json"), "{err}");
+    assert!(
+        err.contains("missing: R2R/R2R_val_seen.json")
+            && err.contains("altered: REVERIE/objpos.json"),
+        "{err}"
+    );
     assert!(err.contains("1 missing and 1 altered of 192"), "{err}");
     let bad = d.join("bad.sums");
     std::fs::write(&bad, "nothex  a.json\n").unwrap();
-    let (ok, _, err) = dart_vln(&["data", "verify", d.to_str().unwrap(), "--manifest", bad.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln(&[
+        "data",
+        "verify",
+        d.to_str().unwrap(),
+        "--manifest",
+        bad.to_str().unwrap(),
+    ]);
     assert!(!ok && err.contains("bad.sums: line 1"), "{err}");
 }

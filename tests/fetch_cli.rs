@@ -15,7 +15,10 @@ fn shared_data() -> PathBuf {
 }
 
 fn sha(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// A one-request-per-connection HTTP/1.1 file server over `root` (GET with optional
@@ -43,7 +46,12 @@ fn serve(root: PathBuf) -> (String, Arc<Mutex<Vec<String>>>) {
                     range = v.trim().trim_end_matches('-').parse().ok();
                 }
             }
-            let path = first.split_whitespace().nth(1).unwrap_or("/").trim_start_matches('/').to_string();
+            let path = first
+                .split_whitespace()
+                .nth(1)
+                .unwrap_or("/")
+                .trim_start_matches('/')
+                .to_string();
             log2.lock().unwrap().push(format!("{path} range={range:?}"));
             let resp = match std::fs::read(root.join(&path)) {
                 Err(_) => b"HTTP/1.1 404 Not Found\r\nContent-Length: 0\r\nConnection: close\r\n\r\n".to_vec(),
@@ -69,13 +77,25 @@ fn serve(root: PathBuf) -> (String, Arc<Mutex<Vec<String>>>) {
 }
 
 fn manifest(dir: &Path, files: &[&str]) -> PathBuf {
-    let text: String = files.iter().map(|f| format!("{}  ./{f}\n", sha(&std::fs::read(shared_data().join(f)).unwrap()))).collect();
+    let text: String = files
+        .iter()
+        .map(|f| {
+            format!(
+                "{}  ./{f}\n",
+                sha(&std::fs::read(shared_data().join(f)).unwrap())
+            )
+        })
+        .collect();
     let p = dir.join("SUBSET.sha256");
     std::fs::write(&p, text).unwrap();
     p
 }
 
-const FILES: [&str; 3] = ["R2R/R2R_val_seen.json", "connectivity/scans.txt", "connectivity/8194nk5LbLH_connectivity.json"];
+const FILES: [&str; 3] = [
+    "R2R/R2R_val_seen.json",
+    "connectivity/scans.txt",
+    "connectivity/8194nk5LbLH_connectivity.json",
+];
 
 #[test]
 fn fetch_from_http_mirror_resumes_partial_and_skips_present() {
@@ -90,17 +110,45 @@ fn fetch_from_http_mirror_resumes_partial_and_skips_present() {
     std::fs::write(dest.join("R2R/R2R_val_seen.json.part"), &full[..1000]).unwrap();
     std::fs::copy(shared_data().join(FILES[1]), dest.join(FILES[1])).unwrap();
 
-    let (ok, out, err) = dart_vln(&["data", "fetch", "--dest", dest.to_str().unwrap(), "--mirror", &base, "--manifest", m.to_str().unwrap()]);
+    let (ok, out, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest.to_str().unwrap(),
+        "--mirror",
+        &base,
+        "--manifest",
+        m.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
-    assert!(out.contains("2 fetched (1 resumed), 1 already present"), "{out}");
+    assert!(
+        out.contains("2 fetched (1 resumed), 1 already present"),
+        "{out}"
+    );
     let seen = log.lock().unwrap().clone();
-    assert!(seen.contains(&"R2R/R2R_val_seen.json range=Some(1000)".to_string()), "{seen:?}");
-    assert!(!seen.iter().any(|s| s.starts_with("connectivity/scans.txt")), "present file re-downloaded: {seen:?}");
+    assert!(
+        seen.contains(&"R2R/R2R_val_seen.json range=Some(1000)".to_string()),
+        "{seen:?}"
+    );
+    assert!(
+        !seen.iter().any(|s| s.starts_with("connectivity/scans.txt")),
+        "present file re-downloaded: {seen:?}"
+    );
     for f in FILES {
-        assert_eq!(std::fs::read(dest.join(f)).unwrap(), std::fs::read(shared_data().join(f)).unwrap(), "{f}");
+        assert_eq!(
+            std::fs::read(dest.join(f)).unwrap(),
+            std::fs::read(shared_data().join(f)).unwrap(),
+            "{f}"
+        );
     }
     assert!(!dest.join("R2R/R2R_val_seen.json.part").exists());
-    let (ok, out, err) = dart_vln(&["data", "verify", dest.to_str().unwrap(), "--manifest", m.to_str().unwrap()]);
+    let (ok, out, err) = dart_vln(&[
+        "data",
+        "verify",
+        dest.to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+    ]);
     assert!(ok && out.contains("all 3 files match"), "{out}{err}");
 }
 
@@ -109,7 +157,16 @@ fn fetch_from_local_folder_and_refuse_altered_mirror_file() {
     let dir = tmp("fetch-local");
     let m = manifest(&dir, &FILES);
     let dest = dir.join("data");
-    let (ok, out, err) = dart_vln(&["data", "fetch", "--dest", dest.to_str().unwrap(), "--mirror", shared_data().to_str().unwrap(), "--manifest", m.to_str().unwrap()]);
+    let (ok, out, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest.to_str().unwrap(),
+        "--mirror",
+        shared_data().to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     assert!(out.contains("3 fetched (0 resumed)"), "{out}");
 
@@ -124,13 +181,34 @@ fn fetch_from_local_folder_and_refuse_altered_mirror_file() {
     std::fs::write(mirror.join(FILES[2]), text).unwrap();
     let (base, _) = serve(mirror);
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&["data", "fetch", "--dest", dest2.to_str().unwrap(), "--mirror", &base, "--manifest", m.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest2.to_str().unwrap(),
+        "--mirror",
+        &base,
+        "--manifest",
+        m.to_str().unwrap(),
+    ]);
     assert!(!ok);
-    assert!(err.contains("8194nk5LbLH_connectivity.json: checksum mismatch"), "{err}");
+    assert!(
+        err.contains("8194nk5LbLH_connectivity.json: checksum mismatch"),
+        "{err}"
+    );
     assert!(!dest2.join(FILES[2]).exists() && !dest2.join(format!("{}.part", FILES[2])).exists());
     assert!(dest2.join(FILES[0]).is_file() && dest2.join(FILES[1]).is_file());
     // A file the mirror lacks is named too.
-    let (ok, _, err) = dart_vln(&["data", "fetch", "--dest", dest2.to_str().unwrap(), "--mirror", dir.join("nowhere").to_str().unwrap(), "--manifest", m.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest2.to_str().unwrap(),
+        "--mirror",
+        dir.join("nowhere").to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+    ]);
     assert!(!ok && err.contains("not in mirror"), "{err}");
 }
 
@@ -147,13 +225,20 @@ fn fetch_merges_per_viewpoint_files_into_bboxes_json() {
     let up = dir.join("upstream/BBox");
     std::fs::create_dir_all(&up).unwrap();
     for (k, v) in &all {
-        std::fs::write(up.join(format!("{k}.json")), serde_json::to_string_pretty(v).unwrap()).unwrap();
+        std::fs::write(
+            up.join(format!("{k}.json")),
+            serde_json::to_string_pretty(v).unwrap(),
+        )
+        .unwrap();
     }
     let (up_base, up_log) = serve(dir.join("upstream"));
     let (data_base, _) = serve(shared_data());
     let sources = dir.join("SOURCES");
     std::fs::write(&sources, format!("connectivity/\t{data_base}connectivity/\nREVERIE/BBoxes.json\tmerge:{up_base}BBox/\tper viewpoint\n")).unwrap();
-    let conn: Vec<String> = std::fs::read_dir(shared_data().join("connectivity")).unwrap().map(|e| format!("connectivity/{}", e.unwrap().file_name().to_string_lossy())).collect();
+    let conn: Vec<String> = std::fs::read_dir(shared_data().join("connectivity"))
+        .unwrap()
+        .map(|e| format!("connectivity/{}", e.unwrap().file_name().to_string_lossy()))
+        .collect();
     let mut files = vec!["REVERIE/BBoxes.json".to_string()];
     files.extend(conn);
     let m = manifest(&dir, &files.iter().map(String::as_str).collect::<Vec<_>>());
@@ -163,24 +248,63 @@ fn fetch_merges_per_viewpoint_files_into_bboxes_json() {
     std::fs::create_dir_all(&staged).unwrap();
     let first: Vec<&String> = all.keys().take(50).collect();
     for k in &first {
-        std::fs::copy(up.join(format!("{k}.json")), staged.join(format!("{k}.json"))).unwrap();
+        std::fs::copy(
+            up.join(format!("{k}.json")),
+            staged.join(format!("{k}.json")),
+        )
+        .unwrap();
     }
-    let (ok, out, err) = dart_vln(&["data", "fetch", "--dest", dest.to_str().unwrap(), "--sources", sources.to_str().unwrap(), "--manifest", m.to_str().unwrap(), "-q"]);
+    let (ok, out, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest.to_str().unwrap(),
+        "--sources",
+        sources.to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+        "-q",
+    ]);
     assert!(ok, "{err}");
     assert!(out.contains(&format!("{} fetched", files.len())), "{out}");
-    assert!(std::fs::read(dest.join("REVERIE/BBoxes.json")).unwrap() == real, "merge differs from the shared BBoxes.json");
+    assert!(
+        std::fs::read(dest.join("REVERIE/BBoxes.json")).unwrap() == real,
+        "merge differs from the shared BBoxes.json"
+    );
     assert!(!staged.exists(), "staging folder removed after the merge");
     let seen = up_log.lock().unwrap().clone();
-    assert_eq!(seen.len(), all.len() - first.len(), "one request per viewpoint not yet staged");
-    assert!(!seen.iter().any(|s| s.starts_with(&format!("BBox/{}.json", first[0]))), "staged file re-downloaded");
+    assert_eq!(
+        seen.len(),
+        all.len() - first.len(),
+        "one request per viewpoint not yet staged"
+    );
+    assert!(
+        !seen
+            .iter()
+            .any(|s| s.starts_with(&format!("BBox/{}.json", first[0]))),
+        "staged file re-downloaded"
+    );
 
     // A viewpoint file missing upstream: named, and no BBoxes.json is written.
     let gone = all.keys().nth(777).unwrap();
     std::fs::remove_file(up.join(format!("{gone}.json"))).unwrap();
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&["data", "fetch", "--dest", dest2.to_str().unwrap(), "--sources", sources.to_str().unwrap(), "--manifest", m.to_str().unwrap(), "-q"]);
+    let (ok, _, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest2.to_str().unwrap(),
+        "--sources",
+        sources.to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+        "-q",
+    ]);
     assert!(!ok);
-    assert!(err.contains(&format!("REVERIE/BBoxes.json ({gone}.json): HTTP 404")), "{err}");
+    assert!(
+        err.contains(&format!("REVERIE/BBoxes.json ({gone}.json): HTTP 404")),
+        "{err}"
+    );
     assert!(!dest2.join("REVERIE/BBoxes.json").exists());
 }
 
@@ -198,13 +322,23 @@ fn fetch_extracts_a_file_from_a_zip_archive() {
     let write_zip = |path: &Path, members: &[(&str, &[u8])]| {
         let mut z = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
         for (name, bytes) in members {
-            z.start_file(*name, zip::write::SimpleFileOptions::default()).unwrap();
+            z.start_file(*name, zip::write::SimpleFileOptions::default())
+                .unwrap();
             z.write_all(bytes).unwrap();
         }
         z.finish().unwrap();
     };
-    write_zip(&up.join("data.zip"), &[("data/README.txt", b"episodes"), ("data/REVERIE_train.json", &real)]);
-    write_zip(&up.join("other.zip"), &[("data/README.txt", b"nothing here")]);
+    write_zip(
+        &up.join("data.zip"),
+        &[
+            ("data/README.txt", b"episodes"),
+            ("data/REVERIE_train.json", &real),
+        ],
+    );
+    write_zip(
+        &up.join("other.zip"),
+        &[("data/README.txt", b"nothing here")],
+    );
     let (base, log) = serve(up.clone());
     let m = manifest(&dir, &[rel]);
     let sources = dir.join("SOURCES");
@@ -213,17 +347,53 @@ fn fetch_extracts_a_file_from_a_zip_archive() {
     std::fs::create_dir_all(dest.join("REVERIE")).unwrap();
     let archive = std::fs::read(up.join("data.zip")).unwrap();
     std::fs::write(dest.join(format!("{rel}.zip.part")), &archive[..1000]).unwrap();
-    let (ok, out, err) = dart_vln(&["data", "fetch", "--dest", dest.to_str().unwrap(), "--sources", sources.to_str().unwrap(), "--manifest", m.to_str().unwrap(), "-q"]);
+    let (ok, out, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest.to_str().unwrap(),
+        "--sources",
+        sources.to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+        "-q",
+    ]);
     assert!(ok, "{err}");
     assert!(out.contains("1 fetched (1 resumed)"), "{out}");
-    assert!(log.lock().unwrap().contains(&"data.zip range=Some(1000)".to_string()));
-    assert!(std::fs::read(dest.join(rel)).unwrap() == real, "extracted member differs");
-    assert!(!dest.join(format!("{rel}.zip")).exists() && !dest.join(format!("{rel}.zip.part")).exists(), "archive removed");
+    assert!(log
+        .lock()
+        .unwrap()
+        .contains(&"data.zip range=Some(1000)".to_string()));
+    assert!(
+        std::fs::read(dest.join(rel)).unwrap() == real,
+        "extracted member differs"
+    );
+    assert!(
+        !dest.join(format!("{rel}.zip")).exists() && !dest.join(format!("{rel}.zip.part")).exists(),
+        "archive removed"
+    );
 
-    std::fs::write(&sources, format!("REVERIE/\tzip:{base}other.zip\tarchive\n")).unwrap();
+    std::fs::write(
+        &sources,
+        format!("REVERIE/\tzip:{base}other.zip\tarchive\n"),
+    )
+    .unwrap();
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&["data", "fetch", "--dest", dest2.to_str().unwrap(), "--sources", sources.to_str().unwrap(), "--manifest", m.to_str().unwrap(), "-q"]);
-    assert!(!ok && err.contains("REVERIE/REVERIE_train.json: no member named REVERIE_train.json"), "{err}");
+    let (ok, _, err) = dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest2.to_str().unwrap(),
+        "--sources",
+        sources.to_str().unwrap(),
+        "--manifest",
+        m.to_str().unwrap(),
+        "-q",
+    ]);
+    assert!(
+        !ok && err.contains("REVERIE/REVERIE_train.json: no member named REVERIE_train.json"),
+        "{err}"
+    );
     assert!(!dest2.join(rel).exists());
 }
 
@@ -237,5 +407,9 @@ fn every_manifest_file_has_a_source_rule() {
     assert!(out.contains("REVERIE/BBoxes.json\tmerged per viewpoint from https://raw.githubusercontent.com/YuankaiQi/REVERIE/0fe0955705c4c998729c33f59b1a4e965ab86e27/tasks/REVERIE/data/BBox/<scan>_<vp>.json"), "{out}");
     assert!(out.contains("REVERIE/REVERIE_train.json\tfrom the archive https://raw.githubusercontent.com/YuankaiQi/REVERIE/74793fbebaa685654e7cdfea97d578d54f89a0e9/data.zip"), "{out}");
     assert!(!out.contains("mirror only"), "{out}");
-    assert_eq!(out.lines().filter(|l| l.contains("\tno rule")).count(), 0, "{out}");
+    assert_eq!(
+        out.lines().filter(|l| l.contains("\tno rule")).count(),
+        0,
+        "{out}"
+    );
 }

@@ -6,13 +6,24 @@ use std::process::Command;
 fn fixture() -> PathBuf {
     let shared = vln_data::shared_dir().expect("../shared (or DART_VLN_SHARED) is required");
     let f = shared.join("fixtures/gridmm-parity");
-    assert!(f.join("meta.json").is_file(), "missing parity fixture at {}", f.display());
+    assert!(
+        f.join("meta.json").is_file(),
+        "missing parity fixture at {}",
+        f.display()
+    );
     f
 }
 
 fn dart_vln(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_dart-vln")).args(args).output().unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    let out = Command::new(env!("CARGO_BIN_EXE_dart-vln"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -26,11 +37,23 @@ fn parity_passes_on_the_official_format_checkpoint_and_after_convert() {
     let f = fixture();
     let (ok, out, err) = dart_vln(&["parity".as_ref(), f.as_os_str()]);
     assert!(ok, "{out}\n{err}");
-    assert!(out.contains("PASS") && out.contains("fused_logits") && out.contains("[DART formula]"), "{out}");
+    assert!(
+        out.contains("PASS") && out.contains("fused_logits") && out.contains("[DART formula]"),
+        "{out}"
+    );
     let st = tmp("convert").join("tiny.safetensors");
-    let (ok, out, err) = dart_vln(&["convert".as_ref(), f.join("gridmm_tiny_best.pt").as_os_str(), st.as_os_str()]);
+    let (ok, out, err) = dart_vln(&[
+        "convert".as_ref(),
+        f.join("gridmm_tiny_best.pt").as_os_str(),
+        st.as_os_str(),
+    ]);
     assert!(ok && out.contains("wrote"), "{out}\n{err}");
-    let (ok, out, err) = dart_vln(&["parity".as_ref(), f.as_os_str(), "--weights".as_ref(), st.as_os_str()]);
+    let (ok, out, err) = dart_vln(&[
+        "parity".as_ref(),
+        f.as_os_str(),
+        "--weights".as_ref(),
+        st.as_os_str(),
+    ]);
     assert!(ok && out.contains("PASS"), "{out}\n{err}");
 }
 
@@ -43,19 +66,33 @@ fn parity_fails_when_an_upstream_output_is_off_by_more_than_the_tolerance() {
     }
     let bytes = std::fs::read(f.join("io.safetensors")).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut owned: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> =
-        st.tensors().into_iter().map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
-    let target = owned.iter_mut().find(|t| t.0 == "output.txt_embeds").expect("fixture has output.txt_embeds");
+    let mut owned: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    let target = owned
+        .iter_mut()
+        .find(|t| t.0 == "output.txt_embeds")
+        .expect("fixture has output.txt_embeds");
     let x = f32::from_le_bytes(target.3[0..4].try_into().unwrap()) + 1e-3;
     target.3[0..4].copy_from_slice(&x.to_le_bytes());
     let views: Vec<(String, safetensors::tensor::TensorView)> = owned
         .iter()
-        .map(|(n, dt, sh, data)| (n.clone(), safetensors::tensor::TensorView::new(*dt, sh.clone(), data).unwrap()))
+        .map(|(n, dt, sh, data)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*dt, sh.clone(), data).unwrap(),
+            )
+        })
         .collect();
     safetensors::serialize_to_file(views, None, &d.join("io.safetensors")).unwrap();
     let (ok, out, err) = dart_vln(&["parity".as_ref(), d.as_os_str()]);
     assert!(!ok, "a 1e-3 difference must fail: {out}");
-    assert!(out.contains("FAIL") && err.contains("parity failed"), "{out}\n{err}");
+    assert!(
+        out.contains("FAIL") && err.contains("parity failed"),
+        "{out}\n{err}"
+    );
 }
 
 #[test]
@@ -67,5 +104,8 @@ fn convert_refuses_a_non_checkpoint_with_a_clear_message() {
     let (ok, _, err) = dart_vln(&["convert".as_ref(), p.as_os_str(), out.as_os_str()]);
     assert!(!ok && err.contains("notes.pt"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
-    assert!(!out.exists() && !out.with_extension("safetensors.tmp").exists(), "no partial output is left behind");
+    assert!(
+        !out.exists() && !out.with_extension("safetensors.tmp").exists(),
+        "no partial output is left behind"
+    );
 }

@@ -9,21 +9,53 @@ use std::path::Path;
 /// Evaluates the shipped model of `task` on its card's slice (the command, without
 /// --model: eval finds the shipped model itself) and returns (card, scores).
 fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../models/{task}-semantic-small"));
-    let card: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap_or_else(|e| panic!("{}: {e}", dir.display()))).unwrap();
+    let dir =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../models/{task}-semantic-small"));
+    let card: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.join("card.json")).unwrap_or_else(|e| panic!("{}: {e}", dir.display())),
+    )
+    .unwrap();
     let slice = card["ci_slice"]["episodes"].as_u64().unwrap().to_string();
     let out = tmp(&format!("shipped-{task}")).join("slice.json");
-    let (ok, _, err) = dart_vln(&["eval", "--task", task, "--split", "val_unseen", "--variant", "baseline", "--limit", &slice, "--out", out.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln(&[
+        "eval",
+        "--task",
+        task,
+        "--split",
+        "val_unseen",
+        "--variant",
+        "baseline",
+        "--limit",
+        &slice,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
-    let (ok, js, err) = dart_vln(&["score", "--task", task, "--split", "val_unseen", "--allow-partial", "--json", out.to_str().unwrap()]);
+    let (ok, js, err) = dart_vln(&[
+        "score",
+        "--task",
+        task,
+        "--split",
+        "val_unseen",
+        "--allow-partial",
+        "--json",
+        out.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     (card, serde_json::from_str(js.trim()).unwrap())
 }
 
 fn within_5(card: &serde_json::Value, scores: &serde_json::Value, card_key: &str, score_key: &str) {
-    let want = card["ci_slice"][card_key].as_f64().unwrap_or_else(|| panic!("card has no ci_slice.{card_key}"));
-    let got = scores[score_key].as_f64().unwrap_or_else(|| panic!("score has no {score_key}: {scores}"));
-    assert!(got >= want - 5.0, "slice {score_key} {got:.2} fell more than 5 points below the card's {want:.2}");
+    let want = card["ci_slice"][card_key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("card has no ci_slice.{card_key}"));
+    let got = scores[score_key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("score has no {score_key}: {scores}"));
+    assert!(
+        got >= want - 5.0,
+        "slice {score_key} {got:.2} fell more than 5 points below the card's {want:.2}"
+    );
 }
 
 #[test]

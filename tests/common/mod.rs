@@ -24,7 +24,11 @@ pub fn dart_vln_env(args: &[&str], env: &[(&str, &str)]) -> (bool, String, Strin
         c.env(k, v);
     }
     let out = c.output().unwrap();
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 /// Writes a navigator folder with random tiny weights and synthetic observations.

@@ -19,18 +19,30 @@ use vln_data::{DataDir, Task};
 use vln_observe::ObservationSource;
 
 fn main() -> anyhow::Result<()> {
-    let n: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(300);
+    let n: usize = std::env::args()
+        .nth(1)
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(300);
     let data = DataDir::locate(None)?;
     let eps = vln_tasks::load_split(&data, Task::R2r, "val_unseen")?;
     let scans = vln_scans::ScanSet::new(data.connectivity_dir());
-    let obs = vln_semantic::SemanticFeatures::open(&vln_data::cache_dir().join("semantic-features.safetensors"))?;
+    let obs = vln_semantic::SemanticFeatures::open(
+        &vln_data::cache_dir().join("semantic-features.safetensors"),
+    )?;
     let cfg = DartConfig::for_variant(Variant::DecayOnly);
     let name_dim = vln_semantic::MINILM_DIM;
-    let (mut readouts, mut kept, mut multi, mut one_object, mut slots_in_multi) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    let (mut readouts, mut kept, mut multi, mut one_object, mut slots_in_multi) =
+        (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut changes: Vec<f64> = Vec::new();
     for ep in eps.iter().step_by((eps.len() / n.max(1)).max(1)).take(n) {
         let scan = scans.get(&ep.scan)?;
-        let (mut feats, mut xys, mut valid, mut born): (Vec<Vec<f32>>, Vec<[f32; 2]>, Vec<bool>, Vec<u32>) = Default::default();
+        let (mut feats, mut xys, mut valid, mut born): (
+            Vec<Vec<f32>>,
+            Vec<[f32; 2]>,
+            Vec<bool>,
+            Vec<u32>,
+        ) = Default::default();
         let mut extent = vln_nav::env::Extent::default();
         for (t, vp) in ep.path.iter().enumerate() {
             let o = obs.observe(&ep.scan, vp)?;
@@ -56,15 +68,26 @@ fn main() -> anyhow::Result<()> {
             for members in by_cell.values().filter(|m| m.len() >= 2) {
                 multi += 1;
                 slots_in_multi += members.len();
-                let names: HashSet<Vec<u32>> = members.iter().map(|&i| feats[i][..name_dim].iter().map(|x| x.to_bits()).collect()).collect();
+                let names: HashSet<Vec<u32>> = members
+                    .iter()
+                    .map(|&i| feats[i][..name_dim].iter().map(|x| x.to_bits()).collect())
+                    .collect();
                 one_object += (names.len() == 1) as usize;
-                let w: Vec<f64> = members.iter().map(|&i| memory_weight(t as u32 - born[i], 1, 1.0, &cfg) as f64).collect();
+                let w: Vec<f64> = members
+                    .iter()
+                    .map(|&i| memory_weight(t as u32 - born[i], 1, 1.0, &cfg) as f64)
+                    .collect();
                 let z: f64 = w.iter().sum();
                 let d = feats[members[0]].len();
                 let (mut num, mut den) = (0f64, 0f64);
                 for k in 0..d {
-                    let mean: f64 = members.iter().map(|&i| feats[i][k] as f64).sum::<f64>() / members.len() as f64;
-                    let dec: f64 = members.iter().zip(&w).map(|(&i, wi)| wi / z * feats[i][k] as f64).sum();
+                    let mean: f64 = members.iter().map(|&i| feats[i][k] as f64).sum::<f64>()
+                        / members.len() as f64;
+                    let dec: f64 = members
+                        .iter()
+                        .zip(&w)
+                        .map(|(&i, wi)| wi / z * feats[i][k] as f64)
+                        .sum();
                     num += (dec - mean).powi(2);
                     den += mean.powi(2);
                 }
@@ -73,10 +96,25 @@ fn main() -> anyhow::Result<()> {
         }
     }
     changes.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    let q = |f: f64| changes.get(((changes.len() as f64 - 1.0) * f).round() as usize).copied().unwrap_or(0.0);
-    println!("episodes {n}, readouts {readouts}, kept cells {kept} ({:.1} per readout)", kept as f64 / readouts.max(1) as f64);
-    println!("cells with >= 2 slots: {multi} ({:.1} % of kept cells, {:.1} slots each)", 100.0 * multi as f64 / kept.max(1) as f64, slots_in_multi as f64 / multi.max(1) as f64);
-    println!("  of these, holding copies of one object only: {:.1} %", 100.0 * one_object as f64 / multi.max(1) as f64);
+    let q = |f: f64| {
+        changes
+            .get(((changes.len() as f64 - 1.0) * f).round() as usize)
+            .copied()
+            .unwrap_or(0.0)
+    };
+    println!(
+        "episodes {n}, readouts {readouts}, kept cells {kept} ({:.1} per readout)",
+        kept as f64 / readouts.max(1) as f64
+    );
+    println!(
+        "cells with >= 2 slots: {multi} ({:.1} % of kept cells, {:.1} slots each)",
+        100.0 * multi as f64 / kept.max(1) as f64,
+        slots_in_multi as f64 / multi.max(1) as f64
+    );
+    println!(
+        "  of these, holding copies of one object only: {:.1} %",
+        100.0 * one_object as f64 / multi.max(1) as f64
+    );
     println!("  relative change of the cell feature, decay vs uniform: median {:.4}, p90 {:.4}, max {:.4}", q(0.5), q(0.9), q(1.0));
     Ok(())
 }

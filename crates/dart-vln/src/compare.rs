@@ -3,6 +3,7 @@
 
 use crate::dart_args::DartArgs;
 use crate::eval::leaderboard_json;
+use crate::eval::Shard;
 use crate::score::write_atomic;
 use crate::Ctx;
 use anyhow::{bail, Context};
@@ -15,7 +16,6 @@ use vln_data::Task;
 use vln_metrics::bootstrap::{self, Delta, Statistic};
 use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
 use vln_nav::EpisodeResult;
-use crate::eval::Shard;
 
 #[derive(clap::Args)]
 pub struct CompareArgs {
@@ -27,7 +27,11 @@ pub struct CompareArgs {
     pub split: String,
     /// Variants to run (comma-separated); the first is the reference of the deltas unless
     /// `baseline` is among them.
-    #[arg(long, value_delimiter = ',', default_value = "baseline,update-only,decay-only,full-mode,decay+anti-loop")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "baseline,update-only,decay-only,full-mode,decay+anti-loop"
+    )]
     pub variants: Vec<Variant>,
     #[command(flatten)]
     pub m: crate::eval::ModelArgs,
@@ -64,7 +68,9 @@ pub fn default_model(task: Task) -> PathBuf {
     if here.is_dir() {
         return here;
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models")
+        .join(name)
 }
 
 #[derive(Serialize, serde::Deserialize)]
@@ -119,8 +125,12 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
     }
     let model_dir = a.m.model_dir(a.task);
     let session = a.m.session(ctx, a.task, &a.split, a.limit, a.shard)?;
-    let out_dir = a.out.clone().unwrap_or_else(|| PathBuf::from("results").join(format!("{}-{}", a.task, a.split)));
-    std::fs::create_dir_all(&out_dir).with_context(|| format!("cannot create {}", out_dir.display()))?;
+    let out_dir = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(format!("{}-{}", a.task, a.split)));
+    std::fs::create_dir_all(&out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
 
     // Text is encoded once and shared, so variants are compared on the model loop alone.
     let t_text = Instant::now();
@@ -132,10 +142,17 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         let nav = session.navigator(a.dart.config(v)?);
         let t0 = Instant::now();
         let journal = out_dir.join(format!("{v}.jsonl"));
-        let resumed = std::fs::read_to_string(&journal).map(|t| t.lines().filter(|l| !l.trim().is_empty()).count()).unwrap_or(0);
+        let resumed = std::fs::read_to_string(&journal)
+            .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count())
+            .unwrap_or(0);
         let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet, Some(&journal))?;
         let runtime = t0.elapsed().as_secs_f64();
-        runs.push(VariantRun { variant: v, results, runtime_s: runtime, resumed: resumed.min(session.episodes.len()) });
+        runs.push(VariantRun {
+            variant: v,
+            results,
+            runtime_s: runtime,
+            resumed: resumed.min(session.episodes.len()),
+        });
     }
     let meta = RunMeta {
         task: a.task,
@@ -148,7 +165,14 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         shard: a.shard.map(|s| s.to_string()),
     };
     let full = a.limit.is_none() && a.shard.is_none();
-    let (summary, tables) = finish(&meta, &session.episodes, &session.scans, &runs, &out_dir, !full)?;
+    let (summary, tables) = finish(
+        &meta,
+        &session.episodes,
+        &session.scans,
+        &runs,
+        &out_dir,
+        !full,
+    )?;
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
@@ -156,7 +180,12 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
     }
     if a.profile {
         for r in &summary.variants {
-            let cells: Vec<String> = r.ms_per_step.iter().enumerate().map(|(k, ms)| format!("t{k}: {ms:.1}")).collect();
+            let cells: Vec<String> = r
+                .ms_per_step
+                .iter()
+                .enumerate()
+                .map(|(k, ms)| format!("t{k}: {ms:.1}"))
+                .collect();
             eprintln!("{} ms/step: {}", r.variant, cells.join("  "));
         }
     }
@@ -187,21 +216,68 @@ pub struct RunMeta {
 /// Scores every variant, bootstraps the deltas and writes the results folder (trajectories,
 /// summary.json, tables.md, per_episode.csv). Shared by `compare` and `merge`, so a merged run
 /// is computed exactly as a single one.
-pub fn finish(meta: &RunMeta, episodes: &[vln_tasks::Episode], scans: &vln_scans::ScanSet, runs: &[VariantRun], out_dir: &Path, partial: bool) -> anyhow::Result<(CompareSummary, String)> {
+pub fn finish(
+    meta: &RunMeta,
+    episodes: &[vln_tasks::Episode],
+    scans: &vln_scans::ScanSet,
+    runs: &[VariantRun],
+    out_dir: &Path,
+    partial: bool,
+) -> anyhow::Result<(CompareSummary, String)> {
     let mut scored = Vec::new();
     for run in runs {
         let v = run.variant;
-        write_atomic(&out_dir.join(format!("{v}.json")), &serde_json::to_vec(&leaderboard_json(&run.results))?)?;
-        let trajs: Vec<Trajectory> = run.results.iter().map(|r| Trajectory { instr_id: r.instr_id.clone(), path: r.path.clone(), pred_obj_id: r.pred_obj_id.clone() }).collect();
-        let ev = vln_metrics::score(meta.task, episodes, &trajs, scans, &format!("{v}"), &ScoreOptions { allow_partial: partial })?;
-        tracing::info!("{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s", ev.summary.sr, ev.summary.spl, ev.summary.tl, run.runtime_s);
+        write_atomic(
+            &out_dir.join(format!("{v}.json")),
+            &serde_json::to_vec(&leaderboard_json(&run.results))?,
+        )?;
+        let trajs: Vec<Trajectory> = run
+            .results
+            .iter()
+            .map(|r| Trajectory {
+                instr_id: r.instr_id.clone(),
+                path: r.path.clone(),
+                pred_obj_id: r.pred_obj_id.clone(),
+            })
+            .collect();
+        let ev = vln_metrics::score(
+            meta.task,
+            episodes,
+            &trajs,
+            scans,
+            &format!("{v}"),
+            &ScoreOptions {
+                allow_partial: partial,
+            },
+        )?;
+        tracing::info!(
+            "{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s",
+            ev.summary.sr,
+            ev.summary.spl,
+            ev.summary.tl,
+            run.runtime_s
+        );
         scored.push(ev);
     }
-    let reference = runs.iter().position(|r| r.variant == Variant::Baseline).unwrap_or(0);
+    let reference = runs
+        .iter()
+        .position(|r| r.variant == Variant::Baseline)
+        .unwrap_or(0);
     let stats = stats_for(meta.task);
     let mut reports = Vec::new();
     for (k, (run, ev)) in runs.iter().zip(&scored).enumerate() {
-        let deltas = if k == reference { Vec::new() } else { bootstrap::paired_bootstrap(&scored[reference].per_episode, &ev.per_episode, &stats, meta.resamples, meta.seed).map_err(anyhow::Error::msg)? };
+        let deltas = if k == reference {
+            Vec::new()
+        } else {
+            bootstrap::paired_bootstrap(
+                &scored[reference].per_episode,
+                &ev.per_episode,
+                &stats,
+                meta.resamples,
+                meta.seed,
+            )
+            .map_err(anyhow::Error::msg)?
+        };
         let mut per_step: Vec<(f64, usize)> = Vec::new();
         for r in &run.results {
             for (i, s) in r.step_seconds.iter().enumerate() {
@@ -237,16 +313,29 @@ pub fn finish(meta: &RunMeta, episodes: &[vln_tasks::Episode], scans: &vln_scans
     };
     let summaries: Vec<&Summary> = scored.iter().map(|e| &e.summary).collect();
     let tables = tables_md(&summary, &summaries);
-    write_atomic(&out_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    write_atomic(
+        &out_dir.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )?;
     write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;
-    let rows: Vec<(String, &[EpisodeScore])> = runs.iter().zip(&scored).map(|(r, e)| (r.variant.to_string(), e.per_episode.as_slice())).collect();
-    write_atomic(&out_dir.join("per_episode.csv"), per_episode_csv(&rows).as_bytes())?;
+    let rows: Vec<(String, &[EpisodeScore])> = runs
+        .iter()
+        .zip(&scored)
+        .map(|(r, e)| (r.variant.to_string(), e.per_episode.as_slice()))
+        .collect();
+    write_atomic(
+        &out_dir.join("per_episode.csv"),
+        per_episode_csv(&rows).as_bytes(),
+    )?;
     Ok((summary, tables))
 }
 
 fn runtime_cell(r: &VariantReport) -> String {
     if r.resumed_episodes > 0 {
-        format!("{:.1} (resumed {} episodes)", r.runtime_s, r.resumed_episodes)
+        format!(
+            "{:.1} (resumed {} episodes)",
+            r.runtime_s, r.resumed_episodes
+        )
     } else {
         format!("{:.1}", r.runtime_s)
     }
@@ -255,29 +344,81 @@ fn runtime_cell(r: &VariantReport) -> String {
 fn delta_cell(r: &VariantReport, metric: &str) -> String {
     match r.deltas.iter().find(|d| d.metric == metric) {
         None => String::new(),
-        Some(d) => format!(" ({:+.2} [{:+.2}, {:+.2}]{})", d.delta, d.ci_low, d.ci_high, if d.significant { "*" } else { "" }),
+        Some(d) => format!(
+            " ({:+.2} [{:+.2}, {:+.2}]{})",
+            d.delta,
+            d.ci_low,
+            d.ci_high,
+            if d.significant { "*" } else { "" }
+        ),
     }
 }
 
 fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
     let mut t = String::new();
-    let _ = writeln!(t, "# {} {} — {} episodes\n", s.task.to_uppercase(), s.split, s.episodes);
-    let _ = writeln!(t, "Observations: {}. Model: {}. Text encoding (shared): {:.1} s.", s.observations, s.model, s.text_encoding_s);
-    let _ = writeln!(t, "Δ vs {} with 95% paired-bootstrap CI ({} resamples, seed {}); * = CI excludes 0.\n", s.reference, s.bootstrap["resamples"], s.bootstrap["seed"]);
+    let _ = writeln!(
+        t,
+        "# {} {} — {} episodes\n",
+        s.task.to_uppercase(),
+        s.split,
+        s.episodes
+    );
+    let _ = writeln!(
+        t,
+        "Observations: {}. Model: {}. Text encoding (shared): {:.1} s.",
+        s.observations, s.model, s.text_encoding_s
+    );
+    let _ = writeln!(
+        t,
+        "Δ vs {} with 95% paired-bootstrap CI ({} resamples, seed {}); * = CI excludes 0.\n",
+        s.reference, s.bootstrap["resamples"], s.bootstrap["seed"]
+    );
     let is_r2r = s.task == "r2r";
     if is_r2r {
         let _ = writeln!(t, "## Table I — R2R\n\n| variant | TL | NE | SR | SPL | runtime (s) |\n|---|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
-            let _ = writeln!(t, "| {} | {:.2}{} | {:.2}{} | {:.2}{} | {:.2}{} | {} |", r.variant, m.tl, delta_cell(r, "TL"), m.ne, delta_cell(r, "NE"), m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), runtime_cell(r));
+            let _ = writeln!(
+                t,
+                "| {} | {:.2}{} | {:.2}{} | {:.2}{} | {:.2}{} | {} |",
+                r.variant,
+                m.tl,
+                delta_cell(r, "TL"),
+                m.ne,
+                delta_cell(r, "NE"),
+                m.sr,
+                delta_cell(r, "SR"),
+                m.spl,
+                delta_cell(r, "SPL"),
+                runtime_cell(r)
+            );
         }
         let _ = writeln!(t, "\n## Table I (extended)\n\n| variant | OSR | nDTW | SDTW | CLS |\n|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
-            let _ = writeln!(t, "| {} | {:.2} | {:.2} | {:.2} | {:.2} |", r.variant, m.osr, m.ndtw, m.sdtw, m.cls);
+            let _ = writeln!(
+                t,
+                "| {} | {:.2} | {:.2} | {:.2} | {:.2} |",
+                r.variant, m.osr, m.ndtw, m.sdtw, m.cls
+            );
         }
     } else {
         let _ = writeln!(t, "## Table II — REVERIE\n\n| variant | TL | OSR | SR | SPL | RGS | RGSPL | runtime (s) |\n|---|---|---|---|---|---|---|---|");
         for (r, m) in s.variants.iter().zip(sums) {
-            let _ = writeln!(t, "| {} | {:.2}{} | {:.2} | {:.2}{} | {:.2}{} | {:.2} | {:.2}{} | {} |", r.variant, m.tl, delta_cell(r, "TL"), m.osr, m.sr, delta_cell(r, "SR"), m.spl, delta_cell(r, "SPL"), m.rgs, m.rgspl, delta_cell(r, "RGSPL"), runtime_cell(r));
+            let _ = writeln!(
+                t,
+                "| {} | {:.2}{} | {:.2} | {:.2}{} | {:.2}{} | {:.2} | {:.2}{} | {} |",
+                r.variant,
+                m.tl,
+                delta_cell(r, "TL"),
+                m.osr,
+                m.sr,
+                delta_cell(r, "SR"),
+                m.spl,
+                delta_cell(r, "SPL"),
+                m.rgs,
+                m.rgspl,
+                delta_cell(r, "RGSPL"),
+                runtime_cell(r)
+            );
         }
     }
     let _ = writeln!(t, "\n## Table III — behaviour\n\n| variant | backtrack rate (%) | avg steps | avg TL | anti-loop triggers | backtrack penalties | revisit penalties | actions changed |\n|---|---|---|---|---|---|---|---|");
@@ -286,7 +427,15 @@ fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
         let _ = writeln!(
             t,
             "| {} | {:.2}{} | {:.2} | {:.2} | {} | {} | {} | {} |",
-            r.variant, m.backtrack_rate, delta_cell(r, "backtrack_rate"), m.steps, m.tl, c.anti_loop_trigger_count, c.backtrack_penalty_count, c.revisit_penalty_count, c.action_changed_count
+            r.variant,
+            m.backtrack_rate,
+            delta_cell(r, "backtrack_rate"),
+            m.steps,
+            m.tl,
+            c.anti_loop_trigger_count,
+            c.backtrack_penalty_count,
+            c.revisit_penalty_count,
+            c.action_changed_count
         );
     }
     t

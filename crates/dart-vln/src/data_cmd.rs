@@ -85,16 +85,25 @@ pub fn canonical_source(rules: &str, rel: &str) -> Result<Canonical, String> {
 /// per-viewpoint merge), or `Err(reason)` when the file exists upstream only in another form.
 pub fn canonical_url(rules: &str, rel: &str) -> Result<String, String> {
     let mut best: Option<(&str, &str, &str)> = None;
-    for line in rules.lines().filter(|l| !l.trim().is_empty() && !l.starts_with('#')) {
+    for line in rules
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !l.starts_with('#'))
+    {
         let mut f = line.split('\t');
-        let (Some(prefix), Some(base)) = (f.next(), f.next()) else { continue };
+        let (Some(prefix), Some(base)) = (f.next(), f.next()) else {
+            continue;
+        };
         if rel.starts_with(prefix) && best.is_none_or(|(p, _, _)| prefix.len() > p.len()) {
             best = Some((prefix, base.trim(), f.next().unwrap_or("").trim()));
         }
     }
     match best {
-        Some((_, "-", why)) => Err(format!("no single-file canonical source ({why}); fetch it with --mirror")),
-        Some((_, base, _)) if base.starts_with("merge:") || base.starts_with("zip:") => Ok(base.to_string()),
+        Some((_, "-", why)) => Err(format!(
+            "no single-file canonical source ({why}); fetch it with --mirror"
+        )),
+        Some((_, base, _)) if base.starts_with("merge:") || base.starts_with("zip:") => {
+            Ok(base.to_string())
+        }
         Some((prefix, base, _)) => Ok(format!("{base}{}", &rel[prefix.len()..])),
         None => Err("no rule in data/SOURCES".into()),
     }
@@ -111,7 +120,13 @@ impl Source {
     fn parse(mirror: Option<&str>, rules: String) -> Self {
         match mirror {
             None => Source::Canonical(rules),
-            Some(m) if m.starts_with("http://") || m.starts_with("https://") => Source::Http(if m.ends_with('/') { m.to_string() } else { format!("{m}/") }),
+            Some(m) if m.starts_with("http://") || m.starts_with("https://") => {
+                Source::Http(if m.ends_with('/') {
+                    m.to_string()
+                } else {
+                    format!("{m}/")
+                })
+            }
             Some(m) => Source::Local(PathBuf::from(m)),
         }
     }
@@ -128,41 +143,69 @@ fn download(src: &Source, rel: &str, part: &Path, have: u64) -> anyhow::Result<u
     match src {
         Source::Local(dir) => {
             let from = dir.join(rel);
-            let mut f = std::fs::File::open(&from).with_context(|| format!("{rel}: not in mirror {}", dir.display()))?;
+            let mut f = std::fs::File::open(&from)
+                .with_context(|| format!("{rel}: not in mirror {}", dir.display()))?;
             let len = f.metadata()?.len();
             let start = if have > 0 && have <= len { have } else { 0 };
             use std::io::Seek;
             f.seek(std::io::SeekFrom::Start(start))?;
-            copy_into(Box::new(f), part, start > 0, rel, &from.display().to_string())?;
+            copy_into(
+                Box::new(f),
+                part,
+                start > 0,
+                rel,
+                &from.display().to_string(),
+            )?;
             Ok(start)
         }
         Source::Http(base) => http_get(&format!("{base}{rel}"), rel, part, have),
-        Source::Canonical(rules) => match canonical_source(rules, rel).map_err(|e| anyhow::anyhow!("{rel}: {e}"))? {
-            Canonical::File(url) => http_get(&url, rel, part, have),
-            Canonical::PerViewpoint(_) | Canonical::InZip(_) => bail!("{rel}: a merge or an archive member, not one download"),
-        },
+        Source::Canonical(rules) => {
+            match canonical_source(rules, rel).map_err(|e| anyhow::anyhow!("{rel}: {e}"))? {
+                Canonical::File(url) => http_get(&url, rel, part, have),
+                Canonical::PerViewpoint(_) | Canonical::InZip(_) => {
+                    bail!("{rel}: a merge or an archive member, not one download")
+                }
+            }
+        }
     }
 }
 
 /// Copies `r` into `part` (appending, or from scratch).
-fn copy_into(mut r: Box<dyn Read>, part: &Path, append: bool, rel: &str, from: &str) -> anyhow::Result<()> {
+fn copy_into(
+    mut r: Box<dyn Read>,
+    part: &Path,
+    append: bool,
+    rel: &str,
+    from: &str,
+) -> anyhow::Result<()> {
     use std::io::Write;
-    let f = std::fs::OpenOptions::new().create(true).write(true).append(append).truncate(!append).open(part);
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(part);
     let mut w = f.with_context(|| format!("cannot write {}", part.display()))?;
     let mut buf = vec![0u8; 1 << 16];
     loop {
-        let n = r.read(&mut buf).with_context(|| format!("{rel}: reading {from} (partial download kept; run again to resume)"))?;
+        let n = r.read(&mut buf).with_context(|| {
+            format!("{rel}: reading {from} (partial download kept; run again to resume)")
+        })?;
         if n == 0 {
             break;
         }
-        w.write_all(&buf[..n]).with_context(|| format!("cannot write {}", part.display()))?;
+        w.write_all(&buf[..n])
+            .with_context(|| format!("cannot write {}", part.display()))?;
     }
     w.flush()?;
     Ok(())
 }
 
 fn agent() -> ureq::Agent {
-    ureq::AgentBuilder::new().timeout_connect(std::time::Duration::from_secs(30)).timeout_read(std::time::Duration::from_secs(120)).build()
+    ureq::AgentBuilder::new()
+        .timeout_connect(std::time::Duration::from_secs(30))
+        .timeout_read(std::time::Duration::from_secs(120))
+        .build()
 }
 
 /// GET `url` into `part`, continuing from byte `have` where the server honours `Range`;
@@ -204,62 +247,99 @@ fn pending_target(dest: &Path, rel: &str, hash: &str) -> anyhow::Result<Option<P
 /// Extracts `rel` from the zip archive at `url` (the member whose file name is `rel`'s): the
 /// archive is downloaded to `<target>.zip.part` (resumable) and removed once the member matches.
 fn from_zip(url: &str, rel: &str, hash: &str, dest: &Path) -> anyhow::Result<Outcome> {
-    let Some(target) = pending_target(dest, rel, hash)? else { return Ok(Outcome::Present) };
+    let Some(target) = pending_target(dest, rel, hash)? else {
+        return Ok(Outcome::Present);
+    };
     let archive = PathBuf::from(format!("{}.zip", target.display()));
     let mut resumed_from = 0;
     if !archive.is_file() {
         let part = PathBuf::from(format!("{}.zip.part", target.display()));
         let have = std::fs::metadata(&part).map(|m| m.len()).unwrap_or(0);
         resumed_from = http_get(url, rel, &part, have)?;
-        std::fs::rename(&part, &archive).with_context(|| format!("cannot move into {}", archive.display()))?;
+        std::fs::rename(&part, &archive)
+            .with_context(|| format!("cannot move into {}", archive.display()))?;
     }
-    let name = Path::new(rel).file_name().and_then(|n| n.to_str()).unwrap_or(rel);
-    let f = std::fs::File::open(&archive).with_context(|| format!("cannot open {}", archive.display()))?;
+    let name = Path::new(rel)
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or(rel);
+    let f = std::fs::File::open(&archive)
+        .with_context(|| format!("cannot open {}", archive.display()))?;
     let mut zip = match zip::ZipArchive::new(f) {
         Ok(z) => z,
         Err(e) => {
             let _ = std::fs::remove_file(&archive);
-            bail!("{rel}: {url} is not a zip archive ({e}); removed, run again to download it anew");
+            bail!(
+                "{rel}: {url} is not a zip archive ({e}); removed, run again to download it anew"
+            );
         }
     };
     let member = (0..zip.len()).find_map(|i| {
         let m = zip.by_index(i).ok()?;
         let n = m.name().ok()?.to_string();
-        (Path::new(&n).file_name().and_then(|x| x.to_str()) == Some(name) && !m.is_dir()).then_some(i)
+        (Path::new(&n).file_name().and_then(|x| x.to_str()) == Some(name) && !m.is_dir())
+            .then_some(i)
     });
-    let Some(i) = member else { bail!("{rel}: no member named {name} in {url} (kept as {})", archive.display()) };
+    let Some(i) = member else {
+        bail!(
+            "{rel}: no member named {name} in {url} (kept as {})",
+            archive.display()
+        )
+    };
     let part = PathBuf::from(format!("{}.part", target.display()));
     {
-        let mut m = zip.by_index(i).with_context(|| format!("{rel}: cannot read member {i} of {}", archive.display()))?;
-        let mut out = std::fs::File::create(&part).with_context(|| format!("cannot write {}", part.display()))?;
-        std::io::copy(&mut m, &mut out).with_context(|| format!("{rel}: cannot extract from {}", archive.display()))?;
+        let mut m = zip
+            .by_index(i)
+            .with_context(|| format!("{rel}: cannot read member {i} of {}", archive.display()))?;
+        let mut out = std::fs::File::create(&part)
+            .with_context(|| format!("cannot write {}", part.display()))?;
+        std::io::copy(&mut m, &mut out)
+            .with_context(|| format!("{rel}: cannot extract from {}", archive.display()))?;
     }
     let got = sha256_file(&part)?;
     if got != hash {
         let _ = std::fs::remove_file(&part);
         bail!("{rel}: the archive member has checksum {got}, the manifest has {hash}; nothing written (archive kept as {})", archive.display());
     }
-    std::fs::rename(&part, &target).with_context(|| format!("cannot move into {}", target.display()))?;
-    std::fs::remove_file(&archive).with_context(|| format!("cannot remove {}", archive.display()))?;
+    std::fs::rename(&part, &target)
+        .with_context(|| format!("cannot move into {}", target.display()))?;
+    std::fs::remove_file(&archive)
+        .with_context(|| format!("cannot remove {}", archive.display()))?;
     Ok(Outcome::Fetched { resumed_from })
 }
 
 /// Builds `rel` from one `<base><scan>_<vp>.json` per included viewpoint of the connectivity
 /// graphs already in `dest`, then checks the merge against `hash`.
-fn merge_per_viewpoint(base: &str, rel: &str, hash: &str, dest: &Path, bar: &indicatif::ProgressBar) -> anyhow::Result<Outcome> {
-    let Some(target) = pending_target(dest, rel, hash)? else { return Ok(Outcome::Present) };
+fn merge_per_viewpoint(
+    base: &str,
+    rel: &str,
+    hash: &str,
+    dest: &Path,
+    bar: &indicatif::ProgressBar,
+) -> anyhow::Result<Outcome> {
+    let Some(target) = pending_target(dest, rel, hash)? else {
+        return Ok(Outcome::Present);
+    };
     let conn = dest.join("connectivity");
     let scans_txt = conn.join("scans.txt");
-    let scans = std::fs::read_to_string(&scans_txt).with_context(|| format!("{rel}: merged per viewpoint, needs {} (fetch connectivity/ first)", scans_txt.display()))?;
+    let scans = std::fs::read_to_string(&scans_txt).with_context(|| {
+        format!(
+            "{rel}: merged per viewpoint, needs {} (fetch connectivity/ first)",
+            scans_txt.display()
+        )
+    })?;
     let set = vln_scans::ScanSet::new(&conn);
     let mut keys = Vec::new();
     for scan in scans.split_whitespace() {
-        let s = set.get(scan).with_context(|| format!("{rel}: needs the connectivity graph of {scan}"))?;
+        let s = set
+            .get(scan)
+            .with_context(|| format!("{rel}: needs the connectivity graph of {scan}"))?;
         keys.extend(s.viewpoints().iter().map(|v| format!("{scan}_{}", v.id)));
     }
     keys.sort();
     let parts = PathBuf::from(format!("{}.parts", target.display()));
-    std::fs::create_dir_all(&parts).with_context(|| format!("cannot create {}", parts.display()))?;
+    std::fs::create_dir_all(&parts)
+        .with_context(|| format!("cannot create {}", parts.display()))?;
     let mut merged = String::from("{");
     for (k, key) in keys.iter().enumerate() {
         bar.set_message(format!("{rel}: {}/{} viewpoint files", k + 1, keys.len()));
@@ -275,7 +355,8 @@ fn merge_per_viewpoint(base: &str, rel: &str, hash: &str, dest: &Path, bar: &ind
                 let url = format!("{base}{key}.json");
                 http_get(&url, &format!("{rel} ({key}.json)"), &part, 0)?;
                 let v = parse(&part).with_context(|| format!("{rel}: {url} is not valid JSON"))?;
-                std::fs::rename(&part, &file).with_context(|| format!("cannot move into {}", file.display()))?;
+                std::fs::rename(&part, &file)
+                    .with_context(|| format!("cannot move into {}", file.display()))?;
                 v
             }
         };
@@ -287,19 +368,27 @@ fn merge_per_viewpoint(base: &str, rel: &str, hash: &str, dest: &Path, bar: &ind
         merged.push_str(&serde_json::to_string(&value)?);
     }
     merged.push('}');
-    let got: String = Sha256::digest(merged.as_bytes()).iter().map(|b| format!("{b:02x}")).collect();
+    let got: String = Sha256::digest(merged.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
     if got != hash {
         bail!("{rel}: the merge of {} viewpoint files has checksum {got}, the manifest has {hash}; nothing written (the files are kept in {})", keys.len(), parts.display());
     }
     let part = PathBuf::from(format!("{}.part", target.display()));
-    std::fs::write(&part, merged.as_bytes()).with_context(|| format!("cannot write {}", part.display()))?;
-    std::fs::rename(&part, &target).with_context(|| format!("cannot move into {}", target.display()))?;
-    std::fs::remove_dir_all(&parts).with_context(|| format!("cannot remove {}", parts.display()))?;
+    std::fs::write(&part, merged.as_bytes())
+        .with_context(|| format!("cannot write {}", part.display()))?;
+    std::fs::rename(&part, &target)
+        .with_context(|| format!("cannot move into {}", target.display()))?;
+    std::fs::remove_dir_all(&parts)
+        .with_context(|| format!("cannot remove {}", parts.display()))?;
     Ok(Outcome::Fetched { resumed_from: 0 })
 }
 
 fn fetch_one(src: &Source, rel: &str, hash: &str, dest: &Path) -> anyhow::Result<Outcome> {
-    let Some(target) = pending_target(dest, rel, hash)? else { return Ok(Outcome::Present) };
+    let Some(target) = pending_target(dest, rel, hash)? else {
+        return Ok(Outcome::Present);
+    };
     let part = PathBuf::from(format!("{}.part", target.display()));
     let have = std::fs::metadata(&part).map(|m| m.len()).unwrap_or(0);
     let mut resumed_from = download(src, rel, &part, have)?;
@@ -314,22 +403,32 @@ fn fetch_one(src: &Source, rel: &str, hash: &str, dest: &Path) -> anyhow::Result
         let _ = std::fs::remove_file(&part);
         bail!("{rel}: checksum mismatch (got {got}, manifest has {hash}); nothing written");
     }
-    std::fs::rename(&part, &target).with_context(|| format!("cannot move into {}", target.display()))?;
+    std::fs::rename(&part, &target)
+        .with_context(|| format!("cannot move into {}", target.display()))?;
     Ok(Outcome::Fetched { resumed_from })
 }
 
 fn fetch(ctx: &crate::Ctx, a: FetchArgs) -> anyhow::Result<()> {
     let (text, name) = match &a.manifest {
-        Some(m) => (std::fs::read_to_string(m).with_context(|| format!("cannot read {}", m.display()))?, m.display().to_string()),
+        Some(m) => (
+            std::fs::read_to_string(m).with_context(|| format!("cannot read {}", m.display()))?,
+            m.display().to_string(),
+        ),
         None => (MANIFEST.to_string(), "data/SHA256SUMS".to_string()),
     };
-    let mut entries: Vec<(String, String)> = parse_manifest(&text, &name)?.into_iter().filter(|(_, rel)| a.only.is_empty() || a.only.iter().any(|p| rel.starts_with(p.as_str()))).collect();
+    let mut entries: Vec<(String, String)> = parse_manifest(&text, &name)?
+        .into_iter()
+        .filter(|(_, rel)| a.only.is_empty() || a.only.iter().any(|p| rel.starts_with(p.as_str())))
+        .collect();
     if entries.is_empty() {
         bail!("{name}: no file matches --only {:?}", a.only);
     }
-    std::fs::create_dir_all(&a.dest).with_context(|| format!("cannot create {}", a.dest.display()))?;
+    std::fs::create_dir_all(&a.dest)
+        .with_context(|| format!("cannot create {}", a.dest.display()))?;
     let rules = match &a.sources {
-        Some(p) => std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+        Some(p) => {
+            std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?
+        }
         None => SOURCES.to_string(),
     };
     let special = |rel: &str| match (&a.mirror, canonical_source(&rules, rel)) {
@@ -339,13 +438,23 @@ fn fetch(ctx: &crate::Ctx, a: FetchArgs) -> anyhow::Result<()> {
     // Per-viewpoint merges read the connectivity graphs: fetch them last.
     entries.sort_by_key(|(_, rel)| matches!(special(rel), Some(Canonical::PerViewpoint(_))));
     let src = Source::parse(a.mirror.as_deref(), rules.clone());
-    let bar = if ctx.quiet { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(entries.len() as u64) };
-    bar.set_style(indicatif::ProgressStyle::with_template("fetch [{bar:30}] {pos}/{len} {wide_msg}").expect("valid template").progress_chars("=> "));
+    let bar = if ctx.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(entries.len() as u64)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("fetch [{bar:30}] {pos}/{len} {wide_msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
     let (mut present, mut fetched, mut resumed, mut failed) = (0, 0, 0, Vec::new());
     for (hash, rel) in &entries {
         bar.set_message(rel.clone());
         let got = match special(rel) {
-            Some(Canonical::PerViewpoint(base)) => merge_per_viewpoint(&base, rel, hash, &a.dest, &bar),
+            Some(Canonical::PerViewpoint(base)) => {
+                merge_per_viewpoint(&base, rel, hash, &a.dest, &bar)
+            }
             Some(Canonical::InZip(url)) => from_zip(&url, rel, hash, &a.dest),
             _ => fetch_one(&src, rel, hash, &a.dest),
         };
@@ -385,11 +494,24 @@ pub struct VerifyArgs {
 /// `(sha256 hex, relative path)` entries of a manifest.
 pub fn parse_manifest(text: &str, name: &str) -> anyhow::Result<Vec<(String, String)>> {
     let mut out = Vec::new();
-    for (k, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let Some((hash, path)) = line.split_once(char::is_whitespace) else { bail!("{name}: line {}: expected `<sha256>  <path>`", k + 1) };
+    for (k, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let Some((hash, path)) = line.split_once(char::is_whitespace) else {
+            bail!("{name}: line {}: expected `<sha256>  <path>`", k + 1)
+        };
         let path = path.trim().trim_start_matches('*').trim_start_matches("./");
-        if hash.len() != 64 || !hash.bytes().all(|b| b.is_ascii_hexdigit()) || path.is_empty() || path.contains("..") {
-            bail!("{name}: line {}: expected `<sha256>  <relative path>`, got {line:?}", k + 1);
+        if hash.len() != 64
+            || !hash.bytes().all(|b| b.is_ascii_hexdigit())
+            || path.is_empty()
+            || path.contains("..")
+        {
+            bail!(
+                "{name}: line {}: expected `<sha256>  <relative path>`, got {line:?}",
+                k + 1
+            );
         }
         out.push((hash.to_ascii_lowercase(), path.to_string()));
     }
@@ -429,8 +551,13 @@ pub fn run(ctx: &crate::Ctx, cmd: DataCmd) -> anyhow::Result<()> {
         DataCmd::Sources => {
             for (_, rel) in parse_manifest(MANIFEST, "data/SHA256SUMS")? {
                 match canonical_url(SOURCES, &rel) {
-                    Ok(url) if url.starts_with("merge:") => println!("{rel}\tmerged per viewpoint from {}<scan>_<vp>.json", &url["merge:".len()..]),
-                    Ok(url) if url.starts_with("zip:") => println!("{rel}\tfrom the archive {}", &url["zip:".len()..]),
+                    Ok(url) if url.starts_with("merge:") => println!(
+                        "{rel}\tmerged per viewpoint from {}<scan>_<vp>.json",
+                        &url["merge:".len()..]
+                    ),
+                    Ok(url) if url.starts_with("zip:") => {
+                        println!("{rel}\tfrom the archive {}", &url["zip:".len()..])
+                    }
                     Ok(url) => println!("{rel}\t{url}"),
                     Err(why) if why.starts_with("no rule") => println!("{rel}\tno rule"),
                     Err(why) => println!("{rel}\tmirror only: {why}"),
@@ -444,7 +571,11 @@ pub fn run(ctx: &crate::Ctx, cmd: DataCmd) -> anyhow::Result<()> {
                 None => ctx.data_dir()?.root().to_path_buf(),
             };
             let (text, name) = match &a.manifest {
-                Some(m) => (std::fs::read_to_string(m).with_context(|| format!("cannot read {}", m.display()))?, m.display().to_string()),
+                Some(m) => (
+                    std::fs::read_to_string(m)
+                        .with_context(|| format!("cannot read {}", m.display()))?,
+                    m.display().to_string(),
+                ),
                 None => (MANIFEST.to_string(), "data/SHA256SUMS".to_string()),
             };
             let entries = parse_manifest(&text, &name)?;
@@ -456,10 +587,20 @@ pub fn run(ctx: &crate::Ctx, cmd: DataCmd) -> anyhow::Result<()> {
                 eprintln!("altered: {m}");
             }
             if missing.is_empty() && altered.is_empty() {
-                println!("{}: all {} files match {name}", dir.display(), entries.len());
+                println!(
+                    "{}: all {} files match {name}",
+                    dir.display(),
+                    entries.len()
+                );
                 Ok(())
             } else {
-                bail!("{}: {} missing and {} altered of {} files", dir.display(), missing.len(), altered.len(), entries.len())
+                bail!(
+                    "{}: {} missing and {} altered of {} files",
+                    dir.display(),
+                    missing.len(),
+                    altered.len(),
+                    entries.len()
+                )
             }
         }
     }

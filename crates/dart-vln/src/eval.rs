@@ -45,15 +45,18 @@ fn default_max_instr_len() -> usize {
 impl ModelPackage {
     pub fn open(dir: &Path) -> anyhow::Result<Self> {
         let path = dir.join("config.json");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read model config {}", path.display()))?;
-        let mut p: ModelPackage = serde_json::from_str(&text).with_context(|| format!("{}: malformed model config", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read model config {}", path.display()))?;
+        let mut p: ModelPackage = serde_json::from_str(&text)
+            .with_context(|| format!("{}: malformed model config", path.display()))?;
         p.dir = dir.to_path_buf();
         Ok(p)
     }
 
     pub fn load(&self) -> anyhow::Result<GridMM> {
         let w = self.dir.join("model.safetensors");
-        GridMM::load(&self.model, &w, &Device::Cpu).with_context(|| format!("loading {}", w.display()))
+        GridMM::load(&self.model, &w, &Device::Cpu)
+            .with_context(|| format!("loading {}", w.display()))
     }
 }
 
@@ -100,17 +103,40 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     pub fn model_dir(&self, task: Task) -> PathBuf {
-        self.model.clone().unwrap_or_else(|| crate::compare::default_model(task))
+        self.model
+            .clone()
+            .unwrap_or_else(|| crate::compare::default_model(task))
     }
 
     /// Opens the session of `task`/`split` with these model arguments.
-    pub fn session(&self, ctx: &Ctx, task: Task, split: &str, limit: Option<usize>, shard: Option<Shard>) -> anyhow::Result<Session> {
-        Session::open(ctx, task, split, &self.model_dir(task), self.features.as_deref(), self.text_encoder.as_deref(), limit, shard)
+    pub fn session(
+        &self,
+        ctx: &Ctx,
+        task: Task,
+        split: &str,
+        limit: Option<usize>,
+        shard: Option<Shard>,
+    ) -> anyhow::Result<Session> {
+        Session::open(
+            ctx,
+            task,
+            split,
+            &self.model_dir(task),
+            self.features.as_deref(),
+            self.text_encoder.as_deref(),
+            limit,
+            shard,
+        )
     }
 }
 
 /// Builds the observation source named by `spec`.
-pub fn observations(ctx: &Ctx, spec: &str, scans: &Arc<ScanSet>, cfg: &GridMMConfig) -> anyhow::Result<Box<dyn ObservationSource>> {
+pub fn observations(
+    ctx: &Ctx,
+    spec: &str,
+    scans: &Arc<ScanSet>,
+    cfg: &GridMMConfig,
+) -> anyhow::Result<Box<dyn ObservationSource>> {
     let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
     match kind {
         "synthetic" => {
@@ -156,7 +182,10 @@ impl std::str::FromStr for Shard {
     fn from_str(s: &str) -> Result<Self, String> {
         let bad = || format!("bad shard {s:?}: expected K/N with 0 <= K < N, e.g. 0/4");
         let (k, n) = s.split_once('/').ok_or_else(bad)?;
-        let (k, n): (usize, usize) = (k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        let (k, n): (usize, usize) = (
+            k.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
         if n == 0 || k >= n {
             return Err(bad());
         }
@@ -186,26 +215,57 @@ pub struct Session {
 
 impl Session {
     #[allow(clippy::too_many_arguments)]
-    pub fn open(ctx: &Ctx, task: Task, split: &str, model_dir: &Path, features: Option<&str>, text_encoder: Option<&Path>, limit: Option<usize>, shard: Option<Shard>) -> anyhow::Result<Self> {
+    pub fn open(
+        ctx: &Ctx,
+        task: Task,
+        split: &str,
+        model_dir: &Path,
+        features: Option<&str>,
+        text_encoder: Option<&Path>,
+        limit: Option<usize>,
+        shard: Option<Shard>,
+    ) -> anyhow::Result<Self> {
         let data = ctx.data_dir()?;
         let mut episodes = vln_tasks::load_split(&data, task, split)?;
         if let Some(n) = limit {
             episodes.truncate(n);
         }
         if let Some(s) = shard {
-            episodes = episodes.into_iter().enumerate().filter(|(i, _)| i % s.n == s.k).map(|(_, e)| e).collect();
+            episodes = episodes
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| i % s.n == s.k)
+                .map(|(_, e)| e)
+                .collect();
         }
         let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
         let package = ModelPackage::open(model_dir)?;
         let model = package.load()?;
-        let spec = features.map(String::from).or_else(|| package.features.clone()).unwrap_or_else(|| "synthetic".into());
+        let spec = features
+            .map(String::from)
+            .or_else(|| package.features.clone())
+            .unwrap_or_else(|| "synthetic".into());
         let observations = observations(ctx, &spec, &scans, &package.model)?;
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
-        let text_features = if package.model.text_feature_size > 0 { Some(vln_train::MiniLmText::load(&enc).map_err(anyhow::Error::msg)?) } else { None };
+        let text_features = if package.model.text_feature_size > 0 {
+            Some(vln_train::MiniLmText::load(&enc).map_err(anyhow::Error::msg)?)
+        } else {
+            None
+        };
         let w = package.dir.join("model.safetensors");
-        let weights_sha256 = crate::data_cmd::sha256_file(&w).with_context(|| format!("cannot read {}", w.display()))?;
-        Ok(Session { text_features, episodes, scans, model, package, observations, tokenizer, weights_sha256 })
+        let weights_sha256 = crate::data_cmd::sha256_file(&w)
+            .with_context(|| format!("cannot read {}", w.display()))?;
+        Ok(Session {
+            text_features,
+            episodes,
+            scans,
+            model,
+            package,
+            observations,
+            tokenizer,
+            weights_sha256,
+        })
     }
 
     pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
@@ -214,8 +274,15 @@ impl Session {
             scans: &self.scans,
             observations: self.observations.as_ref(),
             tokenizer: &self.tokenizer,
-            text_features: self.text_features.as_ref().map(|t| t as &dyn vln_nav::TextFeatures),
-            cfg: NavConfig { max_action_len: self.package.max_action_len, max_instr_len: self.package.max_instr_len, dart },
+            text_features: self
+                .text_features
+                .as_ref()
+                .map(|t| t as &dyn vln_nav::TextFeatures),
+            cfg: NavConfig {
+                max_action_len: self.package.max_action_len,
+                max_instr_len: self.package.max_instr_len,
+                dart,
+            },
         }
     }
 
@@ -229,28 +296,57 @@ impl Session {
         h.update(serde_json::to_vec(&self.package.model)?);
         h.update(self.observations.setting().as_bytes());
         h.update(format!("{:?}", nav.cfg).as_bytes());
-        Ok(h.finalize().iter().take(8).map(|b| format!("{b:02x}")).collect())
+        Ok(h.finalize()
+            .iter()
+            .take(8)
+            .map(|b| format!("{b:02x}"))
+            .collect())
     }
 
     /// Encodes every instruction once (in parallel), in split order.
     pub fn encode_all(&self, nav: &Navigator<'_>) -> anyhow::Result<Vec<EncodedText>> {
-        Ok(self.episodes.par_iter().map(|ep| nav.encode_text(ep)).collect::<Result<Vec<_>, _>>()?)
+        Ok(self
+            .episodes
+            .par_iter()
+            .map(|ep| nav.encode_text(ep))
+            .collect::<Result<Vec<_>, _>>()?)
     }
 
     /// Runs every episode (in parallel) with pre-encoded instructions, in split order.
     ///
     /// With a `journal`, each finished episode is appended to it as one JSON line (flushed), and
     /// episodes already in it are not run again: an interrupted run resumes where it stopped.
-    pub fn run(&self, nav: &Navigator<'_>, texts: &[EncodedText], label: &str, quiet: bool, journal: Option<&Path>) -> anyhow::Result<Vec<EpisodeResult>> {
+    pub fn run(
+        &self,
+        nav: &Navigator<'_>,
+        texts: &[EncodedText],
+        label: &str,
+        quiet: bool,
+        journal: Option<&Path>,
+    ) -> anyhow::Result<Vec<EpisodeResult>> {
         let run_id = self.run_id(nav)?;
         let done = match journal {
             Some(p) => crate::journal::resume(p, &self.episodes, Some(&run_id))?,
             None => Default::default(),
         };
-        let writer = journal.map(|p| crate::journal::Appender::open(p, &run_id)).transpose()?;
-        let todo: Vec<usize> = (0..self.episodes.len()).filter(|&i| !done.contains_key(&self.episodes[i].instr_id)).collect();
-        let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(self.episodes.len() as u64) };
-        bar.set_style(ProgressStyle::with_template("{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}").expect("valid template").progress_chars("=> "));
+        let writer = journal
+            .map(|p| crate::journal::Appender::open(p, &run_id))
+            .transpose()?;
+        let todo: Vec<usize> = (0..self.episodes.len())
+            .filter(|&i| !done.contains_key(&self.episodes[i].instr_id))
+            .collect();
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(self.episodes.len() as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
         bar.set_message(label.to_string());
         bar.set_position(done.len() as u64);
         let new: Vec<EpisodeResult> = todo
@@ -269,7 +365,11 @@ impl Session {
         for r in new {
             by_id.insert(r.instr_id.clone(), r);
         }
-        Ok(self.episodes.iter().map(|e| by_id.remove(&e.instr_id).expect("every episode ran")).collect())
+        Ok(self
+            .episodes
+            .iter()
+            .map(|e| by_id.remove(&e.instr_id).expect("every episode ran"))
+            .collect())
     }
 }
 
@@ -279,7 +379,12 @@ pub fn leaderboard_json(results: &[EpisodeResult]) -> serde_json::Value {
         results
             .iter()
             .map(|r| {
-                let traj: Vec<_> = r.path.iter().zip(&r.headings).map(|(vp, (h, e))| json!([vp, h, e])).collect();
+                let traj: Vec<_> = r
+                    .path
+                    .iter()
+                    .zip(&r.headings)
+                    .map(|(vp, (h, e))| json!([vp, h, e]))
+                    .collect();
                 let mut o = json!({"instr_id": r.instr_id, "trajectory": traj});
                 if let Some(obj) = &r.pred_obj_id {
                     o["predObjId"] = json!(obj);
@@ -297,19 +402,25 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
     let texts = session.encode_all(&nav)?;
     let journal = a.out.with_extension("jsonl");
-    let results = session.run(&nav, &texts, &a.variant.to_string(), ctx.quiet, Some(&journal))?;
+    let results = session.run(
+        &nav,
+        &texts,
+        &a.variant.to_string(),
+        ctx.quiet,
+        Some(&journal),
+    )?;
     let secs = t0.elapsed().as_secs_f64();
     let text = serde_json::to_vec(&leaderboard_json(&results))?;
     write_atomic(&a.out, &text)?;
     tracing::info!(
-            "{} episodes of {} {} with variant {} ({}) in {:.1} s; trajectories in {}",
-            results.len(),
-            a.task,
-            a.split,
-            a.variant,
-            session.observations.setting(),
-            secs,
-            a.out.display()
-        );
+        "{} episodes of {} {} with variant {} ({}) in {:.1} s; trajectories in {}",
+        results.len(),
+        a.task,
+        a.split,
+        a.variant,
+        session.observations.setting(),
+        secs,
+        a.out.display()
+    );
     Ok(())
 }

@@ -23,16 +23,32 @@ pub struct ExportArgs {
 
 pub fn run(a: ExportArgs) -> anyhow::Result<()> {
     let journal = a.results.join(format!("{}.jsonl", a.variant));
-    let text = std::fs::read_to_string(&journal).with_context(|| format!("cannot read {}", journal.display()))?;
+    let text = std::fs::read_to_string(&journal)
+        .with_context(|| format!("cannot read {}", journal.display()))?;
     let mut results = Vec::new();
     let mut seen = std::collections::HashSet::new();
-    for (k, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+    for (k, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
         if k == 0 && crate::journal::is_header(line) {
             continue;
         }
-        let r: vln_nav::EpisodeResult = serde_json::from_str(line).with_context(|| format!("{}: line {}: not an episode result", journal.display(), k + 1))?;
+        let r: vln_nav::EpisodeResult = serde_json::from_str(line).with_context(|| {
+            format!(
+                "{}: line {}: not an episode result",
+                journal.display(),
+                k + 1
+            )
+        })?;
         if !seen.insert(r.instr_id.clone()) {
-            bail!("{}: line {}: duplicate instr_id {}", journal.display(), k + 1, r.instr_id);
+            bail!(
+                "{}: line {}: duplicate instr_id {}",
+                journal.display(),
+                k + 1,
+                r.instr_id
+            );
         }
         results.push(r);
     }
@@ -41,6 +57,11 @@ pub fn run(a: ExportArgs) -> anyhow::Result<()> {
     }
     results.sort_by(|a, b| a.instr_id.cmp(&b.instr_id));
     write_atomic(&a.out, &serde_json::to_vec(&leaderboard_json(&results))?)?;
-    println!("wrote {} trajectories of {} to {}", results.len(), a.variant, a.out.display());
+    println!(
+        "wrote {} trajectories of {} to {}",
+        results.len(),
+        a.variant,
+        a.out.display()
+    );
     Ok(())
 }

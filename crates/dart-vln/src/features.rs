@@ -33,21 +33,37 @@ pub fn run(ctx: &Ctx, cmd: FeaturesCmd) -> anyhow::Result<()> {
         FeaturesCmd::Build(a) => {
             let out = a.out.unwrap_or_else(default_semantic_cache);
             let r = build(ctx, &out, a.scans, a.text_encoder.as_deref())?;
-            println!("{}: {} scans, {} viewpoints, {:.1} MB in {:.1} s ({})", r.path.display(), r.stats.scans, r.stats.viewpoints, r.bytes as f64 / 1e6, r.build_secs, r.setting);
+            println!(
+                "{}: {} scans, {} viewpoints, {:.1} MB in {:.1} s ({})",
+                r.path.display(),
+                r.stats.scans,
+                r.stats.viewpoints,
+                r.bytes as f64 / 1e6,
+                r.build_secs,
+                r.setting
+            );
             Ok(())
         }
     }
 }
 
 /// Builds the cache at `out` (through a temporary file, so a failed build leaves nothing).
-pub fn build(ctx: &Ctx, out: &Path, scans: Option<Vec<String>>, text_encoder: Option<&Path>) -> anyhow::Result<vln_semantic::CacheReport> {
+pub fn build(
+    ctx: &Ctx,
+    out: &Path,
+    scans: Option<Vec<String>>,
+    text_encoder: Option<&Path>,
+) -> anyhow::Result<vln_semantic::CacheReport> {
     let data = ctx.data_dir()?;
     let enc = vln_data::locate_text_encoder(text_encoder)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     let tmp = out.with_extension("safetensors.tmp");
-    let opts = vln_semantic::BuildOptions { scans, ..Default::default() };
+    let opts = vln_semantic::BuildOptions {
+        scans,
+        ..Default::default()
+    };
     tracing::info!("building semantic features into {} ...", out.display());
     let mut r = match vln_semantic::build_cache(&data, &enc, &tmp, &opts) {
         Ok(r) => r,
@@ -62,10 +78,16 @@ pub fn build(ctx: &Ctx, out: &Path, scans: Option<Vec<String>>, text_encoder: Op
 }
 
 /// Opens the semantic cache at `path` (default location if `None`), building it on first use.
-pub fn open_semantic(ctx: &Ctx, path: Option<&Path>) -> anyhow::Result<vln_semantic::SemanticFeatures> {
-    let path = path.map(Path::to_path_buf).unwrap_or_else(default_semantic_cache);
+pub fn open_semantic(
+    ctx: &Ctx,
+    path: Option<&Path>,
+) -> anyhow::Result<vln_semantic::SemanticFeatures> {
+    let path = path
+        .map(Path::to_path_buf)
+        .unwrap_or_else(default_semantic_cache);
     if !path.exists() {
         build(ctx, &path, None, None)?;
     }
-    vln_semantic::SemanticFeatures::open(&path).with_context(|| format!("opening semantic features {}", path.display()))
+    vln_semantic::SemanticFeatures::open(&path)
+        .with_context(|| format!("opening semantic features {}", path.display()))
 }

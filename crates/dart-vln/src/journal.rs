@@ -27,11 +27,16 @@ pub fn is_header(line: &str) -> bool {
 
 /// Reads the finished episodes of `path` that belong to `episodes` (none if it does not exist).
 /// With `run_id`, a journal whose header names another run is an error.
-pub fn resume(path: &Path, episodes: &[Episode], run_id: Option<&str>) -> anyhow::Result<HashMap<String, EpisodeResult>> {
+pub fn resume(
+    path: &Path,
+    episodes: &[Episode],
+    run_id: Option<&str>,
+) -> anyhow::Result<HashMap<String, EpisodeResult>> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Ok(HashMap::new());
     };
-    let wanted: std::collections::HashSet<&str> = episodes.iter().map(|e| e.instr_id.as_str()).collect();
+    let wanted: std::collections::HashSet<&str> =
+        episodes.iter().map(|e| e.instr_id.as_str()).collect();
     let lines: Vec<&str> = text.split('\n').collect();
     let mut done = HashMap::new();
     let mut kept = String::new();
@@ -69,7 +74,11 @@ pub fn resume(path: &Path, episodes: &[Episode], run_id: Option<&str>) -> anyhow
             }
             // Only the last line can be cut short by a kill.
             Err(_) if k + 1 == lines.len() => {}
-            Err(e) => bail!("{}: line {}: not an episode result: {e}", path.display(), k + 1),
+            Err(e) => bail!(
+                "{}: line {}: not an episode result: {e}",
+                path.display(),
+                k + 1
+            ),
         }
     }
     crate::score::write_atomic(path, kept.as_bytes())?;
@@ -85,19 +94,32 @@ pub struct Appender {
 impl Appender {
     /// Opens `path` for appending; a new or empty journal gets the `{"run": run_id}` header first.
     pub fn open(path: &Path, run_id: &str) -> anyhow::Result<Self> {
-        let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot open {}", path.display()))?;
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
         if file.metadata().map(|m| m.len()).unwrap_or(0) == 0 {
-            let mut line = serde_json::to_string(&Header { run: run_id.to_string() })?;
+            let mut line = serde_json::to_string(&Header {
+                run: run_id.to_string(),
+            })?;
             line.push('\n');
-            file.write_all(line.as_bytes()).and_then(|_| file.flush()).with_context(|| format!("cannot write {}", path.display()))?;
+            file.write_all(line.as_bytes())
+                .and_then(|_| file.flush())
+                .with_context(|| format!("cannot write {}", path.display()))?;
         }
-        Ok(Appender { path: path.to_path_buf(), file: Mutex::new(file) })
+        Ok(Appender {
+            path: path.to_path_buf(),
+            file: Mutex::new(file),
+        })
     }
 
     pub fn append(&self, r: &EpisodeResult) -> anyhow::Result<()> {
         let mut line = serde_json::to_string(r)?;
         line.push('\n');
         let mut f = self.file.lock().expect("journal lock poisoned");
-        f.write_all(line.as_bytes()).and_then(|_| f.flush()).with_context(|| format!("cannot append to {}", self.path.display()))
+        f.write_all(line.as_bytes())
+            .and_then(|_| f.flush())
+            .with_context(|| format!("cannot append to {}", self.path.display()))
     }
 }

@@ -20,7 +20,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "dart-vln", version, about = "Rust-native VLN navigator and evaluator with DART test-time control (R2R, REVERIE)")]
+#[command(
+    name = "dart-vln",
+    version,
+    about = "Rust-native VLN navigator and evaluator with DART test-time control (R2R, REVERIE)"
+)]
 #[command(propagate_version = true)]
 struct Cli {
     /// Benchmark data folder (default: $DART_VLN_DATA, else ../shared/data).
@@ -72,9 +76,19 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let level = if cli.quiet { "warn" } else { "info" };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).with_target(false).without_time().init();
-    let ctx = Ctx { data: cli.data, quiet: cli.quiet };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_target(false)
+        .without_time()
+        .init();
+    let ctx = Ctx {
+        data: cli.data,
+        quiet: cli.quiet,
+    };
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
         Command::Compare(a) => compare::run(&ctx, a),

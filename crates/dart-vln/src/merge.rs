@@ -22,17 +22,32 @@ pub struct MergeArgs {
 
 fn read_summary(dir: &Path) -> anyhow::Result<CompareSummary> {
     let p = dir.join("summary.json");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {} (is {} a finished compare folder?)", p.display(), dir.display()))?;
+    let text = std::fs::read_to_string(&p).with_context(|| {
+        format!(
+            "cannot read {} (is {} a finished compare folder?)",
+            p.display(),
+            dir.display()
+        )
+    })?;
     serde_json::from_str(&text).with_context(|| format!("{}: malformed summary", p.display()))
 }
 
 pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
-    let sums: Vec<CompareSummary> = a.shards.iter().map(|d| read_summary(d)).collect::<anyhow::Result<_>>()?;
+    let sums: Vec<CompareSummary> = a
+        .shards
+        .iter()
+        .map(|d| read_summary(d))
+        .collect::<anyhow::Result<_>>()?;
     let first = &sums[0];
     let variants: Vec<String> = first.variants.iter().map(|v| v.variant.clone()).collect();
     for (s, d) in sums.iter().zip(&a.shards).skip(1) {
         let vs: Vec<String> = s.variants.iter().map(|v| v.variant.clone()).collect();
-        if s.task != first.task || s.split != first.split || vs != variants || s.model != first.model || s.observations != first.observations {
+        if s.task != first.task
+            || s.split != first.split
+            || vs != variants
+            || s.model != first.model
+            || s.observations != first.observations
+        {
             bail!("{} is not a shard of the same run as {} (task, split, variants, model and observations must match)", d.display(), a.shards[0].display());
         }
     }
@@ -40,7 +55,8 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
     let data = ctx.data_dir()?;
     let all = vln_tasks::load_split(&data, task, &first.split)?;
     let scans = ScanSet::new(data.connectivity_dir());
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
 
     let mut runs = Vec::new();
     let mut covered: Option<HashSet<String>> = None;
@@ -49,7 +65,10 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
         let mut by_id = HashMap::new();
         for d in &a.shards {
             let j = d.join(format!("{name}.jsonl"));
-            for r in crate::journal::resume(&j, &all, None).with_context(|| format!("reading {}", j.display()))?.into_values() {
+            for r in crate::journal::resume(&j, &all, None)
+                .with_context(|| format!("reading {}", j.display()))?
+                .into_values()
+            {
                 let id = r.instr_id.clone();
                 if by_id.insert(id.clone(), r).is_some() {
                     bail!("episode {id} of variant {name} appears in more than one shard");
@@ -59,10 +78,15 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
         let ids: HashSet<String> = by_id.keys().cloned().collect();
         match &covered {
             None => covered = Some(ids),
-            Some(c) if *c != ids => bail!("variant {name} covers other episodes than {}", variants[0]),
+            Some(c) if *c != ids => {
+                bail!("variant {name} covers other episodes than {}", variants[0])
+            }
             _ => {}
         }
-        let results: Vec<_> = all.iter().filter_map(|e| by_id.remove(&e.instr_id)).collect();
+        let results: Vec<_> = all
+            .iter()
+            .filter_map(|e| by_id.remove(&e.instr_id))
+            .collect();
         // The merged folder is a complete results folder: its journal too.
         let mut lines = String::new();
         for r in &results {
@@ -72,10 +96,19 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
         crate::score::write_atomic(&a.out.join(format!("{name}.jsonl")), lines.as_bytes())?;
         let runtime_s = sums.iter().map(|s| s.variants[vi].runtime_s).sum();
         let resumed = sums.iter().map(|s| s.variants[vi].resumed_episodes).sum();
-        runs.push(VariantRun { variant, results, runtime_s, resumed });
+        runs.push(VariantRun {
+            variant,
+            results,
+            runtime_s,
+            resumed,
+        });
     }
     let covered = covered.unwrap_or_default();
-    let episodes: Vec<_> = all.iter().filter(|e| covered.contains(&e.instr_id)).cloned().collect();
+    let episodes: Vec<_> = all
+        .iter()
+        .filter(|e| covered.contains(&e.instr_id))
+        .cloned()
+        .collect();
     let meta = RunMeta {
         task,
         split: first.split.clone(),
@@ -89,6 +122,11 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
     let partial = episodes.len() != all.iter().filter(|e| e.has_reference()).count();
     let (_, tables) = finish(&meta, &episodes, &scans, &runs, &a.out, partial)?;
     print!("{tables}");
-    tracing::info!("merged {} shards ({} episodes) into {}", a.shards.len(), episodes.len(), a.out.display());
+    tracing::info!(
+        "merged {} shards ({} episodes) into {}",
+        a.shards.len(),
+        episodes.len(),
+        a.out.display()
+    );
     Ok(())
 }

@@ -20,14 +20,24 @@ pub fn parity(a: ParityArgs) -> anyhow::Result<()> {
         age.iter()
             .zip(visits)
             .zip(novelty)
-            .map(|((&a, &c), &n)| dart::memory_weight(a.max(0.0).round() as u32, c.max(0.0).round() as u32, n, &dart_cfg))
+            .map(|((&a, &c), &n)| {
+                dart::memory_weight(
+                    a.max(0.0).round() as u32,
+                    c.max(0.0).round() as u32,
+                    n,
+                    &dart_cfg,
+                )
+            })
             .collect()
     };
     let report = gridmm::parity::run_parity(&a.fixture, a.weights.as_deref(), Some(&formula))
         .with_context(|| format!("parity check on {}", a.fixture.display()))?;
     print!("{}", report.table());
     if !report.passed() {
-        bail!("parity failed: some outputs differ from upstream by more than {:e}", report.tolerance);
+        bail!(
+            "parity failed: some outputs differ from upstream by more than {:e}",
+            report.tolerance
+        );
     }
     Ok(())
 }
@@ -35,8 +45,10 @@ pub fn parity(a: ParityArgs) -> anyhow::Result<()> {
 /// The decay hyper-parameters a fixture's `meta.json` config was made with (paper defaults otherwise).
 fn fixture_decay_config(fixture: &std::path::Path) -> anyhow::Result<dart::DartConfig> {
     let path = fixture.join("meta.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    let meta: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: malformed JSON", path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let meta: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("{}: malformed JSON", path.display()))?;
     let c = &meta["config"];
     let mut d = dart::DartConfig::default();
     let f = |k: &str, default: f64| c[k].as_f64().unwrap_or(default);
@@ -57,13 +69,20 @@ pub struct ConvertArgs {
 
 pub fn convert(a: ConvertArgs) -> anyhow::Result<()> {
     let tmp = a.output.with_extension("safetensors.tmp");
-    let r = gridmm::convert(&a.input, &tmp).with_context(|| format!("converting {}", a.input.display()));
+    let r = gridmm::convert(&a.input, &tmp)
+        .with_context(|| format!("converting {}", a.input.display()));
     if r.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     let r = r?;
-    std::fs::rename(&tmp, &a.output).with_context(|| format!("cannot write {}", a.output.display()))?;
-    println!("wrote {} tensors ({:.2} M parameters) to {}", r.tensors, r.parameters as f64 / 1e6, a.output.display());
+    std::fs::rename(&tmp, &a.output)
+        .with_context(|| format!("cannot write {}", a.output.display()))?;
+    println!(
+        "wrote {} tensors ({:.2} M parameters) to {}",
+        r.tensors,
+        r.parameters as f64 / 1e6,
+        a.output.display()
+    );
     Ok(())
 }
 
@@ -92,8 +111,18 @@ pub struct BenchModelArgs {
 pub fn bench(cmd: BenchCmd) -> anyhow::Result<()> {
     match cmd {
         BenchCmd::Model(a) => {
-            let config = if a.tiny { gridmm::GridMMConfig::tiny() } else { gridmm::GridMMConfig::full() };
-            let opts = gridmm::bench::BenchOptions { config, batches: a.batch, steps: a.steps, runs: a.runs.max(1), ..Default::default() };
+            let config = if a.tiny {
+                gridmm::GridMMConfig::tiny()
+            } else {
+                gridmm::GridMMConfig::full()
+            };
+            let opts = gridmm::bench::BenchOptions {
+                config,
+                batches: a.batch,
+                steps: a.steps,
+                runs: a.runs.max(1),
+                ..Default::default()
+            };
             let report = gridmm::bench::run_bench(&opts)?;
             print!("{}", report.table());
             Ok(())

@@ -38,20 +38,29 @@ pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
     let t_load = t0.elapsed();
     let t1 = Instant::now();
     let file = a.traj.display().to_string();
-    let ev = vln_metrics::score(a.task, &episodes, &trajs, &scans, &file, &ScoreOptions { allow_partial: a.allow_partial })?;
+    let ev = vln_metrics::score(
+        a.task,
+        &episodes,
+        &trajs,
+        &scans,
+        &file,
+        &ScoreOptions {
+            allow_partial: a.allow_partial,
+        },
+    )?;
     let t_score = t1.elapsed();
     if let Some(p) = &a.per_episode {
         write_per_episode(p, &ev.per_episode)?;
     }
     print_summary(&ev.summary, a.json, &a.split);
     tracing::info!(
-            "scored {} episodes of {} {} in {:.1} ms (loading {:.1} ms)",
-            ev.summary.episodes,
-            a.task,
-            a.split,
-            t_score.as_secs_f64() * 1e3,
-            t_load.as_secs_f64() * 1e3
-        );
+        "scored {} episodes of {} {} in {:.1} ms (loading {:.1} ms)",
+        ev.summary.episodes,
+        a.task,
+        a.split,
+        t_score.as_secs_f64() * 1e3,
+        t_load.as_secs_f64() * 1e3
+    );
     Ok(())
 }
 
@@ -65,9 +74,14 @@ pub fn print_summary(s: &Summary, json: bool, split: &str) {
 }
 
 /// Writes per-episode rows through a temporary file so a failure leaves nothing partial.
-pub fn write_per_episode(path: &std::path::Path, rows: &[vln_metrics::EpisodeScore]) -> anyhow::Result<()> {
+pub fn write_per_episode(
+    path: &std::path::Path,
+    rows: &[vln_metrics::EpisodeScore],
+) -> anyhow::Result<()> {
     let text = if path.extension().is_some_and(|e| e == "jsonl") {
-        rows.iter().map(|r| serde_json::to_string(r).map(|s| s + "\n")).collect::<Result<String, _>>()?
+        rows.iter()
+            .map(|r| serde_json::to_string(r).map(|s| s + "\n"))
+            .collect::<Result<String, _>>()?
     } else {
         vln_metrics::per_episode_csv(rows)
     };
@@ -76,8 +90,12 @@ pub fn write_per_episode(path: &std::path::Path, rows: &[vln_metrics::EpisodeSco
 
 /// Temp file + rename, so readers never see a half-written file.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension(format!("{}.tmp", path.extension().and_then(|e| e.to_str()).unwrap_or("")));
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ));
     std::fs::write(&tmp, bytes).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
     Ok(())
 }

@@ -33,6 +33,9 @@ pub struct TrainArgs {
     /// Weight of REVERIE's object-grounding loss.
     #[arg(long, default_value_t = 1.0)]
     pub grounding_weight: f64,
+    /// Weight of the navigation CE where the expert says STOP (1 = plain CE).
+    #[arg(long, default_value_t = 1.0)]
+    pub stop_weight: f64,
     /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
@@ -91,10 +94,16 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     };
     o.clip_norm = a.clip_norm;
     o.grounding_weight = a.grounding_weight;
+    o.stop_weight = a.stop_weight;
     if a.task == Task::Reverie && !a.og_text_match {
-        o.model = Some(gridmm::GridMMConfig { og_text_match: false, ..vln_train::small_config(a.task) });
+        o.model = Some(gridmm::GridMMConfig {
+            og_text_match: false,
+            ..vln_train::small_config(a.task)
+        });
     }
-    o.text_cache = Some(a.text_cache.unwrap_or_else(|| vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))));
+    o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
+        vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))
+    }));
     o.seed = a.seed;
     o.teacher_ratio = a.teacher_ratio;
     o.batch_size = a.batch_size;
@@ -107,6 +116,11 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
         tracing::info!("{line}");
     };
     let r = vln_train::train(&o, &mut log)?;
-    println!("trained {} epochs ({} parameters) into {}", r.epochs_done, r.params, r.out_dir.display());
+    println!(
+        "trained {} epochs ({} parameters) into {}",
+        r.epochs_done,
+        r.params,
+        r.out_dir.display()
+    );
     Ok(())
 }

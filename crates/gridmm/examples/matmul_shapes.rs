@@ -4,11 +4,23 @@
 use candle_core::{Device, Tensor};
 use std::time::Instant;
 
-
 fn main() -> candle_core::Result<()> {
     let dev = Device::Cpu;
-    let shapes = [(225, 768, 3072), (225, 3072, 768), (225, 768, 768), (70, 768, 768), (70, 768, 3072), (70, 3072, 768), (140, 768, 3072), (35, 768, 3072), (588, 768, 768)];
-    println!("{:>5} {:>5} {:>5} | {:>8} {:>8} | {:>8} {:>8}  (GFLOP/s by wall / cpu)", "m", "k", "n", "candle", "cpu", "fast", "cpu");
+    let shapes = [
+        (225, 768, 3072),
+        (225, 3072, 768),
+        (225, 768, 768),
+        (70, 768, 768),
+        (70, 768, 3072),
+        (70, 3072, 768),
+        (140, 768, 3072),
+        (35, 768, 3072),
+        (588, 768, 768),
+    ];
+    println!(
+        "{:>5} {:>5} {:>5} | {:>8} {:>8} | {:>8} {:>8}  (GFLOP/s by wall / cpu)",
+        "m", "k", "n", "candle", "cpu", "fast", "cpu"
+    );
     for (m, k, n) in shapes {
         let x = Tensor::randn(0f32, 1.0, (m, k), &dev)?;
         let w = Tensor::randn(0f32, 0.02, (n, k), &dev)?;
@@ -17,7 +29,14 @@ fn main() -> candle_core::Result<()> {
         let mut res = vec![];
         for (i, rhs) in [w.t()?, wt.clone()].into_iter().enumerate() {
             let f = |x: &Tensor| -> candle_core::Result<Tensor> {
-                if i == 0 { x.matmul(&rhs) } else { Ok(gridmm::fast::linear(x, &rhs, None, None, gridmm::fast::Act::None)?.expect("fast path")) }
+                if i == 0 {
+                    x.matmul(&rhs)
+                } else {
+                    Ok(
+                        gridmm::fast::linear(x, &rhs, None, None, gridmm::fast::Act::None)?
+                            .expect("fast path"),
+                    )
+                }
             };
             let _ = f(&x)?;
             let reps = (2e9 / flop).ceil() as usize;
@@ -32,7 +51,10 @@ fn main() -> candle_core::Result<()> {
             }
             res.push((flop / bw / 1e9, flop / bc / 1e9));
         }
-        println!("{m:>5} {k:>5} {n:>5} | {:>8.1} {:>8.1} | {:>8.1} {:>8.1}", res[0].0, res[0].1, res[1].0, res[1].1);
+        println!(
+            "{m:>5} {k:>5} {n:>5} | {:>8.1} {:>8.1} | {:>8.1} {:>8.1}",
+            res[0].0, res[0].1, res[1].0, res[1].1
+        );
     }
     Ok(())
 }

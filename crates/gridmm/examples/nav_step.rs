@@ -4,9 +4,14 @@
 //! the minima. On a loaded machine the CPU time with `RAYON_NUM_THREADS=1` is the steadier metric.
 use std::time::Instant;
 
-
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let arg = |i: usize, d: usize| std::env::args().nth(i).map(|s| s.parse::<usize>()).transpose().map(|v| v.unwrap_or(d));
+    let arg = |i: usize, d: usize| {
+        std::env::args()
+            .nth(i)
+            .map(|s| s.parse::<usize>())
+            .transpose()
+            .map(|v| v.unwrap_or(d))
+    };
     let (t, b, runs) = (arg(1, 7)?, arg(2, 1)?, arg(3, 10)?);
     let cfg = gridmm::GridMMConfig::full();
     let (model, _) = gridmm::bench::random_model(&cfg, &candle_core::Device::Cpu)?;
@@ -28,7 +33,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("run {r}: {ms:.1} ms wall, {cpu:.1} ms cpu");
     }
     for (name, ms, n) in gridmm::prof::report() {
-        println!("  {name:<28} {:>8.2} ms/call ({n} spans)", ms / (runs - 1).max(1) as f64);
+        println!(
+            "  {name:<28} {:>8.2} ms/call ({n} spans)",
+            ms / (runs - 1).max(1) as f64
+        );
     }
     println!(
         "navigation t={t} cached, batch {b}, {} threads: min {best:.1} ms wall, {best_cpu:.1} ms cpu over {} runs",

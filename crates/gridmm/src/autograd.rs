@@ -9,7 +9,9 @@
 //! values and gradients against them). CPU and f32 only: anything else falls back to the
 //! composed ops in [`crate::nn`].
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor,
+};
 
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
@@ -28,7 +30,8 @@ fn cpu_vec(t: &Tensor) -> Result<Vec<f32>> {
 
 /// True when the fused training kernels apply (CPU f32 tensors).
 pub fn applies(ts: &[&Tensor]) -> bool {
-    ts.iter().all(|t| t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu))
+    ts.iter()
+        .all(|t| t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu))
 }
 
 /// `x + b` with `b` `(N,)` broadcast over the rows of `x` `(.., N)`.
@@ -38,7 +41,13 @@ impl CustomOp2 for BiasAdd {
     fn name(&self) -> &'static str {
         "dart-bias-add"
     }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, "bias_add x")?;
         let b = slice(s2, l2, "bias_add b")?;
         let n = b.len();
@@ -46,15 +55,26 @@ impl CustomOp2 for BiasAdd {
             candle_core::bail!("bias_add: {} values for bias {n}", x.len());
         }
         let mut y = x.to_vec();
-        y.chunks_mut(n).for_each(|r| r.iter_mut().zip(b).for_each(|(v, b)| *v += b));
+        y.chunks_mut(n)
+            .for_each(|r| r.iter_mut().zip(b).for_each(|(v, b)| *v += b));
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
-    fn bwd(&self, _x: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let n = b.elem_count();
         let g = cpu_vec(grad)?;
         let mut db = vec![0f32; n];
-        g.chunks(n).for_each(|r| db.iter_mut().zip(r).for_each(|(d, g)| *d += g));
-        Ok((Some(grad.clone()), Some(Tensor::from_vec(db, n, b.device())?)))
+        g.chunks(n)
+            .for_each(|r| db.iter_mut().zip(r).for_each(|(d, g)| *d += g));
+        Ok((
+            Some(grad.clone()),
+            Some(Tensor::from_vec(db, n, b.device())?),
+        ))
     }
 }
 
@@ -79,13 +99,25 @@ impl CustomOp3 for LayerNormOp {
     fn name(&self) -> &'static str {
         "dart-layer-norm"
     }
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = slice(s1, l1, "layer_norm x")?;
         let w = slice(s2, l2, "layer_norm weight")?;
         let b = slice(s3, l3, "layer_norm bias")?;
         let h = w.len();
         if h == 0 || b.len() != h || x.len() % h != 0 {
-            candle_core::bail!("layer_norm: x {:?}, weight {h}, bias {}", l1.shape(), b.len());
+            candle_core::bail!(
+                "layer_norm: x {:?}, weight {h}, bias {}",
+                l1.shape(),
+                b.len()
+            );
         }
         let mut y = vec![0f32; x.len()];
         for (xr, yr) in x.chunks(h).zip(y.chunks_mut(h)) {
@@ -96,7 +128,14 @@ impl CustomOp3 for LayerNormOp {
         }
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let h = w.elem_count();
         let xv = cpu_vec(x)?;
         let wv = cpu_vec(w)?;
@@ -132,7 +171,11 @@ impl CustomOp3 for LayerNormOp {
 
 /// LayerNorm of `x (.., H)` with gain `w (H,)` and bias `b (H,)` on one tape node.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, LayerNormOp { eps: eps as f32 })
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        LayerNormOp { eps: eps as f32 },
+    )
 }
 
 /// Exact GELU `0.5·x·(1 + erf(x/√2))`.
@@ -146,7 +189,10 @@ impl CustomOp1 for GeluErf {
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = slice(s, l, "gelu x")?;
-        let y = x.iter().map(|&v| 0.5 * v * (1.0 + candle_core::cpu::erf::erf_f32(v * FRAC_1_SQRT_2))).collect();
+        let y = x
+            .iter()
+            .map(|&v| 0.5 * v * (1.0 + candle_core::cpu::erf::erf_f32(v * FRAC_1_SQRT_2)))
+            .collect();
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -156,7 +202,10 @@ impl CustomOp1 for GeluErf {
         let dx: Vec<f32> = xv
             .iter()
             .zip(&g)
-            .map(|(&v, &g)| g * (0.5 * (1.0 + candle_core::cpu::erf::erf_f32(v * FRAC_1_SQRT_2)) + v * c * (-0.5 * v * v).exp()))
+            .map(|(&v, &g)| {
+                g * (0.5 * (1.0 + candle_core::cpu::erf::erf_f32(v * FRAC_1_SQRT_2))
+                    + v * c * (-0.5 * v * v).exp())
+            })
             .collect();
         Ok(Some(Tensor::from_vec(dx, x.shape(), x.device())?))
     }
@@ -221,11 +270,26 @@ mod tests {
     use candle_core::{Var, D};
 
     fn data(n: usize, seed: u32) -> Vec<f32> {
-        (0..n).map(|i| (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 1000) as f32 / 250.0 - 2.0).collect()
+        (0..n)
+            .map(|i| {
+                (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 1000) as f32
+                    / 250.0
+                    - 2.0
+            })
+            .collect()
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
     }
 
     /// Value and gradients of each fused op against the composed candle ops, under a loss that
@@ -243,23 +307,49 @@ mod tests {
             let gf = (&fused * &mix)?.sum_all()?.backward()?;
             let gc = (&composed * &mix)?.sum_all()?.backward()?;
             for (i, v) in vars.iter().enumerate() {
-                let d = max_diff(gf.get(v.as_tensor()).expect("fused grad"), gc.get(v.as_tensor()).expect("composed grad"));
+                let d = max_diff(
+                    gf.get(v.as_tensor()).expect("fused grad"),
+                    gc.get(v.as_tensor()).expect("composed grad"),
+                );
                 assert!(d < 1e-4, "{what}: gradient of input {i} differs by {d}");
             }
             Ok(())
         };
-        check(bias_add(x.as_tensor(), b.as_tensor())?, x.as_tensor().broadcast_add(b.as_tensor())?, &[&x, &b], "bias_add")?;
+        check(
+            bias_add(x.as_tensor(), b.as_tensor())?,
+            x.as_tensor().broadcast_add(b.as_tensor())?,
+            &[&x, &b],
+            "bias_add",
+        )?;
         let xt = x.as_tensor();
         let mean = xt.mean_keepdim(D::Minus1)?;
         let xc = xt.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let ln = xc.broadcast_div(&(var + 1e-5)?.sqrt()?)?.broadcast_mul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
-        check(layer_norm(xt, w.as_tensor(), b.as_tensor(), 1e-5)?, ln, &[&x, &w, &b], "layer_norm")?;
+        let ln = xc
+            .broadcast_div(&(var + 1e-5)?.sqrt()?)?
+            .broadcast_mul(w.as_tensor())?
+            .broadcast_add(b.as_tensor())?;
+        check(
+            layer_norm(xt, w.as_tensor(), b.as_tensor(), 1e-5)?,
+            ln,
+            &[&x, &w, &b],
+            "layer_norm",
+        )?;
         check(gelu_erf(xt)?, xt.gelu_erf()?, &[&x], "gelu")?;
-        check(softmax_last(xt)?, candle_nn::ops::softmax(xt, D::Minus1)?, &[&x], "softmax")?;
+        check(
+            softmax_last(xt)?,
+            candle_nn::ops::softmax(xt, D::Minus1)?,
+            &[&x],
+            "softmax",
+        )?;
         // Non-contiguous input (a transposed view) is made contiguous first.
         let xtt = xt.transpose(1, 2)?;
-        assert!(max_diff(&softmax_last(&xtt)?, &candle_nn::ops::softmax(&xtt, D::Minus1)?) < 1e-6);
+        assert!(
+            max_diff(
+                &softmax_last(&xtt)?,
+                &candle_nn::ops::softmax(&xtt, D::Minus1)?
+            ) < 1e-6
+        );
         Ok(())
     }
 

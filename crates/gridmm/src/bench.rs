@@ -37,7 +37,14 @@ pub struct BenchOptions {
 
 impl Default for BenchOptions {
     fn default() -> Self {
-        Self { config: GridMMConfig::full(), batches: vec![1, 8], steps: vec![1, 7], runs: 5, txt_len: 80, pano_len: 40 }
+        Self {
+            config: GridMMConfig::full(),
+            batches: vec![1, 8],
+            steps: vec![1, 7],
+            runs: 5,
+            txt_len: 80,
+            pano_len: 40,
+        }
     }
 }
 
@@ -60,16 +67,31 @@ pub struct BenchReport {
 impl BenchReport {
     pub fn table(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(s, "GridMM latency ({:.1} M parameters, {} threads, f32 CPU)", self.parameters as f64 / 1e6, self.threads);
-        let _ = writeln!(s, "{:<34} {:>5} {:>11} {:>9}", "call", "batch", "median ms", "min ms");
+        let _ = writeln!(
+            s,
+            "GridMM latency ({:.1} M parameters, {} threads, f32 CPU)",
+            self.parameters as f64 / 1e6,
+            self.threads
+        );
+        let _ = writeln!(
+            s,
+            "{:<34} {:>5} {:>11} {:>9}",
+            "call", "batch", "median ms", "min ms"
+        );
         for r in &self.rows {
-            let _ = writeln!(s, "{:<34} {:>5} {:>11.1} {:>9.1}", r.call, r.batch, r.median_ms, r.min_ms);
+            let _ = writeln!(
+                s,
+                "{:<34} {:>5} {:>11.1} {:>9.1}",
+                r.call, r.batch, r.median_ms, r.min_ms
+            );
         }
         s
     }
 
     pub fn get(&self, call: &str, batch: usize) -> Option<&BenchRow> {
-        self.rows.iter().find(|r| r.call == call && r.batch == batch)
+        self.rows
+            .iter()
+            .find(|r| r.call == call && r.batch == batch)
     }
 }
 
@@ -87,10 +109,14 @@ fn time<F: FnMut() -> Result<()>>(runs: usize, mut f: F) -> Result<(f64, f64)> {
 
 /// Deterministic pseudo-random values in [-1, 1) (keeps the bench free of RNG deps).
 fn pseudo(n: usize, seed: u64) -> Vec<f32> {
-    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut x = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     (0..n)
         .map(|_| {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
         })
         .collect()
@@ -104,10 +130,16 @@ fn rand_t(shape: &[usize], seed: u64, dev: &Device) -> Result<Tensor> {
 /// Nanoseconds on CPU of all threads of this process (Linux `schedstat`); 0 elsewhere. Steadier
 /// than wall time on a loaded machine.
 pub fn cpu_ns() -> u64 {
-    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0 };
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return 0;
+    };
     dir.filter_map(|e| e.ok())
         .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
-        .filter_map(|s| s.split_whitespace().next().and_then(|x| x.parse::<u64>().ok()))
+        .filter_map(|s| {
+            s.split_whitespace()
+                .next()
+                .and_then(|x| x.parse::<u64>().ok())
+        })
         .sum()
 }
 
@@ -142,7 +174,10 @@ pub fn seeded_model(cfg: &GridMMConfig, dev: &Device, seed: u64) -> Result<GridM
         let t = data[name].as_tensor();
         let v = if t.rank() >= 2 {
             let n = t.elem_count();
-            let vals: Vec<f32> = pseudo(n, seed.wrapping_add(i as u64 * 7919)).into_iter().map(|x| x * 0.02 * 3f32.sqrt()).collect();
+            let vals: Vec<f32> = pseudo(n, seed.wrapping_add(i as u64 * 7919))
+                .into_iter()
+                .map(|x| x * 0.02 * 3f32.sqrt())
+                .collect();
             Tensor::from_vec(vals, t.shape(), dev)?
         } else {
             t.detach()
@@ -150,7 +185,10 @@ pub fn seeded_model(cfg: &GridMMConfig, dev: &Device, seed: u64) -> Result<GridM
         tensors.insert(name.clone(), v);
     }
     drop(data);
-    Ok(GridMM::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, dev))?)
+    Ok(GridMM::new(
+        cfg,
+        VarBuilder::from_tensors(tensors, DType::F32, dev),
+    )?)
 }
 
 pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
@@ -160,7 +198,10 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     let mut rows = Vec::new();
     for &b in &opts.batches {
         let l = opts.txt_len;
-        let ids: Vec<u32> = pseudo(b * l, 1).iter().map(|x| ((x + 1.0) * 0.5 * (cfg.vocab_size - 1) as f32) as u32).collect();
+        let ids: Vec<u32> = pseudo(b * l, 1)
+            .iter()
+            .map(|x| ((x + 1.0) * 0.5 * (cfg.vocab_size - 1) as f32) as u32)
+            .collect();
         let ids = Tensor::from_vec(ids, (b, l), &dev)?;
         let masks = Tensor::ones((b, l), DType::U8, &dev)?;
         let mut txt = None;
@@ -168,7 +209,13 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
             txt = Some(model.forward_language(&ids, &masks)?.detach());
             Ok(())
         })?;
-        rows.push(BenchRow { call: format!("language ({l} tokens)"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+        rows.push(BenchRow {
+            call: format!("language ({l} tokens)"),
+            batch: b,
+            median_ms: med,
+            min_ms: min,
+            runs: opts.runs,
+        });
         let txt = txt.expect("ran");
 
         let np = opts.pano_len;
@@ -176,7 +223,11 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
             view_img_fts: rand_t(&[b, np, cfg.image_feat_size], 2, &dev)?,
             obj_img_fts: None,
             loc_fts: rand_t(&[b, np, cfg.angle_feat_size + 3], 3, &dev)?,
-            nav_types: Tensor::from_vec((0..b * np).map(|i| (i % np < 4) as u32).collect::<Vec<_>>(), (b, np), &dev)?,
+            nav_types: Tensor::from_vec(
+                (0..b * np).map(|i| (i % np < 4) as u32).collect::<Vec<_>>(),
+                (b, np),
+                &dev,
+            )?,
             view_lens: vec![np; b],
             obj_lens: vec![],
         };
@@ -185,7 +236,13 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
             pano = Some(model.forward_panorama(&pano_in)?.0.detach());
             Ok(())
         })?;
-        rows.push(BenchRow { call: format!("panorama ({np} tokens)"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+        rows.push(BenchRow {
+            call: format!("panorama ({np} tokens)"),
+            batch: b,
+            median_ms: med,
+            min_ms: min,
+            runs: opts.runs,
+        });
         let pano = pano.expect("ran");
 
         let text = model.text_context(&txt, &masks)?;
@@ -195,15 +252,31 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
                 model.forward_navigation(&text, &case.upstream_inputs())?;
                 Ok(())
             })?;
-            rows.push(BenchRow { call: format!("navigation t={t} upstream"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+            rows.push(BenchRow {
+                call: format!("navigation t={t} upstream"),
+                batch: b,
+                median_ms: med,
+                min_ms: min,
+                runs: opts.runs,
+            });
             let (med, min) = time(opts.runs, || {
                 case.run_cached(&model, &text)?;
                 Ok(())
             })?;
-            rows.push(BenchRow { call: format!("navigation t={t} cached"), batch: b, median_ms: med, min_ms: min, runs: opts.runs });
+            rows.push(BenchRow {
+                call: format!("navigation t={t} cached"),
+                batch: b,
+                median_ms: med,
+                min_ms: min,
+                runs: opts.runs,
+            });
         }
     }
-    Ok(BenchReport { parameters, threads: candle_core::utils::get_num_threads(), rows })
+    Ok(BenchReport {
+        parameters,
+        threads: candle_core::utils::get_num_threads(),
+        rows,
+    })
 }
 
 /// Navigation inputs of upstream size at step `t` (1 + 4t graph nodes, 588·t patches) for a
@@ -229,19 +302,73 @@ impl NavCase {
         let n_g = 1 + 4 * t;
         let n_p = PATCHES_PER_STEP * t;
         let nv = np + 1;
-        let grid_fts: Vec<Tensor> = (0..b).map(|i| rand_t(&[n_p, cfg.grid_feat_size], 10 + i as u64, dev)).collect::<Result<_>>()?;
+        let grid_fts: Vec<Tensor> = (0..b)
+            .map(|i| rand_t(&[n_p, cfg.grid_feat_size], 10 + i as u64, dev))
+            .collect::<Result<_>>()?;
         let cells: Vec<Vec<i64>> = (0..b)
-            .map(|i| pseudo(n_p, 20 + i as u64).iter().map(|x| if *x < -0.95 { -1 } else { ((x + 1.0) * 0.5 * (cfg.grid_cells as f32 - 1.0)) as i64 }).collect())
+            .map(|i| {
+                pseudo(n_p, 20 + i as u64)
+                    .iter()
+                    .map(|x| {
+                        if *x < -0.95 {
+                            -1
+                        } else {
+                            ((x + 1.0) * 0.5 * (cfg.grid_cells as f32 - 1.0)) as i64
+                        }
+                    })
+                    .collect()
+            })
             .collect();
-        let weights: Vec<Vec<f32>> = (0..b).map(|i| pseudo(n_p, 30 + i as u64).iter().map(|x| 0.35 + 0.3 * (x + 1.0)).collect()).collect();
-        let visited: Vec<u8> = (0..b * n_g).map(|k| { let j = k % n_g; (j >= 1 && j <= t) as u8 }).collect();
-        let gmap_vpids: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..n_g).map(|j| if j == 0 { None } else { Some(format!("n{j}")) }).collect()).collect();
-        let vp_cand: Vec<Vec<Option<String>>> = (0..b).map(|_| (0..nv).map(|j| if (1..=4).contains(&j) { Some(format!("n{}", n_g - j)) } else { None }).collect()).collect();
+        let weights: Vec<Vec<f32>> = (0..b)
+            .map(|i| {
+                pseudo(n_p, 30 + i as u64)
+                    .iter()
+                    .map(|x| 0.35 + 0.3 * (x + 1.0))
+                    .collect()
+            })
+            .collect();
+        let visited: Vec<u8> = (0..b * n_g)
+            .map(|k| {
+                let j = k % n_g;
+                (j >= 1 && j <= t) as u8
+            })
+            .collect();
+        let gmap_vpids: Vec<Vec<Option<String>>> = (0..b)
+            .map(|_| {
+                (0..n_g)
+                    .map(|j| if j == 0 { None } else { Some(format!("n{j}")) })
+                    .collect()
+            })
+            .collect();
+        let vp_cand: Vec<Vec<Option<String>>> = (0..b)
+            .map(|_| {
+                (0..nv)
+                    .map(|j| {
+                        if (1..=4).contains(&j) {
+                            Some(format!("n{}", n_g - j))
+                        } else {
+                            None
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
         let vp_img = Tensor::cat(&[&Tensor::zeros((b, 1, h), DType::F32, dev)?, pano], 1)?;
-        let nav_mask: Vec<u8> = (0..b * nv).map(|k| { let j = k % nv; (j <= 4) as u8 }).collect();
+        let nav_mask: Vec<u8> = (0..b * nv)
+            .map(|k| {
+                let j = k % nv;
+                (j <= 4) as u8
+            })
+            .collect();
         let base = NavigationInputs {
             gmap_img_embeds: rand_t(&[b, n_g, h], 40, dev)?,
-            gmap_step_ids: Tensor::from_vec((0..b * n_g).map(|k| ((k % n_g).min(t)) as u32).collect::<Vec<_>>(), (b, n_g), dev)?,
+            gmap_step_ids: Tensor::from_vec(
+                (0..b * n_g)
+                    .map(|k| ((k % n_g).min(t)) as u32)
+                    .collect::<Vec<_>>(),
+                (b, n_g),
+                dev,
+            )?,
             gmap_pos_fts: rand_t(&[b, n_g, cfg.angle_feat_size + 3], 41, dev)?,
             gmap_masks: Tensor::ones((b, n_g), DType::U8, dev)?,
             gmap_visited_masks: Tensor::from_vec(visited, (b, n_g), dev)?,
@@ -260,7 +387,14 @@ impl NavCase {
         let kept: Vec<GridPatches> = (0..b)
             .map(|i| model.project_grid_patches(text, i, &grid_fts[i].narrow(0, 0, old)?))
             .collect::<Result<_>>()?;
-        Ok(Self { t, base, grid_fts, cells, weights, kept })
+        Ok(Self {
+            t,
+            base,
+            grid_fts,
+            cells,
+            weights,
+            kept,
+        })
     }
 
     /// Upstream-style inputs: raw features, everything re-projected by the call.
@@ -278,14 +412,26 @@ impl NavCase {
 
     /// One cached step: projects only the newest observation's 588 patches per item, appends
     /// them to the kept projections, then runs navigation.
-    pub fn run_cached(&self, model: &GridMM, text: &crate::TextContext) -> Result<crate::NavigationOutputs> {
+    pub fn run_cached(
+        &self,
+        model: &GridMM,
+        text: &crate::TextContext,
+    ) -> Result<crate::NavigationOutputs> {
         let old = PATCHES_PER_STEP * (self.t - 1);
         let mut inp = self.base.clone();
         let sp = crate::prof::span("nav.project_new_patches");
         for i in 0..self.grid_fts.len() {
             let mut g = self.kept[i].clone();
-            g.append(&model.project_grid_patches(text, i, &self.grid_fts[i].narrow(0, old, PATCHES_PER_STEP)?)?)?;
-            inp.grid.push(GridItem { features: GridFeatures::Projected(g), cell_ids: self.cells[i].clone(), memory_weights: Some(self.weights[i].clone()) });
+            g.append(&model.project_grid_patches(
+                text,
+                i,
+                &self.grid_fts[i].narrow(0, old, PATCHES_PER_STEP)?,
+            )?)?;
+            inp.grid.push(GridItem {
+                features: GridFeatures::Projected(g),
+                cell_ids: self.cells[i].clone(),
+                memory_weights: Some(self.weights[i].clone()),
+            });
         }
         drop(sp);
         let _sp = crate::prof::span("nav.total");
@@ -294,7 +440,12 @@ impl NavCase {
 }
 
 /// Random language + panorama outputs of bench size for batch `b` (for [`NavCase::new`]).
-pub fn bench_context(model: &GridMM, b: usize, txt_len: usize, pano_len: usize) -> Result<(crate::TextContext, Tensor)> {
+pub fn bench_context(
+    model: &GridMM,
+    b: usize,
+    txt_len: usize,
+    pano_len: usize,
+) -> Result<(crate::TextContext, Tensor)> {
     let cfg = model.config();
     let dev = model.device().clone();
     let txt = rand_t(&[b, txt_len, cfg.hidden_size], 50, &dev)?;

@@ -140,7 +140,10 @@ impl GridMMConfig {
 
     /// The REVERIE variant: as `full()` plus 768-d object features and `og_head`.
     pub fn full_reverie() -> Self {
-        Self { obj_feat_size: 768, ..Self::full() }
+        Self {
+            obj_feat_size: 768,
+            ..Self::full()
+        }
     }
 
     /// The CI-sized model of the design spec (section 6): same code path, tiny widths.
@@ -190,7 +193,9 @@ impl GridMMConfig {
         if self.grid_cells == 0 {
             return bad("grid_cells must be > 0".into());
         }
-        if self.og_text_match && (self.text_feature_size == 0 || self.obj_feat_size < self.text_feature_size) {
+        if self.og_text_match
+            && (self.text_feature_size == 0 || self.obj_feat_size < self.text_feature_size)
+        {
             return bad(format!(
                 "og_text_match needs text features and object features at least as wide (text_feature_size {}, obj_feat_size {})",
                 self.text_feature_size, self.obj_feat_size

@@ -54,7 +54,11 @@ impl std::fmt::Display for WeightReport {
             }
         }
         if !self.wrong_dtype.is_empty() {
-            let _ = write!(s, "{} wrong dtype(s) (need a float type): ", self.wrong_dtype.len());
+            let _ = write!(
+                s,
+                "{} wrong dtype(s) (need a float type): ",
+                self.wrong_dtype.len()
+            );
             for (k, d) in &self.wrong_dtype {
                 let _ = write!(s, "{k} is {d}; ");
             }
@@ -82,7 +86,11 @@ pub enum GridMMError {
     #[error(
         "{path}: the pickle refers to the Python global `{module}.{name}`, which is not a torch tensor-rebuild or storage type; refusing to load it (nothing was executed)"
     )]
-    ForbiddenGlobal { path: PathBuf, module: String, name: String },
+    ForbiddenGlobal {
+        path: PathBuf,
+        module: String,
+        name: String,
+    },
     #[error("{path}: no state dict found ({reason})")]
     NoStateDict { path: PathBuf, reason: String },
     #[error("weights do not match the model config: {0}")]
@@ -103,9 +111,15 @@ pub type Result<T> = std::result::Result<T, GridMMError>;
 
 impl GridMMError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Self::Io { path: path.into(), source }
+        Self::Io {
+            path: path.into(),
+            source,
+        }
     }
     pub(crate) fn corrupt(path: impl Into<PathBuf>, reason: impl ToString) -> Self {
-        Self::Corrupt { path: path.into(), reason: reason.to_string() }
+        Self::Corrupt {
+            path: path.into(),
+            reason: reason.to_string(),
+        }
     }
 }

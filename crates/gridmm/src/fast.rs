@@ -24,7 +24,6 @@ fn threads() -> usize {
     candle_core::utils::get_num_threads()
 }
 
-
 /// True when `t` can take the fast path: f32 on the CPU and not on the autograd tape.
 fn eligible(t: &Tensor) -> bool {
     !t.track_op() && t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
@@ -95,7 +94,9 @@ fn exp_f32(x: f32) -> f32 {
 fn erf_f32(x: f32) -> f32 {
     let a = x.abs();
     let t = 1.0 / (1.0 + 0.327_591_1 * a);
-    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_7) * t - 0.284_496_74) * t + 0.254_829_6) * t;
+    let poly = ((((1.061_405_4 * t - 1.453_152) * t + 1.421_413_7) * t - 0.284_496_74) * t
+        + 0.254_829_6)
+        * t;
     let y = 1.0 - poly * exp_f32(-a * a);
     y.copysign(x)
 }
@@ -180,33 +181,93 @@ const MIN_MACS_PER_THREAD: usize = 1 << 21;
 ///
 /// # Safety
 /// The pointers must address live, non-overlapping buffers of the stated sizes.
-unsafe fn par_gemm_rowmajor(m: usize, n: usize, k: usize, dst: *mut f32, read_dst: bool, lhs: *const f32, rhs: *const f32) {
+unsafe fn par_gemm_rowmajor(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    read_dst: bool,
+    lhs: *const f32,
+    rhs: *const f32,
+) {
     let t = threads().min((m * n * k / MIN_MACS_PER_THREAD).max(1));
     // Blocks of whole 16-float vectors.
     let block = n.div_ceil(t).div_ceil(16) * 16;
     let blocks = n.div_ceil(block.max(1));
     if blocks <= 1 {
-        gemm::gemm(m, n, k, dst, 1, n as isize, read_dst, lhs, 1, k as isize, rhs, 1, n as isize, 1.0, 1.0, false, false, false, gemm::Parallelism::None);
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            n as isize,
+            read_dst,
+            lhs,
+            1,
+            k as isize,
+            rhs,
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
         return;
     }
-    let (dst, lhs, rhs) = (SendPtr(dst), SendPtr(lhs as *mut f32), SendPtr(rhs as *mut f32));
+    let (dst, lhs, rhs) = (
+        SendPtr(dst),
+        SendPtr(lhs as *mut f32),
+        SendPtr(rhs as *mut f32),
+    );
     (0..blocks).into_par_iter().for_each(|j| {
         let j0 = j * block;
         let w = block.min(n - j0);
         gemm::gemm(
-            m, w, k, dst.get().add(j0), 1, n as isize, read_dst, lhs.get(), 1, k as isize, rhs.get().add(j0), 1, n as isize,
-            1.0, 1.0, false, false, false, gemm::Parallelism::None,
+            m,
+            w,
+            k,
+            dst.get().add(j0),
+            1,
+            n as isize,
+            read_dst,
+            lhs.get(),
+            1,
+            k as isize,
+            rhs.get().add(j0),
+            1,
+            n as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
         );
     });
 }
 
 /// `act(x · wt + bias + residual)` over the last dim of `x`, where `wt` is the `(K, N)`
 /// row-major (pre-transposed) weight. `residual` has the output's shape.
-pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>, act: Act) -> Result<Option<Tensor>> {
-    if !eligible(x) || !eligible(wt) || !bias.is_none_or(eligible) || !residual.is_none_or(eligible) {
+pub fn linear(
+    x: &Tensor,
+    wt: &Tensor,
+    bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
+    act: Act,
+) -> Result<Option<Tensor>> {
+    if !eligible(x) || !eligible(wt) || !bias.is_none_or(eligible) || !residual.is_none_or(eligible)
+    {
         return Ok(None);
     }
-    if !x.is_contiguous() || !wt.is_contiguous() || bias.is_some_and(|b| !b.is_contiguous()) || residual.is_some_and(|r| !r.is_contiguous()) {
+    if !x.is_contiguous()
+        || !wt.is_contiguous()
+        || bias.is_some_and(|b| !b.is_contiguous())
+        || residual.is_some_and(|r| !r.is_contiguous())
+    {
         return Ok(None);
     }
     let (k, n) = wt.dims2()?;
@@ -218,7 +279,9 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, residual: Option<&
     let m: usize = dims[..dims.len() - 1].iter().product();
     let mut out_dims = dims.to_vec();
     *out_dims.last_mut().expect("rank >= 1") = n;
-    if residual.is_some_and(|r| r.dims() != out_dims.as_slice()) || bias.is_some_and(|b| b.dims() != [n]) {
+    if residual.is_some_and(|r| r.dims() != out_dims.as_slice())
+        || bias.is_some_and(|b| b.dims() != [n])
+    {
         return Ok(None);
     }
     // Output pre-filled with bias (+ residual); the GEMM accumulates on top of it.
@@ -247,12 +310,26 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, residual: Option<&
         (None, None) => dst.resize(m * n, 0.0),
     }
     drop(sp);
-    let sp = crate::prof::span(if m > 128 { "fast.linear.gemm(m>128)" } else { "fast.linear.gemm(m<=128)" });
+    let sp = crate::prof::span(if m > 128 {
+        "fast.linear.gemm(m>128)"
+    } else {
+        "fast.linear.gemm(m<=128)"
+    });
     if m > 0 && n > 0 {
         with_contig(x, |xs| {
             with_contig(wt, |ws| {
                 // SAFETY: dst is m×n row-major, xs m×k row-major, ws k×n row-major; all live.
-                unsafe { par_gemm_rowmajor(m, n, k, dst.as_mut_ptr(), read_dst, xs.as_ptr(), ws.as_ptr()) };
+                unsafe {
+                    par_gemm_rowmajor(
+                        m,
+                        n,
+                        k,
+                        dst.as_mut_ptr(),
+                        read_dst,
+                        xs.as_ptr(),
+                        ws.as_ptr(),
+                    )
+                };
                 Ok(())
             })
         })?;
@@ -268,7 +345,13 @@ pub fn linear(x: &Tensor, wt: &Tensor, bias: Option<&Tensor>, residual: Option<&
 
 /// LayerNorm over the last dim, two-pass (centred) variance as PyTorch computes it.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Option<Tensor>> {
-    if !eligible(x) || !eligible(w) || !eligible(b) || !x.is_contiguous() || !w.is_contiguous() || !b.is_contiguous() {
+    if !eligible(x)
+        || !eligible(w)
+        || !eligible(b)
+        || !x.is_contiguous()
+        || !w.is_contiguous()
+        || !b.is_contiguous()
+    {
         return Ok(None);
     }
     let h = *x.dims().last().unwrap_or(&0);
@@ -281,16 +364,19 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Option
         with_contig(w, |ws| {
             with_contig(b, |bs| {
                 let rows_per_job = (16384 / h).max(1);
-                dst.par_chunks_mut(rows_per_job * h).zip(xs.par_chunks(rows_per_job * h)).for_each(|(d, s)| {
-                    for (d, s) in d.chunks_exact_mut(h).zip(s.chunks_exact(h)) {
-                        let mean = s.iter().sum::<f32>() / h as f32;
-                        let var = s.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
-                        let inv = 1.0 / ((var as f64 + eps).sqrt() as f32);
-                        for (((d, s), w), b) in d.iter_mut().zip(s).zip(ws).zip(bs) {
-                            *d = (s - mean) * inv * w + b;
+                dst.par_chunks_mut(rows_per_job * h)
+                    .zip(xs.par_chunks(rows_per_job * h))
+                    .for_each(|(d, s)| {
+                        for (d, s) in d.chunks_exact_mut(h).zip(s.chunks_exact(h)) {
+                            let mean = s.iter().sum::<f32>() / h as f32;
+                            let var =
+                                s.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
+                            let inv = 1.0 / ((var as f64 + eps).sqrt() as f32);
+                            for (((d, s), w), b) in d.iter_mut().zip(s).zip(ws).zip(bs) {
+                                *d = (s - mean) * inv * w + b;
+                            }
                         }
-                    }
-                });
+                    });
                 Ok(())
             })
         })
@@ -312,11 +398,19 @@ fn view3(t: &Tensor) -> Option<([usize; 3], [usize; 2], usize)> {
 /// Multi-head scaled dot-product attention over `(B, L, H)` projections (heads = contiguous
 /// `H/heads` slices of the last dim), additive `mask` `(B, 1, 1, Lk)`; returns the merged
 /// heads `(B, Lq, H)`. `q`, `k`, `v` may be strided views (e.g. slices of a fused projection).
-pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, heads: usize) -> Result<Option<Tensor>> {
+pub fn attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    heads: usize,
+) -> Result<Option<Tensor>> {
     if !eligible(q) || !eligible(k) || !eligible(v) || !mask.is_none_or(eligible) {
         return Ok(None);
     }
-    let (Some((qd, qs, qo)), Some((kd, ks, ko)), Some((vd, vs, vo))) = (view3(q), view3(k), view3(v)) else {
+    let (Some((qd, qs, qo)), Some((kd, ks, ko)), Some((vd, vs, vo))) =
+        (view3(q), view3(k), view3(v))
+    else {
         return Ok(None);
     };
     let [b, lq, h] = qd;
@@ -359,10 +453,25 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, head
                     if lk > 0 {
                         // scores = scale · q_h k_hᵀ  (lq × lk)
                         gemm::gemm(
-                            lq, lk, d, scores.as_mut_ptr(), 1, lk as isize, false,
-                            qp, 1, qs[1] as isize,
-                            kt.as_ptr(), 1, lk as isize,
-                            0.0, scale, false, false, false, gemm::Parallelism::None,
+                            lq,
+                            lk,
+                            d,
+                            scores.as_mut_ptr(),
+                            1,
+                            lk as isize,
+                            false,
+                            qp,
+                            1,
+                            qs[1] as isize,
+                            kt.as_ptr(),
+                            1,
+                            lk as isize,
+                            0.0,
+                            scale,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
                         );
                     }
                     for row in scores.chunks_exact_mut(lk.max(1)).take(lq) {
@@ -376,10 +485,25 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, head
                     if lk > 0 {
                         // out_h = P v_h  (lq × d), written into the merged rows.
                         gemm::gemm(
-                            lq, d, lk, op, 1, h as isize, false,
-                            scores.as_ptr(), 1, lk as isize,
-                            vp, 1, vs[1] as isize,
-                            0.0, 1.0, false, false, false, gemm::Parallelism::None,
+                            lq,
+                            d,
+                            lk,
+                            op,
+                            1,
+                            h as isize,
+                            false,
+                            scores.as_ptr(),
+                            1,
+                            lk as isize,
+                            vp,
+                            1,
+                            vs[1] as isize,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
                         );
                     }
                 }
@@ -414,7 +538,8 @@ mod tests {
                 worst_exp = worst_exp.max((e - want).abs() / want);
             }
             let xe = i as f32 * 3e-5; // [-6, 6]
-            worst_erf = worst_erf.max((erf_f32(xe) as f64 - candle_core::cpu::erf::erf_f64(xe as f64)).abs());
+            worst_erf = worst_erf
+                .max((erf_f32(xe) as f64 - candle_core::cpu::erf::erf_f64(xe as f64)).abs());
         }
         assert!(worst_exp < 3e-7, "exp rel error {worst_exp}");
         assert!(worst_erf < 1e-6, "erf abs error {worst_erf}");
@@ -425,7 +550,12 @@ mod tests {
     #[test]
     fn vector_kernels_match_scalar_formulas() {
         let mut xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.013).collect();
-        let want: Vec<f32> = xs.iter().map(|&x| 0.5 * x * (1.0 + candle_core::cpu::erf::erf_f32(x / std::f32::consts::SQRT_2))).collect();
+        let want: Vec<f32> = xs
+            .iter()
+            .map(|&x| {
+                0.5 * x * (1.0 + candle_core::cpu::erf::erf_f32(x / std::f32::consts::SQRT_2))
+            })
+            .collect();
         gelu_erf_inplace(&mut xs);
         for (g, w) in xs.iter().zip(&want) {
             assert!((g - w).abs() < 1e-6, "{g} vs {w}");
@@ -451,8 +581,17 @@ mod tests {
         let w = Tensor::randn(0f32, 0.2, (n, h), &dev)?;
         let bias = Tensor::randn(0f32, 0.2, n, &dev)?;
         let res = Tensor::randn(0f32, 1.0, (b, l, n), &dev)?;
-        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>() };
-        let got = linear(&x, &w.t()?.contiguous()?, Some(&bias), Some(&res), Act::GeluErf)?.expect("fast path");
+        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
+            (a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()
+        };
+        let got = linear(
+            &x,
+            &w.t()?.contiguous()?,
+            Some(&bias),
+            Some(&res),
+            Act::GeluErf,
+        )?
+        .expect("fast path");
         let want = (x.broadcast_matmul(&w.t()?)?.broadcast_add(&bias)? + &res)?.gelu_erf()?;
         assert!(max_diff(&got, &want)? < 1e-5);
 
@@ -462,7 +601,10 @@ mod tests {
         let mean = x.mean_keepdim(2)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(2)?;
-        let want = xc.broadcast_div(&(var + 1e-12)?.sqrt()?)?.broadcast_mul(&g)?.broadcast_add(&be)?;
+        let want = xc
+            .broadcast_div(&(var + 1e-12)?.sqrt()?)?
+            .broadcast_mul(&g)?
+            .broadcast_add(&be)?;
         assert!(max_diff(&got, &want)? < 1e-5);
 
         // q from a fused projection (strided view), k/v contiguous, a −10000 mask.
@@ -470,13 +612,22 @@ mod tests {
         let q = qkv.narrow(2, h, h)?;
         let k = Tensor::randn(0f32, 1.0, (b, lk, h), &dev)?;
         let v = Tensor::randn(0f32, 1.0, (b, lk, h), &dev)?;
-        let keep: Vec<f32> = (0..b * lk).map(|i| if i % 5 == 4 { -10000.0 } else { 0.0 }).collect();
+        let keep: Vec<f32> = (0..b * lk)
+            .map(|i| if i % 5 == 4 { -10000.0 } else { 0.0 })
+            .collect();
         let mask = Tensor::from_vec(keep, (b, 1, 1, lk), &dev)?;
         let got = attention(&q, &k, &v, Some(&mask), heads)?.expect("fast path");
-        let split = |t: &Tensor, n: usize| t.reshape((b, n, heads, h / heads)).and_then(|t| t.transpose(1, 2)).and_then(|t| t.contiguous());
+        let split = |t: &Tensor, n: usize| {
+            t.reshape((b, n, heads, h / heads))
+                .and_then(|t| t.transpose(1, 2))
+                .and_then(|t| t.contiguous())
+        };
         let (qs, ks, vs) = (split(&q.contiguous()?, l)?, split(&k, lk)?, split(&v, lk)?);
         let s = (qs.matmul(&ks.t()?)? / ((h / heads) as f64).sqrt())?.broadcast_add(&mask)?;
-        let want = candle_nn::ops::softmax_last_dim(&s)?.matmul(&vs)?.transpose(1, 2)?.reshape((b, l, h))?;
+        let want = candle_nn::ops::softmax_last_dim(&s)?
+            .matmul(&vs)?
+            .transpose(1, 2)?
+            .reshape((b, l, h))?;
         assert!(max_diff(&got, &want)? < 1e-5);
         Ok(())
     }

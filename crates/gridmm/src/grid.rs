@@ -37,14 +37,22 @@ pub struct GridPatches {
 impl GridPatches {
     /// No patches yet; `width` is the feature width (`grid_feat_size`).
     pub fn empty(width: usize, device: &Device) -> Result<Self> {
-        Ok(Self { features: Vec::new(), relevance: Vec::new(), width, device: device.clone() })
+        Ok(Self {
+            features: Vec::new(),
+            relevance: Vec::new(),
+            width,
+            device: device.clone(),
+        })
     }
 
     /// One chunk: `features` `(P, width)` with their relevance `(P,)`.
     pub fn new(features: Tensor, relevance: Tensor) -> Result<Self> {
         let (p, width) = features.dims2()?;
         if relevance.dims() != [p] {
-            return Err(GridMMError::Input(format!("relevance {:?} for {p} patches", relevance.dims())));
+            return Err(GridMMError::Input(format!(
+                "relevance {:?} for {p} patches",
+                relevance.dims()
+            )));
         }
         let device = features.device().clone();
         let mut g = Self::empty(width, &device)?;
@@ -100,7 +108,10 @@ impl GridPatches {
             self.width = new.width;
         }
         if new.width != self.width {
-            return Err(GridMMError::Input(format!("append: width {} onto {}", new.width, self.width)));
+            return Err(GridMMError::Input(format!(
+                "append: width {} onto {}",
+                new.width, self.width
+            )));
         }
         self.features.extend(new.features.iter().cloned());
         self.relevance.extend(new.relevance.iter().cloned());
@@ -122,7 +133,9 @@ impl GridPatches {
         let mut src: Vec<u32> = (0..n as u32).collect();
         for (k, &r) in rows.iter().enumerate() {
             if r >= n {
-                return Err(GridMMError::Input(format!("replace_rows: row {r} out of range ({n} slots)")));
+                return Err(GridMMError::Input(format!(
+                    "replace_rows: row {r} out of range ({n} slots)"
+                )));
             }
             src[r] = (n + k) as u32;
         }
@@ -130,8 +143,10 @@ impl GridPatches {
             return Ok(());
         }
         let idx = Tensor::new(src.as_slice(), &self.device)?;
-        let features = Tensor::cat(&[&self.features()?, &new.features()?], 0)?.index_select(&idx, 0)?;
-        let relevance = Tensor::cat(&[&self.relevance()?, &new.relevance()?], 0)?.index_select(&idx, 0)?;
+        let features =
+            Tensor::cat(&[&self.features()?, &new.features()?], 0)?.index_select(&idx, 0)?;
+        let relevance =
+            Tensor::cat(&[&self.relevance()?, &new.relevance()?], 0)?.index_select(&idx, 0)?;
         *self = Self::new(features, relevance)?;
         Ok(())
     }
@@ -172,12 +187,27 @@ pub fn upstream_cell_mask(kept_cells: &[usize], n_cells: usize) -> Vec<u8> {
         occ[c] = 1;
     }
     let s = n + occ[n.min(n_cells)..].iter().filter(|&&x| x == 1).count();
-    (0..n_cells).map(|k| if k < n { 1 } else if k < s { occ[k] } else { 0 }).collect()
+    (0..n_cells)
+        .map(|k| {
+            if k < n {
+                1
+            } else if k < s {
+                occ[k]
+            } else {
+                0
+            }
+        })
+        .collect()
 }
 
 /// Aggregates each item's patches into its non-empty cells and projects them with `grid_proj`.
 /// `pos_embeds`: `(B, cells, hidden)`, the already embedded `gridmap_pos_fts`.
-pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cells: usize, grid_proj: &Linear) -> Result<GridReadout> {
+pub fn aggregate_cells(
+    items: &[CellAssignment<'_>],
+    pos_embeds: &Tensor,
+    n_cells: usize,
+    grid_proj: &Linear,
+) -> Result<GridReadout> {
     let (b, pc, hidden) = pos_embeds.dims3()?;
     if b != items.len() || pc != n_cells {
         return Err(GridMMError::Input(format!(
@@ -199,14 +229,23 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
     for (i, it) in items.iter().enumerate() {
         let p = it.patches.len()?;
         if it.cell_ids.len() != p {
-            return Err(GridMMError::Input(format!("item {i}: {} grid cell ids for {p} patches", it.cell_ids.len())));
+            return Err(GridMMError::Input(format!(
+                "item {i}: {} grid cell ids for {p} patches",
+                it.cell_ids.len()
+            )));
         }
         if p > 0 && it.patches.width() != width {
-            return Err(GridMMError::Input(format!("item {i}: patch width {} != grid_feat_size {width}", it.patches.width())));
+            return Err(GridMMError::Input(format!(
+                "item {i}: patch width {} != grid_feat_size {width}",
+                it.patches.width()
+            )));
         }
         if let Some(w) = it.memory_weights {
             if w.len() != p {
-                return Err(GridMMError::Input(format!("item {i}: {} memory weights for {p} patches", w.len())));
+                return Err(GridMMError::Input(format!(
+                    "item {i}: {} memory weights for {p} patches",
+                    w.len()
+                )));
             }
         }
         let mut count = vec![0usize; n_cells];
@@ -235,23 +274,37 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                 }
             }
         }
-        plans.push(Plan { valid, slot, cells, logits_const });
+        plans.push(Plan {
+            valid,
+            slot,
+            cells,
+            logits_const,
+        });
     }
     let c_max = plans.iter().map(|p| p.cells.len()).max().unwrap_or(0);
 
     let mut masks = vec![0u8; b * c_max];
     for (i, plan) in plans.iter().enumerate() {
-        masks[i * c_max..(i + 1) * c_max].copy_from_slice(&upstream_cell_mask(&plan.cells, n_cells)[..c_max]);
+        masks[i * c_max..(i + 1) * c_max]
+            .copy_from_slice(&upstream_cell_mask(&plan.cells, n_cells)[..c_max]);
     }
     let masks_t = Tensor::from_vec(masks, (b, c_max), dev)?;
     let cells: Vec<Vec<usize>> = plans.iter().map(|p| p.cells.clone()).collect();
     if c_max == 0 {
-        return Ok(GridReadout { embeds: Tensor::zeros((b, 0, hidden), DType::F32, dev)?, masks: masks_t, cells });
+        return Ok(GridReadout {
+            embeds: Tensor::zeros((b, 0, hidden), DType::F32, dev)?,
+            masks: masks_t,
+            cells,
+        });
     }
 
     let fast = items.iter().all(|it| {
         it.patches.chunks().all(|(f, r)| {
-            !f.track_op() && !r.track_op() && f.dtype() == DType::F32 && r.dtype() == DType::F32 && matches!(f.device(), Device::Cpu)
+            !f.track_op()
+                && !r.track_op()
+                && f.dtype() == DType::F32
+                && r.dtype() == DType::F32
+                && matches!(f.device(), Device::Cpu)
         })
     });
     // Softmax weights per valid patch: exp(l − max_cell) / Σ_cell, l = relevance (+ log w).
@@ -260,7 +313,11 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
         let logits: Vec<f32> = if plan.logits_const.is_empty() {
             plan.valid.iter().map(|&k| rel[k as usize]).collect()
         } else {
-            plan.valid.iter().zip(&plan.logits_const).map(|(&k, c)| rel[k as usize] + c).collect()
+            plan.valid
+                .iter()
+                .zip(&plan.logits_const)
+                .map(|(&k, c)| rel[k as usize] + c)
+                .collect()
         };
         let mut cmax = vec![f32::NEG_INFINITY; n_kept];
         for (&s, &l) in plan.slot.iter().zip(&logits) {
@@ -269,12 +326,21 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                 *m = l;
             }
         }
-        let e: Vec<f32> = plan.slot.iter().zip(&logits).map(|(&s, &l)| (l - cmax[s as usize]).exp()).collect();
+        let e: Vec<f32> = plan
+            .slot
+            .iter()
+            .zip(&logits)
+            .map(|(&s, &l)| (l - cmax[s as usize]).exp())
+            .collect();
         let mut denom = vec![0f32; n_kept];
         for (&s, &e) in plan.slot.iter().zip(&e) {
             denom[s as usize] += e;
         }
-        plan.slot.iter().zip(&e).map(|(&s, &e)| e / denom[s as usize]).collect()
+        plan.slot
+            .iter()
+            .zip(&e)
+            .map(|(&s, &e)| e / denom[s as usize])
+            .collect()
     };
 
     let agg = if fast {
@@ -295,7 +361,11 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                 let (storage, layout) = f.storage_and_layout();
                 let data = match &*storage {
                     candle_core::Storage::Cpu(candle_core::CpuStorage::F32(d)) => d,
-                    _ => return Err(GridMMError::Input("grid features: expected f32 CPU storage".into())),
+                    _ => {
+                        return Err(GridMMError::Input(
+                            "grid features: expected f32 CPU storage".into(),
+                        ))
+                    }
                 };
                 let (o, _) = layout.contiguous_offsets().expect("contiguous");
                 while k < plan.valid.len() && (plan.valid[k] as usize) < base + rows {
@@ -303,7 +373,10 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                     let src = &data[o + r * width..o + (r + 1) * width];
                     let s = plan.slot[k] as usize;
                     let w = wts[k];
-                    out[s * width..(s + 1) * width].iter_mut().zip(src).for_each(|(a, x)| *a += w * x);
+                    out[s * width..(s + 1) * width]
+                        .iter_mut()
+                        .zip(src)
+                        .for_each(|(a, x)| *a += w * x);
                     k += 1;
                 }
                 base += rows;
@@ -322,7 +395,10 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                 let (fts, rel) = if all_valid {
                     (it.patches.features()?, it.patches.relevance()?)
                 } else {
-                    (it.patches.features()?.index_select(&valid_idx, 0)?, it.patches.relevance()?.index_select(&valid_idx, 0)?)
+                    (
+                        it.patches.features()?.index_select(&valid_idx, 0)?,
+                        it.patches.relevance()?.index_select(&valid_idx, 0)?,
+                    )
                 };
                 let rel = rel.to_dtype(DType::F32)?;
                 let logits = if it.memory_weights.is_some() {
@@ -344,7 +420,9 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
                 let e = (logits - Tensor::new(shift.as_slice(), dev)?)?.exp()?;
                 let denom = Tensor::zeros(n_kept, DType::F32, dev)?.index_add(&slot_idx, &e, 0)?;
                 let wts = (e / denom.index_select(&slot_idx, 0)?)?;
-                let weighted = fts.to_dtype(DType::F32)?.broadcast_mul(&wts.unsqueeze(1)?)?;
+                let weighted = fts
+                    .to_dtype(DType::F32)?
+                    .broadcast_mul(&wts.unsqueeze(1)?)?;
                 agg = agg.index_add(&slot_idx, &weighted, 0)?;
             }
             aggs.push(agg);
@@ -354,7 +432,10 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
 
     // grid_proj of the kept cells; padding rows stay zero. Cell position embeddings of the kept
     // cells are added (zero for padding).
-    let kept: Vec<f32> = plans.iter().flat_map(|p| (0..c_max).map(move |s| (s < p.cells.len()) as u8 as f32)).collect();
+    let kept: Vec<f32> = plans
+        .iter()
+        .flat_map(|p| (0..c_max).map(move |s| (s < p.cells.len()) as u8 as f32))
+        .collect();
     let kept = Tensor::from_vec(kept, (b, c_max, 1), dev)?;
     let mut pos_idx = Vec::with_capacity(b * c_max);
     for (i, plan) in plans.iter().enumerate() {
@@ -368,7 +449,11 @@ pub fn aggregate_cells(items: &[CellAssignment<'_>], pos_embeds: &Tensor, n_cell
         .index_select(&Tensor::from_vec(pos_idx, b * c_max, dev)?, 0)?
         .reshape((b, c_max, hidden))?;
     let embeds = (grid_proj.forward(&agg)? + pos)?.broadcast_mul(&kept)?;
-    Ok(GridReadout { embeds, masks: masks_t, cells })
+    Ok(GridReadout {
+        embeds,
+        masks: masks_t,
+        cells,
+    })
 }
 
 #[cfg(test)]
@@ -381,7 +466,9 @@ mod tests {
         let dev = Device::Cpu;
         let p = 9;
         let h = 3;
-        let proj_v: Vec<f32> = (0..p * h).map(|i| ((i * 7919) % 13) as f32 * 0.3 - 1.5).collect();
+        let proj_v: Vec<f32> = (0..p * h)
+            .map(|i| ((i * 7919) % 13) as f32 * 0.3 - 1.5)
+            .collect();
         let rel_v: Vec<f32> = vec![5.0, -2.0, 80.0, 0.5, 1.0, 1.0, -100.0, 3.0, 2.0];
         let cells: Vec<i64> = vec![4, 4, 1, -1, 4, 7, 1, 1, 300];
         let w: Vec<f32> = vec![0.5, 1.0, 0.9, 0.4, 0.35, 1.0, 0.7, 1e-9, 0.6];
@@ -397,9 +484,16 @@ mod tests {
         )?)?;
         let n_cells = 8;
         let pos = Tensor::zeros((1, n_cells, h), DType::F32, &dev)?;
-        let eye = Linear::from_parts(Tensor::eye(h, DType::F32, &dev)?, Some(Tensor::zeros(h, DType::F32, &dev)?))?;
+        let eye = Linear::from_parts(
+            Tensor::eye(h, DType::F32, &dev)?,
+            Some(Tensor::zeros(h, DType::F32, &dev)?),
+        )?;
         let out = aggregate_cells(
-            &[CellAssignment { patches: &patches, cell_ids: &cells, memory_weights: Some(&w) }],
+            &[CellAssignment {
+                patches: &patches,
+                cell_ids: &cells,
+                memory_weights: Some(&w),
+            }],
             &pos,
             n_cells,
             &eye,
@@ -409,17 +503,31 @@ mod tests {
         let var = candle_core::Var::from_tensor(&patches.features()?)?;
         let tracked = GridPatches::new(var.as_tensor().clone(), patches.relevance()?)?;
         let out2 = aggregate_cells(
-            &[CellAssignment { patches: &tracked, cell_ids: &cells, memory_weights: Some(&w) }],
+            &[CellAssignment {
+                patches: &tracked,
+                cell_ids: &cells,
+                memory_weights: Some(&w),
+            }],
             &pos,
             n_cells,
             &eye,
         )?;
-        let diff = (out.embeds.clone() - out2.embeds)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
-        assert!(diff < 1e-6, "fast vs differentiable readout differ by {diff}");
+        let diff = (out.embeds.clone() - out2.embeds)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(
+            diff < 1e-6,
+            "fast vs differentiable readout differ by {diff}"
+        );
         let got: Vec<Vec<f32>> = out.embeds.get(0)?.to_vec2()?;
         for (slot, &cell) in [1usize, 4, 7].iter().enumerate() {
             let members: Vec<usize> = (0..p).filter(|&k| cells[k] == cell as i64).collect();
-            let logits: Vec<f64> = members.iter().map(|&k| rel_v[k] as f64 + (w[k].max(1e-6) as f64).ln()).collect();
+            let logits: Vec<f64> = members
+                .iter()
+                .map(|&k| rel_v[k] as f64 + (w[k].max(1e-6) as f64).ln())
+                .collect();
             let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let z: f64 = logits.iter().map(|l| (l - m).exp()).sum();
             for d in 0..h {
@@ -428,7 +536,11 @@ mod tests {
                     .zip(&logits)
                     .map(|(&k, l)| (l - m).exp() / z * proj_v[k * h + d] as f64)
                     .sum();
-                assert!((got[slot][d] as f64 - want).abs() < 1e-5, "cell {cell} dim {d}: {} vs {want}", got[slot][d]);
+                assert!(
+                    (got[slot][d] as f64 - want).abs() < 1e-5,
+                    "cell {cell} dim {d}: {} vs {want}",
+                    got[slot][d]
+                );
             }
         }
         Ok(())
@@ -441,11 +553,20 @@ mod tests {
             Tensor::from_vec(vec![0f32, 1., 2., 3.], (4, 1), &dev)?,
             Tensor::from_vec(vec![0f32, 1., 2., 3.], 4, &dev)?,
         )?;
-        let new = GridPatches::new(Tensor::from_vec(vec![30f32, 10.], (2, 1), &dev)?, Tensor::from_vec(vec![30f32, 10.], 2, &dev)?)?;
+        let new = GridPatches::new(
+            Tensor::from_vec(vec![30f32, 10.], (2, 1), &dev)?,
+            Tensor::from_vec(vec![30f32, 10.], 2, &dev)?,
+        )?;
         g.replace_rows(&[3, 1], &new)?;
         assert_eq!(g.relevance()?.to_vec1::<f32>()?, vec![0., 10., 2., 30.]);
-        assert_eq!(g.features()?.flatten_all()?.to_vec1::<f32>()?, vec![0., 10., 2., 30.]);
-        let one = GridPatches::new(new.features()?.narrow(0, 0, 1)?, new.relevance()?.narrow(0, 0, 1)?)?;
+        assert_eq!(
+            g.features()?.flatten_all()?.to_vec1::<f32>()?,
+            vec![0., 10., 2., 30.]
+        );
+        let one = GridPatches::new(
+            new.features()?.narrow(0, 0, 1)?,
+            new.relevance()?.narrow(0, 0, 1)?,
+        )?;
         assert!(g.replace_rows(&[9], &one).is_err());
         Ok(())
     }

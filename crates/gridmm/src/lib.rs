@@ -19,10 +19,10 @@
 //! It does not own the environment (grid cell assignment, the ×13 cell multiplier, graph
 //! bookkeeping), the DART write-side update, or the agent's decoding loop.
 
+pub mod autograd;
 pub mod bench;
 pub mod config;
 pub mod error;
-pub mod autograd;
 pub mod fast;
 pub mod grid;
 pub mod model;
@@ -35,6 +35,7 @@ pub use config::GridMMConfig;
 pub use error::{GridMMError, Result, ShapeMismatch, WeightReport};
 pub use grid::{GridPatches, GridReadout};
 pub use model::{
-    fuse_logits, GridFeatures, GridItem, GridMM, NavigationInputs, NavigationOutputs, PanoramaInputs, TextContext,
+    fuse_logits, GridFeatures, GridItem, GridMM, NavigationInputs, NavigationOutputs,
+    PanoramaInputs, TextContext,
 };
 pub use weights::{convert, load_model, read_state_dict, ConvertReport};

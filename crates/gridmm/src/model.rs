@@ -13,8 +13,8 @@ use candle_nn::VarBuilder;
 use crate::error::{GridMMError, Result};
 use crate::grid::{aggregate_cells, CellAssignment, GridPatches, GridReadout};
 use crate::nn::{
-    BertLayer, ClsPrediction, CrossContext, CrossmodalEncoder, Embedding, LayerNorm, Linear, LinearLn,
-    PreNormEncoder, ProjectedKv,
+    BertLayer, ClsPrediction, CrossContext, CrossmodalEncoder, Embedding, LayerNorm, Linear,
+    LinearLn, PreNormEncoder, ProjectedKv,
 };
 use crate::GridMMConfig;
 
@@ -32,8 +32,16 @@ impl TextEmbeddings {
         let h = cfg.hidden_size;
         Ok(Self {
             word_embeddings: Embedding::load(cfg.vocab_size, h, vb.pp("word_embeddings"))?,
-            position_embeddings: Embedding::load(cfg.max_position_embeddings, h, vb.pp("position_embeddings"))?,
-            token_type_embeddings: Embedding::load(cfg.type_vocab_size, h, vb.pp("token_type_embeddings"))?,
+            position_embeddings: Embedding::load(
+                cfg.max_position_embeddings,
+                h,
+                vb.pp("position_embeddings"),
+            )?,
+            token_type_embeddings: Embedding::load(
+                cfg.type_vocab_size,
+                h,
+                vb.pp("token_type_embeddings"),
+            )?,
             layer_norm: LayerNorm::load(h, cfg.layer_norm_eps, vb.pp("LayerNorm"))?,
         })
     }
@@ -73,7 +81,11 @@ impl ImageEmbeddings {
             nav_type_embedding: Embedding::load(3, h, vb.pp("nav_type_embedding"))?,
             layer_norm: LayerNorm::load(h, 1e-12, vb.pp("layer_norm"))?,
             pano_encoder: if cfg.num_pano_layers > 0 {
-                Some(PreNormEncoder::load(cfg, cfg.num_pano_layers, vb.pp("pano_encoder"))?)
+                Some(PreNormEncoder::load(
+                    cfg,
+                    cfg.num_pano_layers,
+                    vb.pp("pano_encoder"),
+                )?)
             } else {
                 None
             },
@@ -160,10 +172,20 @@ impl TextContext {
     /// Keeps the batch items `idx` (in that order), e.g. when finished episodes leave the batch.
     /// Note: upstream's relevance uses every padded token, so the padded length is kept as is.
     pub fn select(&self, idx: &[usize]) -> Result<Self> {
-        let ids = Tensor::new(idx.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), self.txt_embeds.device())?;
+        let ids = Tensor::new(
+            idx.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(),
+            self.txt_embeds.device(),
+        )?;
         let sel = |t: &Tensor| t.index_select(&ids, 0);
         let sel_kv = |v: &[ProjectedKv]| -> candle_core::Result<Vec<ProjectedKv>> {
-            v.iter().map(|kv| Ok(ProjectedKv { k: sel(&kv.k)?, v: sel(&kv.v)? })).collect()
+            v.iter()
+                .map(|kv| {
+                    Ok(ProjectedKv {
+                        k: sel(&kv.k)?,
+                        v: sel(&kv.v)?,
+                    })
+                })
+                .collect()
         };
         Ok(Self {
             txt_embeds: sel(&self.txt_embeds)?,
@@ -181,7 +203,11 @@ impl TextContext {
         let m = txt_masks.to_dtype(DType::F32)?.unsqueeze(2)?;
         let sum = feats.broadcast_mul(&m)?.sum(1)?;
         let mean = sum.broadcast_div(&m.sum(1)?.clamp(1e-9, f64::INFINITY)?)?;
-        let norm = mean.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
+        let norm = mean
+            .sqr()?
+            .sum_keepdim(1)?
+            .sqrt()?
+            .clamp(1e-12, f64::INFINITY)?;
         self.sentence = Some(mean.broadcast_div(&norm)?);
         Ok(self)
     }
@@ -274,7 +300,10 @@ fn masked_neg_inf(x: &Tensor, fill: &Tensor) -> Result<Tensor> {
 /// Upstream `gen_seq_masks`: `(B, max(lens))` u8.
 fn seq_masks(lens: &[usize], device: &Device) -> Result<Tensor> {
     let l = lens.iter().copied().max().unwrap_or(0);
-    let v: Vec<u8> = lens.iter().flat_map(|&n| (0..l).map(move |t| (t < n) as u8)).collect();
+    let v: Vec<u8> = lens
+        .iter()
+        .flat_map(|&n| (0..l).map(move |t| (t < n) as u8))
+        .collect();
     Ok(Tensor::from_vec(v, (lens.len(), l), device)?)
 }
 
@@ -285,24 +314,46 @@ impl GridMM {
         cfg.validate()?;
         let h = cfg.hidden_size;
         let lvb = vb.pp("lang_encoder").pp("layer");
-        let lang_encoder = (0..cfg.num_l_layers).map(|i| BertLayer::load(cfg, lvb.pp(i))).collect::<candle_core::Result<Vec<_>>>()?;
+        let lang_encoder = (0..cfg.num_l_layers)
+            .map(|i| BertLayer::load(cfg, lvb.pp(i)))
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let le = vb.pp("local_encoder");
         let ge = vb.pp("global_encoder");
         Ok(Self {
             cfg: cfg.clone(),
             device: vb.device().clone(),
             embeddings: TextEmbeddings::load(cfg, vb.pp("embeddings"))?,
-            text_in: if cfg.text_feature_size > 0 { Some(Linear::load(cfg.text_feature_size, h, vb.pp("text_in"))?) } else { None },
+            text_in: if cfg.text_feature_size > 0 {
+                Some(Linear::load(cfg.text_feature_size, h, vb.pp("text_in"))?)
+            } else {
+                None
+            },
             lang_encoder,
             img_embeddings: ImageEmbeddings::load(cfg, vb.pp("img_embeddings"))?,
             local_encoder: LocalEncoder {
-                vp_pos_embeddings: LinearLn::load(cfg.angle_feat_size * 2 + 6, h, le.pp("vp_pos_embeddings"))?,
+                vp_pos_embeddings: LinearLn::load(
+                    cfg.angle_feat_size * 2 + 6,
+                    h,
+                    le.pp("vp_pos_embeddings"),
+                )?,
                 encoder: CrossmodalEncoder::load(cfg, cfg.num_x_layers, le.pp("encoder"))?,
             },
             global_encoder: GlobalEncoder {
-                gmap_pos_embeddings: LinearLn::load(cfg.angle_feat_size + 3, h, ge.pp("gmap_pos_embeddings"))?,
-                gmap_step_embeddings: Embedding::load(cfg.max_action_steps, h, ge.pp("gmap_step_embeddings"))?,
-                sprel_linear: if cfg.graph_sprels { Some(Linear::load(1, 1, ge.pp("sprel_linear"))?) } else { None },
+                gmap_pos_embeddings: LinearLn::load(
+                    cfg.angle_feat_size + 3,
+                    h,
+                    ge.pp("gmap_pos_embeddings"),
+                )?,
+                gmap_step_embeddings: Embedding::load(
+                    cfg.max_action_steps,
+                    h,
+                    ge.pp("gmap_step_embeddings"),
+                )?,
+                sprel_linear: if cfg.graph_sprels {
+                    Some(Linear::load(1, 1, ge.pp("sprel_linear"))?)
+                } else {
+                    None
+                },
             },
             global_sap_head: ClsPrediction::load(h, h, vb.pp("global_sap_head"))?,
             local_sap_head: ClsPrediction::load(h, h, vb.pp("local_sap_head"))?,
@@ -312,11 +363,23 @@ impl GridMM {
             grid_pos_embeddings: LinearLn::load(5, h, vb.pp("grid_pos_embeddings"))?,
             text_proj: Linear::load(h, cfg.grid_feat_size, vb.pp("text_proj"))?,
             grid_proj: Linear::load(cfg.grid_feat_size, h, vb.pp("grid_proj"))?,
-            sap_fuse_linear: if cfg.glocal_fuse { Some(ClsPrediction::load(h, 2 * h, vb.pp("sap_fuse_linear"))?) } else { None },
-            og_head: if cfg.obj_feat_size > 0 { Some(ClsPrediction::load(h, h, vb.pp("og_head"))?) } else { None },
+            sap_fuse_linear: if cfg.glocal_fuse {
+                Some(ClsPrediction::load(h, 2 * h, vb.pp("sap_fuse_linear"))?)
+            } else {
+                None
+            },
+            og_head: if cfg.obj_feat_size > 0 {
+                Some(ClsPrediction::load(h, h, vb.pp("og_head"))?)
+            } else {
+                None
+            },
             // Initialised at 10: a cosine gap of 0.2 between two names is then 2 nats, so the
             // term matters from the first step instead of after thousands of AdamW steps.
-            og_match_scale: if cfg.og_text_match { Some(vb.get_with_hints(1, "og_match_scale", candle_nn::Init::Const(10.0))?) } else { None },
+            og_match_scale: if cfg.og_text_match {
+                Some(vb.get_with_hints(1, "og_match_scale", candle_nn::Init::Const(10.0))?)
+            } else {
+                None
+            },
         })
     }
 
@@ -337,10 +400,17 @@ impl GridMM {
     pub fn forward_language(&self, txt_ids: &Tensor, txt_masks: &Tensor) -> Result<Tensor> {
         let (b, l) = txt_ids.dims2()?;
         if l > self.cfg.max_position_embeddings {
-            return Err(GridMMError::Input(format!("{l} tokens exceed max_position_embeddings {}", self.cfg.max_position_embeddings)));
+            return Err(GridMMError::Input(format!(
+                "{l} tokens exceed max_position_embeddings {}",
+                self.cfg.max_position_embeddings
+            )));
         }
         if txt_masks.dims() != [b, l] {
-            return Err(GridMMError::Input(format!("txt_masks {:?} vs txt_ids {:?}", txt_masks.dims(), txt_ids.dims())));
+            return Err(GridMMError::Input(format!(
+                "txt_masks {:?} vs txt_ids {:?}",
+                txt_masks.dims(),
+                txt_ids.dims()
+            )));
         }
         let words = self.embeddings.word_embeddings.forward_ids(txt_ids)?;
         self.encode_text_tokens(words, txt_masks)
@@ -350,7 +420,9 @@ impl GridMM {
     /// external encoder: `feats` `(B, L, text_feature_size)` replace the word embeddings.
     pub fn forward_text_features(&self, feats: &Tensor, txt_masks: &Tensor) -> Result<Tensor> {
         let Some(text_in) = &self.text_in else {
-            return Err(GridMMError::Input("this model takes token ids (text_feature_size = 0)".into()));
+            return Err(GridMMError::Input(
+                "this model takes token ids (text_feature_size = 0)".into(),
+            ));
         };
         let (b, l, f) = feats.dims3()?;
         if f != self.cfg.text_feature_size || txt_masks.dims() != [b, l] {
@@ -362,7 +434,10 @@ impl GridMM {
             )));
         }
         if l > self.cfg.max_position_embeddings {
-            return Err(GridMMError::Input(format!("{l} tokens exceed max_position_embeddings {}", self.cfg.max_position_embeddings)));
+            return Err(GridMMError::Input(format!(
+                "{l} tokens exceed max_position_embeddings {}",
+                self.cfg.max_position_embeddings
+            )));
         }
         self.encode_text_tokens(text_in.forward(feats)?, txt_masks)
     }
@@ -389,20 +464,34 @@ impl GridMM {
         let ie = &self.img_embeddings;
         let (b, nv, _) = inp.view_img_fts.dims3()?;
         if inp.view_lens.len() != b {
-            return Err(GridMMError::Input(format!("{} view_lens for batch {b}", inp.view_lens.len())));
+            return Err(GridMMError::Input(format!(
+                "{} view_lens for batch {b}",
+                inp.view_lens.len()
+            )));
         }
-        let view = ie.img_layer_norm.forward(&ie.img_linear.forward(&inp.view_img_fts)?)?;
+        let view = ie
+            .img_layer_norm
+            .forward(&ie.img_linear.forward(&inp.view_img_fts)?)?;
         let (img, lens) = match &inp.obj_img_fts {
             Some(obj_fts) => {
                 let (b2, no, _) = obj_fts.dims3()?;
                 if b2 != b || inp.obj_lens.len() != b {
-                    return Err(GridMMError::Input("obj_img_fts / obj_lens batch mismatch".into()));
+                    return Err(GridMMError::Input(
+                        "obj_img_fts / obj_lens batch mismatch".into(),
+                    ));
                 }
                 let obj = match &ie.obj {
                     Some((lin, ln)) => ln.forward(&lin.forward(obj_fts)?)?,
-                    None => ie.img_layer_norm.forward(&ie.img_linear.forward(obj_fts)?)?,
+                    None => ie
+                        .img_layer_norm
+                        .forward(&ie.img_linear.forward(obj_fts)?)?,
                 };
-                let lens: Vec<usize> = inp.view_lens.iter().zip(&inp.obj_lens).map(|(v, o)| v + o).collect();
+                let lens: Vec<usize> = inp
+                    .view_lens
+                    .iter()
+                    .zip(&inp.obj_lens)
+                    .map(|(v, o)| v + o)
+                    .collect();
                 let lmax = lens.iter().copied().max().unwrap_or(0);
                 let h = self.cfg.hidden_size;
                 let zero_row = (b * nv + b * no) as u32;
@@ -410,7 +499,9 @@ impl GridMM {
                 for i in 0..b {
                     let (vl, ol) = (inp.view_lens[i], inp.obj_lens[i]);
                     if vl > nv || ol > no {
-                        return Err(GridMMError::Input(format!("item {i}: view_len {vl} / obj_len {ol} exceed {nv} / {no}")));
+                        return Err(GridMMError::Input(format!(
+                            "item {i}: view_len {vl} / obj_len {ol} exceed {nv} / {no}"
+                        )));
                     }
                     for t in 0..lmax {
                         idx.push(if t < vl {
@@ -423,7 +514,11 @@ impl GridMM {
                     }
                 }
                 let pool = Tensor::cat(
-                    &[&view.reshape((b * nv, h))?, &obj.reshape((b * no, h))?, &Tensor::zeros((1, h), DType::F32, &self.device)?],
+                    &[
+                        &view.reshape((b * nv, h))?,
+                        &obj.reshape((b * no, h))?,
+                        &Tensor::zeros((1, h), DType::F32, &self.device)?,
+                    ],
                     0,
                 )?;
                 let idx = Tensor::from_vec(idx, b * lmax, &self.device)?;
@@ -440,13 +535,18 @@ impl GridMM {
             )));
         }
         let tok1 = self.embeddings.token_type_embeddings.table().get(1)?;
-        let x = (img + ie.loc_layer_norm.forward(&ie.loc_linear.forward(&inp.loc_fts)?)?)?
-            .add(&ie.nav_type_embedding.forward_ids(&inp.nav_types)?)?
-            .broadcast_add(&tok1)?;
+        let x = (img
+            + ie.loc_layer_norm
+                .forward(&ie.loc_linear.forward(&inp.loc_fts)?)?)?
+        .add(&ie.nav_type_embedding.forward_ids(&inp.nav_types)?)?
+        .broadcast_add(&tok1)?;
         let x = ie.layer_norm.forward(&x)?;
         let masks = seq_masks(&lens, &self.device)?;
         if masks.dim(1)? != l {
-            return Err(GridMMError::Input(format!("max panorama length {} != {l} padded tokens", masks.dim(1)?)));
+            return Err(GridMMError::Input(format!(
+                "max panorama length {} != {l} padded tokens",
+                masks.dim(1)?
+            )));
         }
         let x = match &ie.pano_encoder {
             Some(enc) => enc.forward(&x, &masks)?,
@@ -471,26 +571,46 @@ impl GridMM {
     /// object's name (its first `text_feature_size` dims) with `text.sentence`, `(B, No)`.
     pub fn object_text_match(&self, text: &TextContext, obj_fts: &Tensor) -> Result<Tensor> {
         let Some(sentence) = &text.sentence else {
-            return Err(GridMMError::Input("object_text_match needs TextContext::with_text_features".into()));
+            return Err(GridMMError::Input(
+                "object_text_match needs TextContext::with_text_features".into(),
+            ));
         };
         let d = self.cfg.text_feature_size;
         if obj_fts.dims3()?.2 < d {
-            return Err(GridMMError::Input(format!("object features {:?} are narrower than the text features ({d})", obj_fts.dims())));
+            return Err(GridMMError::Input(format!(
+                "object features {:?} are narrower than the text features ({d})",
+                obj_fts.dims()
+            )));
         }
         let name = obj_fts.narrow(2, 0, d)?;
-        let norm = name.sqr()?.sum_keepdim(2)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
-        Ok(name.broadcast_div(&norm)?.matmul(&sentence.unsqueeze(2)?)?.squeeze(2)?)
+        let norm = name
+            .sqr()?
+            .sum_keepdim(2)?
+            .sqrt()?
+            .clamp(1e-12, f64::INFINITY)?;
+        Ok(name
+            .broadcast_div(&norm)?
+            .matmul(&sentence.unsqueeze(2)?)?
+            .squeeze(2)?)
     }
 
     /// The relevance `max_tokens(F · text_keysᵀ)` of new patches `F` `(P, grid_feat_size)` for
     /// batch item `item` of `text`, kept with `F`; append the result to the item's cached
     /// [`GridPatches`] instead of re-scoring the whole memory every step. (`grid_proj` is
     /// applied to the aggregated cells, see [`crate::grid`].)
-    pub fn project_grid_patches(&self, text: &TextContext, item: usize, grid_fts: &Tensor) -> Result<GridPatches> {
+    pub fn project_grid_patches(
+        &self,
+        text: &TextContext,
+        item: usize,
+        grid_fts: &Tensor,
+    ) -> Result<GridPatches> {
         let fts = grid_fts.to_dtype(DType::F32)?;
         let (_p, g) = fts.dims2()?;
         if g != self.cfg.grid_feat_size {
-            return Err(GridMMError::Input(format!("grid_fts width {g} != grid_feat_size {}", self.cfg.grid_feat_size)));
+            return Err(GridMMError::Input(format!(
+                "grid_fts width {g} != grid_feat_size {}",
+                self.cfg.grid_feat_size
+            )));
         }
         if fts.dim(0)? == 0 {
             return GridPatches::empty(self.cfg.grid_feat_size, fts.device());
@@ -501,26 +621,41 @@ impl GridMM {
     }
 
     /// Cell readout of the grid memory (kept cells, padded), without the rest of navigation.
-    pub fn grid_readout(&self, text: &TextContext, grid: &[GridItem], gridmap_pos_fts: &Tensor) -> Result<GridReadout> {
+    pub fn grid_readout(
+        &self,
+        text: &TextContext,
+        grid: &[GridItem],
+        gridmap_pos_fts: &Tensor,
+    ) -> Result<GridReadout> {
         let projected: Vec<std::borrow::Cow<'_, GridPatches>> = grid
             .iter()
             .enumerate()
             .map(|(i, it)| match &it.features {
-                GridFeatures::Raw(f) => self.project_grid_patches(text, i, f).map(std::borrow::Cow::Owned),
+                GridFeatures::Raw(f) => self
+                    .project_grid_patches(text, i, f)
+                    .map(std::borrow::Cow::Owned),
                 GridFeatures::Projected(p) => Ok(std::borrow::Cow::Borrowed(p)),
             })
             .collect::<Result<_>>()?;
         let items: Vec<CellAssignment<'_>> = grid
             .iter()
             .zip(&projected)
-            .map(|(it, p)| CellAssignment { patches: p.as_ref(), cell_ids: &it.cell_ids, memory_weights: it.memory_weights.as_deref() })
+            .map(|(it, p)| CellAssignment {
+                patches: p.as_ref(),
+                cell_ids: &it.cell_ids,
+                memory_weights: it.memory_weights.as_deref(),
+            })
             .collect();
         let pos = self.grid_pos_embeddings.forward(gridmap_pos_fts)?;
         aggregate_cells(&items, &pos, self.cfg.grid_cells, &self.grid_proj)
     }
 
     /// `forward_navigation_per_step`.
-    pub fn forward_navigation(&self, text: &TextContext, inp: &NavigationInputs) -> Result<NavigationOutputs> {
+    pub fn forward_navigation(
+        &self,
+        text: &TextContext,
+        inp: &NavigationInputs,
+    ) -> Result<NavigationOutputs> {
         let (b, n_g, _) = inp.gmap_img_embeds.dims3()?;
         let (b2, n_v, _) = inp.vp_img_embeds.dims3()?;
         if b2 != b || inp.grid.len() != b || text.batch_size()? != b {
@@ -541,9 +676,14 @@ impl GridMM {
         let c = grid.embeds.dim(1)?;
 
         let ge = &self.global_encoder;
-        let gmap_embeds = (&inp.gmap_img_embeds + ge.gmap_step_embeddings.forward_ids(&inp.gmap_step_ids)?)?
-            .add(&ge.gmap_pos_embeddings.forward(&inp.gmap_pos_fts)?)?;
-        let vp_embeds = (&inp.vp_img_embeds + self.local_encoder.vp_pos_embeddings.forward(&inp.vp_pos_fts)?)?;
+        let gmap_embeds = (&inp.gmap_img_embeds
+            + ge.gmap_step_embeddings.forward_ids(&inp.gmap_step_ids)?)?
+        .add(&ge.gmap_pos_embeddings.forward(&inp.gmap_pos_fts)?)?;
+        let vp_embeds = (&inp.vp_img_embeds
+            + self
+                .local_encoder
+                .vp_pos_embeddings
+                .forward(&inp.vp_pos_fts)?)?;
 
         let map_embeds = Tensor::cat(&[&grid.embeds, &gmap_embeds], 1)?;
         let map_masks = Tensor::cat(&[&grid.masks, &gmap_masks], 1)?;
@@ -566,7 +706,10 @@ impl GridMM {
         let q = Tensor::cat(&[&gmap_x, &vp_embeds], 1)?;
         let q_masks = Tensor::cat(&[&gmap_masks, &vp_masks], 1)?;
         let q = self.local_encoder.encoder.forward(
-            CrossContext::RawThenCached { raw: &map_embeds, cached: &text.local_txt_kv },
+            CrossContext::RawThenCached {
+                raw: &map_embeds,
+                cached: &text.local_txt_kv,
+            },
             &kv_masks,
             &q,
             &q_masks,
@@ -578,20 +721,44 @@ impl GridMM {
 
         let fuse_weights = match &self.sap_fuse_linear {
             Some(head) => {
-                let x = Tensor::cat(&[&gmap_out.narrow(1, 0, 1)?.squeeze(1)?, &vp_out.narrow(1, 0, 1)?.squeeze(1)?], 1)?;
+                let x = Tensor::cat(
+                    &[
+                        &gmap_out.narrow(1, 0, 1)?.squeeze(1)?,
+                        &vp_out.narrow(1, 0, 1)?.squeeze(1)?,
+                    ],
+                    1,
+                )?;
                 candle_nn::ops::sigmoid(&head.forward(&x)?)?
             }
             None => Tensor::full(0.5f32, (b, 1), &self.device)?,
         };
-        let node_fill = (&visited + (1.0 - gmap_masks.to_dtype(DType::F32)?)?.to_dtype(DType::U8)?)?;
-        let global = self.global_sap_head.forward(&gmap_out)?.squeeze(2)?.broadcast_mul(&fuse_weights)?;
+        let node_fill =
+            (&visited + (1.0 - gmap_masks.to_dtype(DType::F32)?)?.to_dtype(DType::U8)?)?;
+        let global = self
+            .global_sap_head
+            .forward(&gmap_out)?
+            .squeeze(2)?
+            .broadcast_mul(&fuse_weights)?;
         let global = masked_neg_inf(&global, &node_fill)?;
         let grid_logits = self.grid_sap_head.forward(&gmap_x)?.squeeze(2)?;
         let grid_logits = masked_neg_inf(&grid_logits, &node_fill)?;
-        let local = self.local_sap_head.forward(&vp_out)?.squeeze(2)?.broadcast_mul(&(1.0 - &fuse_weights)?)?;
-        let local = masked_neg_inf(&local, &(1.0 - vp_nav.to_dtype(DType::F32)?)?.to_dtype(DType::U8)?)?;
+        let local = self
+            .local_sap_head
+            .forward(&vp_out)?
+            .squeeze(2)?
+            .broadcast_mul(&(1.0 - &fuse_weights)?)?;
+        let local = masked_neg_inf(
+            &local,
+            &(1.0 - vp_nav.to_dtype(DType::F32)?)?.to_dtype(DType::U8)?,
+        )?;
 
-        let fused = fuse_logits(&global, &local, &inp.gmap_vpids, &visited, &inp.vp_cand_vpids)?;
+        let fused = fuse_logits(
+            &global,
+            &local,
+            &inp.gmap_vpids,
+            &visited,
+            &inp.vp_cand_vpids,
+        )?;
 
         let obj_logits = match (&inp.vp_obj_masks, &self.og_head) {
             (Some(m), Some(head)) => {
@@ -599,17 +766,25 @@ impl GridMM {
                 let mut logits = head.forward(&vp_out)?.squeeze(2)?;
                 if let Some(scale) = &self.og_match_scale {
                     let Some(matched) = &inp.vp_obj_text_match else {
-                        return Err(GridMMError::Input("this model (og_text_match) needs vp_obj_text_match".into()));
+                        return Err(GridMMError::Input(
+                            "this model (og_text_match) needs vp_obj_text_match".into(),
+                        ));
                     };
                     if matched.dims() != logits.dims() {
-                        return Err(GridMMError::Input(format!("vp_obj_text_match {:?} vs {:?} local tokens", matched.dims(), logits.dims())));
+                        return Err(GridMMError::Input(format!(
+                            "vp_obj_text_match {:?} vs {:?} local tokens",
+                            matched.dims(),
+                            logits.dims()
+                        )));
                     }
                     logits = (logits + matched.broadcast_mul(scale)?)?;
                 }
                 Some(masked_neg_inf(&logits, &fill)?)
             }
             (Some(_), None) => {
-                return Err(GridMMError::Input("vp_obj_masks given but the model has no og_head (obj_feat_size = 0)".into()))
+                return Err(GridMMError::Input(
+                    "vp_obj_masks given but the model has no og_head (obj_feat_size = 0)".into(),
+                ))
             }
             (None, _) => None,
         };
@@ -694,10 +869,26 @@ pub fn fuse_logits(
     let bw = if bw_src.is_empty() {
         Tensor::zeros(b, DType::F32, dev)?
     } else {
-        let src = local.flatten_all()?.index_select(&Tensor::new(bw_src.as_slice(), dev)?, 0)?;
-        Tensor::zeros(b, DType::F32, dev)?.index_add(&Tensor::new(bw_dst.as_slice(), dev)?, &src, 0)?
+        let src = local
+            .flatten_all()?
+            .index_select(&Tensor::new(bw_src.as_slice(), dev)?, 0)?;
+        Tensor::zeros(b, DType::F32, dev)?.index_add(
+            &Tensor::new(bw_dst.as_slice(), dev)?,
+            &src,
+            0,
+        )?
     };
-    let local_ext = Tensor::cat(&[local, &bw.unsqueeze(1)?, &Tensor::zeros((b, 1), DType::F32, dev)?], 1)?;
-    let add = local_ext.flatten_all()?.index_select(&Tensor::new(gather.as_slice(), dev)?, 0)?.reshape((b, n_g))?;
+    let local_ext = Tensor::cat(
+        &[
+            local,
+            &bw.unsqueeze(1)?,
+            &Tensor::zeros((b, 1), DType::F32, dev)?,
+        ],
+        1,
+    )?;
+    let add = local_ext
+        .flatten_all()?
+        .index_select(&Tensor::new(gather.as_slice(), dev)?, 0)?
+        .reshape((b, n_g))?;
     Ok((global + add)?)
 }

@@ -14,7 +14,10 @@ use crate::fast::{self, Act};
 
 /// Upstream BERT initialisation (`init_weights`): N(0, 0.02) weights, zero biases, unit LN
 /// gains. Only used by builders that create variables (a `VarMap`); checkpoints ignore it.
-const W_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
+const W_INIT: Init = Init::Randn {
+    mean: 0.0,
+    stdev: 0.02,
+};
 
 /// True when the op must stay on the autograd tape.
 fn tracks(ts: &[&Tensor]) -> bool {
@@ -44,10 +47,18 @@ impl Linear {
     pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
         if weight.is_variable() {
             let weight_t = weight.t()?;
-            Ok(Self { weight, weight_t, bias })
+            Ok(Self {
+                weight,
+                weight_t,
+                bias,
+            })
         } else {
             let weight_t = weight.t()?.contiguous()?;
-            Ok(Self { weight: weight_t.t()?, weight_t, bias })
+            Ok(Self {
+                weight: weight_t.t()?,
+                weight_t,
+                bias,
+            })
         }
     }
 
@@ -155,7 +166,9 @@ pub struct Embedding {
 
 impl Embedding {
     pub fn load(n: usize, dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { table: vb.get_with_hints((n, dim), "weight", W_INIT)? })
+        Ok(Self {
+            table: vb.get_with_hints((n, dim), "weight", W_INIT)?,
+        })
     }
     pub fn table(&self) -> &Tensor {
         &self.table
@@ -190,7 +203,9 @@ pub fn key_padding_mask(mask: &Tensor) -> Result<Tensor> {
 /// (B, L, H) -> (B, heads, L, d)
 fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
     let (b, l, h) = x.dims3()?;
-    x.reshape((b, l, heads, h / heads))?.transpose(1, 2)?.contiguous()
+    x.reshape((b, l, heads, h / heads))?
+        .transpose(1, 2)?
+        .contiguous()
 }
 
 /// (B, heads, L, d) -> (B, L, H)
@@ -202,11 +217,21 @@ fn merge_heads(x: &Tensor) -> Result<Tensor> {
 /// Multi-head scaled dot-product attention over projected q `(B, Lq, H)`, k, v `(B, Lk, H)`
 /// (heads are `H/heads` slices of the last dim); `mask` is additive `(B, 1, 1, Lk)`, broadcast
 /// over heads and queries. Returns the merged heads `(B, Lq, H)`.
-pub fn sdpa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, heads: usize) -> Result<Tensor> {
+pub fn sdpa(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    heads: usize,
+) -> Result<Tensor> {
     if let Some(y) = fast::attention(q, k, v, mask, heads)? {
         return Ok(y);
     }
-    let (q, k, v) = (split_heads(q, heads)?, split_heads(k, heads)?, split_heads(v, heads)?);
+    let (q, k, v) = (
+        split_heads(q, heads)?,
+        split_heads(k, heads)?,
+        split_heads(v, heads)?,
+    );
     let d = q.dim(D::Minus1)?;
     let scores = (q.matmul(&k.t()?)? / (d as f64).sqrt())?;
     let scores = match mask {
@@ -229,7 +254,10 @@ impl ProjectedKv {
     pub fn cat(parts: &[&ProjectedKv]) -> Result<ProjectedKv> {
         let ks: Vec<&Tensor> = parts.iter().map(|p| &p.k).collect();
         let vs: Vec<&Tensor> = parts.iter().map(|p| &p.v).collect();
-        Ok(ProjectedKv { k: Tensor::cat(&ks, 1)?, v: Tensor::cat(&vs, 1)? })
+        Ok(ProjectedKv {
+            k: Tensor::cat(&ks, 1)?,
+            v: Tensor::cat(&vs, 1)?,
+        })
     }
 }
 
@@ -253,10 +281,18 @@ impl QkvAttention {
     }
 
     pub fn project_kv(&self, ctx: &Tensor) -> Result<ProjectedKv> {
-        Ok(ProjectedKv { k: self.key.forward(ctx)?, v: self.value.forward(ctx)? })
+        Ok(ProjectedKv {
+            k: self.key.forward(ctx)?,
+            v: self.value.forward(ctx)?,
+        })
     }
 
-    pub fn forward_kv(&self, x: &Tensor, kv: &ProjectedKv, mask: Option<&Tensor>) -> Result<Tensor> {
+    pub fn forward_kv(
+        &self,
+        x: &Tensor,
+        kv: &ProjectedKv,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
         sdpa(&self.query.forward(x)?, &kv.k, &kv.v, mask, self.heads)
     }
 
@@ -280,7 +316,8 @@ impl DenseResidualLn {
         })
     }
     pub fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        self.ln.forward(&self.dense.forward_fused(x, Some(residual), Act::None)?)
+        self.ln
+            .forward(&self.dense.forward_fused(x, Some(residual), Act::None)?)
     }
 }
 
@@ -303,7 +340,12 @@ impl BertAttentionBlock {
     pub fn project_kv(&self, ctx: &Tensor) -> Result<ProjectedKv> {
         self.att.project_kv(ctx)
     }
-    pub fn forward_kv(&self, x: &Tensor, kv: &ProjectedKv, mask: Option<&Tensor>) -> Result<Tensor> {
+    pub fn forward_kv(
+        &self,
+        x: &Tensor,
+        kv: &ProjectedKv,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
         self.output.forward(&self.att.forward_kv(x, kv, mask)?, x)
     }
     pub fn forward(&self, x: &Tensor, ctx: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
@@ -319,7 +361,12 @@ pub struct BertFfn {
 }
 
 impl BertFfn {
-    pub fn load(cfg: &crate::GridMMConfig, inter_name: &str, out_name: &str, vb: VarBuilder) -> Result<Self> {
+    pub fn load(
+        cfg: &crate::GridMMConfig,
+        inter_name: &str,
+        out_name: &str,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Self {
             inter: Linear::load(h, i, vb.pp(inter_name).pp("dense"))?,
@@ -327,7 +374,8 @@ impl BertFfn {
         })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.output.forward(&self.inter.forward_fused(x, None, Act::GeluErf)?, x)
+        self.output
+            .forward(&self.inter.forward_fused(x, None, Act::GeluErf)?, x)
     }
 }
 
@@ -373,9 +421,17 @@ impl GraphLxrtXLayer {
         self.visual_attention.project_kv(ctx)
     }
     /// `ctx_kv`: projected context; `ctx_mask`/`visn_mask`: additive BERT masks.
-    pub fn forward_kv(&self, ctx_kv: &ProjectedKv, ctx_mask: &Tensor, visn: &Tensor, visn_mask: &Tensor) -> Result<Tensor> {
+    pub fn forward_kv(
+        &self,
+        ctx_kv: &ProjectedKv,
+        ctx_mask: &Tensor,
+        visn: &Tensor,
+        visn_mask: &Tensor,
+    ) -> Result<Tensor> {
         let sp = crate::prof::span("xlayer.cross_att");
-        let x = self.visual_attention.forward_kv(visn, ctx_kv, Some(ctx_mask))?;
+        let x = self
+            .visual_attention
+            .forward_kv(visn, ctx_kv, Some(ctx_mask))?;
         drop(sp);
         let sp = crate::prof::span("xlayer.self_att");
         let x = self.visn_self_att.forward(&x, &x, Some(visn_mask))?;
@@ -390,7 +446,10 @@ impl GraphLxrtXLayer {
 pub enum CrossContext<'a> {
     Raw(&'a Tensor),
     Cached(&'a [ProjectedKv]),
-    RawThenCached { raw: &'a Tensor, cached: &'a [ProjectedKv] },
+    RawThenCached {
+        raw: &'a Tensor,
+        cached: &'a [ProjectedKv],
+    },
 }
 
 /// `CrossmodalEncoder`: a stack of `GraphLXRTXLayer` under `x_layers.N`.
@@ -414,7 +473,13 @@ impl CrossmodalEncoder {
     }
 
     /// `ctx_mask`, `visn_mask`: (B, L) 0/1 masks; `ctx_mask` covers the whole context.
-    pub fn forward(&self, ctx: CrossContext<'_>, ctx_mask: &Tensor, visn: &Tensor, visn_mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        ctx: CrossContext<'_>,
+        ctx_mask: &Tensor,
+        visn: &Tensor,
+        visn_mask: &Tensor,
+    ) -> Result<Tensor> {
         let ctx_m = bert_mask(ctx_mask)?;
         let visn_m = bert_mask(visn_mask)?;
         let mut x = visn.clone();
@@ -423,11 +488,21 @@ impl CrossmodalEncoder {
                 CrossContext::Raw(c) => layer.project_ctx(c)?,
                 CrossContext::Cached(cached) => cached
                     .get(i)
-                    .ok_or_else(|| candle_core::Error::Msg(format!("cached context has {} layers, need {}", cached.len(), i + 1)))?
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg(format!(
+                            "cached context has {} layers, need {}",
+                            cached.len(),
+                            i + 1
+                        ))
+                    })?
                     .clone(),
                 CrossContext::RawThenCached { raw, cached } => {
                     let kv = cached.get(i).ok_or_else(|| {
-                        candle_core::Error::Msg(format!("cached context has {} layers, need {}", cached.len(), i + 1))
+                        candle_core::Error::Msg(format!(
+                            "cached context has {} layers, need {}",
+                            cached.len(),
+                            i + 1
+                        ))
                     })?;
                     if raw.dim(1)? == 0 {
                         kv.clone()
@@ -486,7 +561,9 @@ impl PreNormEncoderLayer {
         let v = qkv.narrow(D::Minus1, 2 * h, h)?;
         let a = sdpa(&q, &k, &v, Some(kpm), self.heads)?;
         let x = self.out_proj.forward_fused(&a, Some(x), Act::None)?;
-        let f = self.linear1.forward_fused(&self.norm2.forward(&x)?, None, Act::GeluErf)?;
+        let f = self
+            .linear1
+            .forward_fused(&self.norm2.forward(&x)?, None, Act::GeluErf)?;
         self.linear2.forward_fused(&f, Some(&x), Act::None)
     }
 }
@@ -505,7 +582,10 @@ impl PreNormEncoder {
         let layers = (0..n_layers)
             .map(|i| PreNormEncoderLayer::load(cfg, lvb.pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { layers, norm: LayerNorm::load(cfg.hidden_size, 1e-12, vb.pp("norm"))? })
+        Ok(Self {
+            layers,
+            norm: LayerNorm::load(cfg.hidden_size, 1e-12, vb.pp("norm"))?,
+        })
     }
 
     /// `mask`: (B, L) 0/1 validity mask (converted to a −inf key-padding mask).
@@ -541,7 +621,8 @@ impl ClsPrediction {
 impl Module for ClsPrediction {
     /// (..., input) -> (..., 1)
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.l3.forward(&self.ln.forward(&self.l0.forward(x)?.relu()?)?)
+        self.l3
+            .forward(&self.ln.forward(&self.l0.forward(x)?.relu()?)?)
     }
 }
 
@@ -554,7 +635,10 @@ pub struct LinearLn {
 
 impl LinearLn {
     pub fn load(in_dim: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { linear: Linear::load(in_dim, hidden, vb.pp(0))?, ln: LayerNorm::load(hidden, 1e-12, vb.pp(1))? })
+        Ok(Self {
+            linear: Linear::load(in_dim, hidden, vb.pp(0))?,
+            ln: LayerNorm::load(hidden, 1e-12, vb.pp(1))?,
+        })
     }
 }
 

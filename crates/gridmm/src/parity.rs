@@ -58,16 +58,28 @@ impl ParityReport {
     }
 
     pub fn worst(&self) -> Option<&TensorDiff> {
-        self.diffs.iter().max_by(|a, b| a.max_abs_diff.total_cmp(&b.max_abs_diff))
+        self.diffs
+            .iter()
+            .max_by(|a, b| a.max_abs_diff.total_cmp(&b.max_abs_diff))
     }
 
     /// A plain-text table, one row per compared tensor, and a verdict line.
     pub fn table(&self) -> String {
-        let w = self.diffs.iter().map(|d| d.name.len()).max().unwrap_or(6).max(6);
+        let w = self
+            .diffs
+            .iter()
+            .map(|d| d.name.len())
+            .max()
+            .unwrap_or(6)
+            .max(6);
         let mut s = String::new();
         let _ = writeln!(s, "GridMM parity: fixture {}", self.fixture_dir.display());
         let _ = writeln!(s, "weights {}", self.weights.display());
-        let _ = writeln!(s, "{:<w$}  {:<14}  {:>11}  {}", "tensor", "shape", "max|Δ|", "result");
+        let _ = writeln!(
+            s,
+            "{:<w$}  {:<14}  {:>11}  {}",
+            "tensor", "shape", "max|Δ|", "result"
+        );
         for d in &self.diffs {
             let _ = writeln!(
                 s,
@@ -75,11 +87,21 @@ impl ParityReport {
                 d.name,
                 format!("{:?}", d.shape),
                 d.max_abs_diff,
-                if d.passed(self.tolerance) { "ok" } else { "FAIL" },
-                d.note.as_ref().map(|n| format!(" ({n})")).unwrap_or_default()
+                if d.passed(self.tolerance) {
+                    "ok"
+                } else {
+                    "FAIL"
+                },
+                d.note
+                    .as_ref()
+                    .map(|n| format!(" ({n})"))
+                    .unwrap_or_default()
             );
         }
-        let worst = self.worst().map(|d| d.max_abs_diff).unwrap_or(f32::INFINITY);
+        let worst = self
+            .worst()
+            .map(|d| d.max_abs_diff)
+            .unwrap_or(f32::INFINITY);
         let _ = writeln!(
             s,
             "{}: {} tensors, worst max|Δ| {:.3e}, tolerance {:.0e}",
@@ -116,26 +138,42 @@ pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 fn diff(name: &str, ours: Option<&Tensor>, theirs: &Tensor) -> Result<TensorDiff> {
     let shape = theirs.dims().to_vec();
     let Some(ours) = ours else {
-        return Ok(TensorDiff { name: name.into(), shape, max_abs_diff: f32::INFINITY, note: Some("not produced".into()) });
+        return Ok(TensorDiff {
+            name: name.into(),
+            shape,
+            max_abs_diff: f32::INFINITY,
+            note: Some("not produced".into()),
+        });
     };
     if ours.dims() != theirs.dims() {
         return Ok(TensorDiff {
             name: name.into(),
             shape,
             max_abs_diff: f32::INFINITY,
-            note: Some(format!("shape {:?} vs upstream {:?}", ours.dims(), theirs.dims())),
+            note: Some(format!(
+                "shape {:?} vs upstream {:?}",
+                ours.dims(),
+                theirs.dims()
+            )),
         });
     }
     let a: Vec<f32> = ours.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
     let b: Vec<f32> = theirs.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-    Ok(TensorDiff { name: name.into(), shape, max_abs_diff: max_abs_diff(&a, &b), note: None })
+    Ok(TensorDiff {
+        name: name.into(),
+        shape,
+        max_abs_diff: max_abs_diff(&a, &b),
+        note: None,
+    })
 }
 
 struct Io(HashMap<String, Tensor>);
 
 impl Io {
     fn get(&self, k: &str) -> Result<&Tensor> {
-        self.0.get(k).ok_or_else(|| GridMMError::Fixture(format!("io.safetensors lacks `{k}`")))
+        self.0
+            .get(k)
+            .ok_or_else(|| GridMMError::Fixture(format!("io.safetensors lacks `{k}`")))
     }
     fn opt(&self, k: &str) -> Option<&Tensor> {
         self.0.get(k)
@@ -143,7 +181,10 @@ impl Io {
     fn usizes(&self, k: &str) -> Result<Vec<usize>> {
         let v: Vec<i64> = self.get(k)?.to_dtype(DType::I64)?.to_vec1()?;
         v.into_iter()
-            .map(|x| usize::try_from(x).map_err(|_| GridMMError::Fixture(format!("`{k}` has negative entry {x}"))))
+            .map(|x| {
+                usize::try_from(x)
+                    .map_err(|_| GridMMError::Fixture(format!("`{k}` has negative entry {x}")))
+            })
             .collect()
     }
     fn f32s(&self, k: &str) -> Result<Vec<f32>> {
@@ -159,12 +200,16 @@ fn string_ids(meta: &serde_json::Value, key: &str) -> Result<Vec<Vec<Option<Stri
     arr.iter()
         .map(|row| {
             row.as_array()
-                .ok_or_else(|| GridMMError::Fixture(format!("meta.json `{key}` rows must be lists")))?
+                .ok_or_else(|| {
+                    GridMMError::Fixture(format!("meta.json `{key}` rows must be lists"))
+                })?
                 .iter()
                 .map(|x| match x {
                     serde_json::Value::Null => Ok(None),
                     serde_json::Value::String(s) => Ok(Some(s.clone())),
-                    other => Err(GridMMError::Fixture(format!("meta.json `{key}`: unexpected id {other}"))),
+                    other => Err(GridMMError::Fixture(format!(
+                        "meta.json `{key}`: unexpected id {other}"
+                    ))),
                 })
                 .collect()
         })
@@ -184,18 +229,28 @@ fn fixture_checkpoint(dir: &Path) -> Result<PathBuf> {
         .collect();
     match pts.as_slice() {
         [one] => Ok(one.clone()),
-        _ => Err(GridMMError::Fixture(format!("{}: expected gridmm_tiny_best.pt or exactly one .pt file, found {}", dir.display(), pts.len()))),
+        _ => Err(GridMMError::Fixture(format!(
+            "{}: expected gridmm_tiny_best.pt or exactly one .pt file, found {}",
+            dir.display(),
+            pts.len()
+        ))),
     }
 }
 
 /// Runs the fixture through the model and compares every `output.*` tensor.
-pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Option<DecayFormula<'_>>) -> Result<ParityReport> {
+pub fn run_parity(
+    fixture_dir: &Path,
+    weights_override: Option<&Path>,
+    decay: Option<DecayFormula<'_>>,
+) -> Result<ParityReport> {
     let meta_path = fixture_dir.join("meta.json");
-    let meta_txt = std::fs::read_to_string(&meta_path).map_err(|e| GridMMError::io(&meta_path, e))?;
-    let meta: serde_json::Value =
-        serde_json::from_str(&meta_txt).map_err(|e| GridMMError::Fixture(format!("{}: {e}", meta_path.display())))?;
+    let meta_txt =
+        std::fs::read_to_string(&meta_path).map_err(|e| GridMMError::io(&meta_path, e))?;
+    let meta: serde_json::Value = serde_json::from_str(&meta_txt)
+        .map_err(|e| GridMMError::Fixture(format!("{}: {e}", meta_path.display())))?;
     let cfg = GridMMConfig::from_json_value(
-        meta.get("config").ok_or_else(|| GridMMError::Fixture("meta.json lacks `config`".into()))?,
+        meta.get("config")
+            .ok_or_else(|| GridMMError::Fixture("meta.json lacks `config`".into()))?,
     )?;
     let weights = match weights_override {
         Some(p) => p.to_path_buf(),
@@ -217,14 +272,19 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
     };
 
     // 1. language
-    let txt_embeds = model.forward_language(io.get("input.txt_ids")?, io.get("input.txt_masks")?)?;
+    let txt_embeds =
+        model.forward_language(io.get("input.txt_ids")?, io.get("input.txt_masks")?)?;
     cmp("txt_embeds", Some(&txt_embeds))?;
 
     // 2. panorama
     let obj = io.opt("input.obj_img_fts").cloned();
     let pano_in = PanoramaInputs {
         view_img_fts: io.get("input.view_img_fts")?.clone(),
-        obj_lens: if obj.is_some() { io.usizes("input.obj_lens")? } else { Vec::new() },
+        obj_lens: if obj.is_some() {
+            io.usizes("input.obj_lens")?
+        } else {
+            Vec::new()
+        },
         obj_img_fts: obj,
         loc_fts: io.get("input.loc_fts")?.clone(),
         nav_types: io.get("input.nav_types")?.clone(),
@@ -240,7 +300,10 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
     let b = io.get("input.gmap_img_embeds")?.dim(0)?;
     let mut raw_items = Vec::with_capacity(b);
     for i in 0..b {
-        let cells: Vec<i64> = io.get(&format!("input.grid_map.{i}"))?.to_dtype(DType::I64)?.to_vec1()?;
+        let cells: Vec<i64> = io
+            .get(&format!("input.grid_map.{i}"))?
+            .to_dtype(DType::I64)?
+            .to_vec1()?;
         raw_items.push((io.get(&format!("input.grid_fts.{i}"))?.clone(), cells));
     }
     let base = NavigationInputs {
@@ -291,22 +354,38 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
                 let p = fts.dim(0)?;
                 let half = p / 2;
                 let mut g = model.project_grid_patches(&text, i, &fts.narrow(0, 0, half)?)?;
-                g.append(&model.project_grid_patches(&text, i, &fts.narrow(0, half, p - half)?)?)?;
+                g.append(&model.project_grid_patches(
+                    &text,
+                    i,
+                    &fts.narrow(0, half, p - half)?,
+                )?)?;
                 GridFeatures::Projected(g)
             } else {
                 GridFeatures::Raw(fts.clone())
             };
             let memory_weights = if decay {
-                Some(upstream_w[i].clone().ok_or_else(|| GridMMError::Fixture(format!("io.safetensors lacks output.memory_weights.{i}")))?)
+                Some(upstream_w[i].clone().ok_or_else(|| {
+                    GridMMError::Fixture(format!("io.safetensors lacks output.memory_weights.{i}"))
+                })?)
             } else {
                 None
             };
-            inp.grid.push(GridItem { features, cell_ids: cells.clone(), memory_weights });
+            inp.grid.push(GridItem {
+                features,
+                cell_ids: cells.clone(),
+                memory_weights,
+            });
         }
         model.forward_navigation(&text, &inp)
     };
     for (decay, cached) in [(false, false), (true, false), (true, true)] {
-        let has = io.0.keys().any(|k| k.starts_with(if decay { "output.decay_on." } else { "output.decay_off." }));
+        let has = io.0.keys().any(|k| {
+            k.starts_with(if decay {
+                "output.decay_on."
+            } else {
+                "output.decay_off."
+            })
+        });
         if !has {
             continue;
         }
@@ -315,7 +394,10 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
         let suf = if cached { " [cached grid]" } else { "" };
         cmp(&format!("{pre}.gmap_embeds{suf}"), Some(&out.gmap_embeds))?;
         cmp(&format!("{pre}.vp_embeds{suf}"), Some(&out.vp_embeds))?;
-        cmp(&format!("{pre}.global_logits{suf}"), Some(&out.global_logits))?;
+        cmp(
+            &format!("{pre}.global_logits{suf}"),
+            Some(&out.global_logits),
+        )?;
         cmp(&format!("{pre}.local_logits{suf}"), Some(&out.local_logits))?;
         cmp(&format!("{pre}.fused_logits{suf}"), Some(&out.fused_logits))?;
         cmp(&format!("{pre}.obj_logits{suf}"), out.obj_logits.as_ref())?;
@@ -323,12 +405,18 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
     }
 
     // Every upstream output must have been compared.
-    let compared: std::collections::HashSet<String> =
-        diffs.iter().map(|d| d.name.split(" [").next().unwrap_or(&d.name).to_string()).collect();
-    let mut left: Vec<&String> = io.0.keys().filter(|k| k.starts_with("output.")).filter(|k| {
-        let n = &k["output.".len()..];
-        !compared.contains(n) && !n.starts_with("memory_weights.")
-    }).collect();
+    let compared: std::collections::HashSet<String> = diffs
+        .iter()
+        .map(|d| d.name.split(" [").next().unwrap_or(&d.name).to_string())
+        .collect();
+    let mut left: Vec<&String> =
+        io.0.keys()
+            .filter(|k| k.starts_with("output."))
+            .filter(|k| {
+                let n = &k["output.".len()..];
+                !compared.contains(n) && !n.starts_with("memory_weights.")
+            })
+            .collect();
     left.sort();
     for k in left {
         diffs.push(TensorDiff {
@@ -339,7 +427,13 @@ pub fn run_parity(fixture_dir: &Path, weights_override: Option<&Path>, decay: Op
         });
     }
 
-    Ok(ParityReport { fixture_dir: fixture_dir.to_path_buf(), weights, config: cfg, tolerance: PARITY_TOLERANCE, diffs })
+    Ok(ParityReport {
+        fixture_dir: fixture_dir.to_path_buf(),
+        weights,
+        config: cfg,
+        tolerance: PARITY_TOLERANCE,
+        diffs,
+    })
 }
 
 /// Convenience for callers holding a model already (e.g. a CLI that loaded it elsewhere).
@@ -347,6 +441,13 @@ pub fn model_config_summary(model: &GridMM) -> String {
     let c = model.config();
     format!(
         "hidden {} heads {} ffn {} layers text/pano/x {}/{}/{} grid_feat {} objects {}",
-        c.hidden_size, c.num_attention_heads, c.intermediate_size, c.num_l_layers, c.num_pano_layers, c.num_x_layers, c.grid_feat_size, c.has_objects()
+        c.hidden_size,
+        c.num_attention_heads,
+        c.intermediate_size,
+        c.num_l_layers,
+        c.num_pano_layers,
+        c.num_x_layers,
+        c.grid_feat_size,
+        c.has_objects()
     )
 }

@@ -49,7 +49,12 @@ const ALLOWED_GLOBALS: &[(&str, &str)] = &[
 ];
 
 /// Prefixes stripped from state-dict keys, longest first.
-const PREFIXES: &[&str] = &["module.vln_bert.", "vln_bert.module.", "vln_bert.", "module."];
+const PREFIXES: &[&str] = &[
+    "module.vln_bert.",
+    "vln_bert.module.",
+    "vln_bert.",
+    "module.",
+];
 
 /// On-disk format of a checkpoint, recognised from its first bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,15 +73,22 @@ pub fn detect_format(path: &Path) -> Result<CheckpointFormat> {
         return Ok(CheckpointFormat::TorchZip);
     }
     if head.first() == Some(&0x80) {
-        return Err(GridMMError::LegacyPickle { path: path.to_path_buf() });
+        return Err(GridMMError::LegacyPickle {
+            path: path.to_path_buf(),
+        });
     }
     if n == 9 && head[8] == b'{' {
         return Ok(CheckpointFormat::Safetensors);
     }
     if n < 9 {
-        return Err(GridMMError::corrupt(path, format!("file is only {n} bytes long")));
+        return Err(GridMMError::corrupt(
+            path,
+            format!("file is only {n} bytes long"),
+        ));
     }
-    Err(GridMMError::UnknownFormat { path: path.to_path_buf() })
+    Err(GridMMError::UnknownFormat {
+        path: path.to_path_buf(),
+    })
 }
 
 fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
@@ -113,7 +125,10 @@ pub fn read_state_dict(path: &Path) -> Result<HashMap<String, Tensor>> {
     for (k, v) in raw {
         let s = strip_prefix(&k).to_string();
         if out.insert(s.clone(), v).is_some() {
-            return Err(GridMMError::corrupt(path, format!("two keys map to `{s}` after stripping prefixes")));
+            return Err(GridMMError::corrupt(
+                path,
+                format!("two keys map to `{s}` after stripping prefixes"),
+            ));
         }
     }
     Ok(out)
@@ -128,8 +143,15 @@ fn parse_pickle(path: &Path, bytes: &[u8]) -> Result<Object> {
         let done = stack
             .read(&mut r)
             .map_err(|e| GridMMError::corrupt(path, format!("bad pickle in data.pkl: {e}")))?;
-        if let Some(Object::Class { module_name, class_name }) = stack.stack().last() {
-            if !ALLOWED_GLOBALS.iter().any(|(m, c)| m == module_name && c == class_name) {
+        if let Some(Object::Class {
+            module_name,
+            class_name,
+        }) = stack.stack().last()
+        {
+            if !ALLOWED_GLOBALS
+                .iter()
+                .any(|(m, c)| m == module_name && c == class_name)
+            {
                 return Err(GridMMError::ForbiddenGlobal {
                     path: path.to_path_buf(),
                     module: module_name.clone(),
@@ -141,33 +163,58 @@ fn parse_pickle(path: &Path, bytes: &[u8]) -> Result<Object> {
             break;
         }
     }
-    stack.finalize().map_err(|e| GridMMError::corrupt(path, format!("bad pickle in data.pkl: {e}")))
+    stack
+        .finalize()
+        .map_err(|e| GridMMError::corrupt(path, format!("bad pickle in data.pkl: {e}")))
 }
 
 fn dict_get<'a>(d: &'a [(Object, Object)], key: &str) -> Option<&'a Object> {
-    d.iter().find(|(k, _)| matches!(k, Object::Unicode(s) if s == key)).map(|(_, v)| v)
+    d.iter()
+        .find(|(k, _)| matches!(k, Object::Unicode(s) if s == key))
+        .map(|(_, v)| v)
 }
 
 /// Finds the state dict inside a checkpoint object: `vln_bert.state_dict`, `state_dict`, or
 /// the object itself when it is a flat dict of tensors.
 fn locate_state_dict<'a>(path: &Path, obj: &'a Object) -> Result<&'a [(Object, Object)]> {
     let Object::Dict(top) = obj else {
-        return Err(GridMMError::NoStateDict { path: path.to_path_buf(), reason: "top-level object is not a dict".into() });
+        return Err(GridMMError::NoStateDict {
+            path: path.to_path_buf(),
+            reason: "top-level object is not a dict".into(),
+        });
     };
     if let Some(Object::Dict(vb)) = dict_get(top, "vln_bert") {
         return match dict_get(vb, "state_dict") {
             Some(Object::Dict(sd)) => Ok(sd),
-            _ => Err(GridMMError::NoStateDict { path: path.to_path_buf(), reason: "`vln_bert` has no `state_dict` dict".into() }),
+            _ => Err(GridMMError::NoStateDict {
+                path: path.to_path_buf(),
+                reason: "`vln_bert` has no `state_dict` dict".into(),
+            }),
         };
     }
     if let Some(Object::Dict(sd)) = dict_get(top, "state_dict") {
         return Ok(sd);
     }
-    if top.iter().any(|(k, v)| matches!(k, Object::Unicode(_)) && matches!(v, Object::Reduce { .. })) {
+    if top
+        .iter()
+        .any(|(k, v)| matches!(k, Object::Unicode(_)) && matches!(v, Object::Reduce { .. }))
+    {
         return Ok(top);
     }
-    let keys: Vec<String> = top.iter().filter_map(|(k, _)| if let Object::Unicode(s) = k { Some(s.clone()) } else { None }).collect();
-    Err(GridMMError::NoStateDict { path: path.to_path_buf(), reason: format!("top-level keys are {keys:?}") })
+    let keys: Vec<String> = top
+        .iter()
+        .filter_map(|(k, _)| {
+            if let Object::Unicode(s) = k {
+                Some(s.clone())
+            } else {
+                None
+            }
+        })
+        .collect();
+    Err(GridMMError::NoStateDict {
+        path: path.to_path_buf(),
+        reason: format!("top-level keys are {keys:?}"),
+    })
 }
 
 /// Where a tensor's bytes live and how to view them.
@@ -208,26 +255,38 @@ fn tensor_ref(obj: &Object) -> std::result::Result<TensorRef, String> {
     let Object::Reduce { callable, args } = obj else {
         return Err("value is not a tensor".into());
     };
-    let Object::Class { module_name, class_name } = callable.as_ref() else {
+    let Object::Class {
+        module_name,
+        class_name,
+    } = callable.as_ref()
+    else {
         return Err("value is not a tensor".into());
     };
     let Object::Tuple(args) = args.as_ref() else {
         return Err("tensor rebuild arguments are not a tuple".into());
     };
     match (module_name.as_str(), class_name.as_str()) {
-        ("torch._utils", "_rebuild_parameter") | ("torch._utils", "_rebuild_parameter_with_state") => {
-            args.first().ok_or_else(|| "empty _rebuild_parameter args".to_string()).and_then(tensor_ref)
-        }
+        ("torch._utils", "_rebuild_parameter")
+        | ("torch._utils", "_rebuild_parameter_with_state") => args
+            .first()
+            .ok_or_else(|| "empty _rebuild_parameter args".to_string())
+            .and_then(tensor_ref),
         ("torch._tensor", "_rebuild_from_type_v2") => {
             // (func, type, args, state): rebuild `func(*args)`.
             match (args.first(), args.get(2)) {
-                (Some(func), Some(inner)) => tensor_ref(&Object::Reduce { callable: Box::new(func.clone()), args: Box::new(inner.clone()) }),
+                (Some(func), Some(inner)) => tensor_ref(&Object::Reduce {
+                    callable: Box::new(func.clone()),
+                    args: Box::new(inner.clone()),
+                }),
                 _ => Err("short _rebuild_from_type_v2 args".into()),
             }
         }
         ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
             if args.len() < 4 {
-                return Err(format!("_rebuild_tensor_v2 has {} args, need >= 4", args.len()));
+                return Err(format!(
+                    "_rebuild_tensor_v2 has {} args, need >= 4",
+                    args.len()
+                ));
             }
             let Object::PersistentLoad(pid) = &args[0] else {
                 return Err("tensor storage is not a persistent id".into());
@@ -262,7 +321,14 @@ fn tensor_ref(obj: &Object) -> std::result::Result<TensorRef, String> {
             if size.len() != stride.len() {
                 return Err("size and stride ranks differ".into());
             }
-            Ok(TensorRef { storage_key, dtype, storage_class, offset, size, stride })
+            Ok(TensorRef {
+                storage_key,
+                dtype,
+                storage_class,
+                offset,
+                size,
+                stride,
+            })
         }
         (m, c) => Err(format!("value is built by {m}.{c}, not a tensor rebuild")),
     }
@@ -273,17 +339,29 @@ pub fn read_torch_state_dict(path: &Path) -> Result<HashMap<String, Tensor>> {
     let file = std::fs::File::open(path).map_err(|e| GridMMError::io(path, e))?;
     let mut zip = zip::ZipArchive::new(BufReader::new(file))
         .map_err(|e| GridMMError::corrupt(path, format!("cannot open zip archive: {e}")))?;
-    let names: Vec<String> = zip.file_names().filter_map(|n| n.ok().map(|n| n.into_owned())).collect();
+    let names: Vec<String> = zip
+        .file_names()
+        .filter_map(|n| n.ok().map(|n| n.into_owned()))
+        .collect();
     let pkl = names
         .iter()
         .find(|n| n.as_str() == "data.pkl" || n.ends_with("/data.pkl"))
         .cloned()
-        .ok_or_else(|| GridMMError::corrupt(path, "zip has no data.pkl (not a torch checkpoint)"))?;
+        .ok_or_else(|| {
+            GridMMError::corrupt(path, "zip has no data.pkl (not a torch checkpoint)")
+        })?;
     let prefix = pkl.strip_suffix("data.pkl").unwrap_or("").to_string();
-    if let Some(bo) = names.iter().find(|n| **n == format!("{prefix}byteorder")).cloned() {
+    if let Some(bo) = names
+        .iter()
+        .find(|n| **n == format!("{prefix}byteorder"))
+        .cloned()
+    {
         let s = read_entry(path, &mut zip, &bo)?;
         if s.as_slice() != b"little" {
-            return Err(GridMMError::corrupt(path, format!("unsupported byte order {:?}", String::from_utf8_lossy(&s))));
+            return Err(GridMMError::corrupt(
+                path,
+                format!("unsupported byte order {:?}", String::from_utf8_lossy(&s)),
+            ));
         }
     }
     let pkl_bytes = read_entry(path, &mut zip, &pkl)?;
@@ -296,8 +374,18 @@ pub fn read_torch_state_dict(path: &Path) -> Result<HashMap<String, Tensor>> {
         if name == "_metadata" {
             continue;
         }
-        let tr = tensor_ref(v).map_err(|why| GridMMError::corrupt(path, format!("state dict entry `{name}`: {why}")))?;
-        let dtype = tr.dtype.ok_or_else(|| GridMMError::corrupt(path, format!("state dict entry `{name}`: unsupported storage type {}", tr.storage_class)))?;
+        let tr = tensor_ref(v).map_err(|why| {
+            GridMMError::corrupt(path, format!("state dict entry `{name}`: {why}"))
+        })?;
+        let dtype = tr.dtype.ok_or_else(|| {
+            GridMMError::corrupt(
+                path,
+                format!(
+                    "state dict entry `{name}`: unsupported storage type {}",
+                    tr.storage_class
+                ),
+            )
+        })?;
         let numel: usize = tr.size.iter().product();
         // Only row-major contiguous views (size-1 dims may have any stride).
         let mut expect = 1usize;
@@ -312,12 +400,15 @@ pub fn read_torch_state_dict(path: &Path) -> Result<HashMap<String, Tensor>> {
         let es = dtype.size_in_bytes();
         let (start, len) = (tr.offset * es, numel * es);
         if bytes.len() < start + len {
-            return Err(GridMMError::corrupt(path, format!(
-                "state dict entry `{name}`: storage {entry} has {} bytes, tensor {:?} needs {}",
-                bytes.len(),
-                tr.size,
-                start + len
-            )));
+            return Err(GridMMError::corrupt(
+                path,
+                format!(
+                    "state dict entry `{name}`: storage {entry} has {} bytes, tensor {:?} needs {}",
+                    bytes.len(),
+                    tr.size,
+                    start + len
+                ),
+            ));
         }
         let t = Tensor::from_raw_buffer(&bytes[start..start + len], dtype, &tr.size, &Device::Cpu)?;
         out.insert(name.clone(), t);
@@ -325,10 +416,17 @@ pub fn read_torch_state_dict(path: &Path) -> Result<HashMap<String, Tensor>> {
     Ok(out)
 }
 
-fn read_entry<R: std::io::Read + std::io::Seek>(path: &Path, zip: &mut zip::ZipArchive<R>, name: &str) -> Result<Vec<u8>> {
-    let mut f = zip.by_name(name).map_err(|e| GridMMError::corrupt(path, format!("zip entry {name}: {e}")))?;
+fn read_entry<R: std::io::Read + std::io::Seek>(
+    path: &Path,
+    zip: &mut zip::ZipArchive<R>,
+    name: &str,
+) -> Result<Vec<u8>> {
+    let mut f = zip
+        .by_name(name)
+        .map_err(|e| GridMMError::corrupt(path, format!("zip entry {name}: {e}")))?;
     let mut v = Vec::with_capacity(f.size() as usize);
-    f.read_to_end(&mut v).map_err(|e| GridMMError::corrupt(path, format!("zip entry {name}: {e}")))?;
+    f.read_to_end(&mut v)
+        .map_err(|e| GridMMError::corrupt(path, format!("zip entry {name}: {e}")))?;
     Ok(v)
 }
 
@@ -350,20 +448,35 @@ struct CheckingBackend {
 }
 
 impl SimpleBackend for CheckingBackend {
-    fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let mut st = self.state.lock().expect("weight check state poisoned");
         st.used.insert(name.to_string());
         match self.tensors.get(name) {
             None => {
-                st.report.missing.push((name.to_string(), s.dims().to_vec()));
+                st.report
+                    .missing
+                    .push((name.to_string(), s.dims().to_vec()));
                 Tensor::zeros(s, dtype, dev)
             }
             Some(t) if t.shape() != &s => {
-                st.report.wrong_shape.push(ShapeMismatch { name: name.to_string(), expected: s.dims().to_vec(), got: t.dims().to_vec() });
+                st.report.wrong_shape.push(ShapeMismatch {
+                    name: name.to_string(),
+                    expected: s.dims().to_vec(),
+                    got: t.dims().to_vec(),
+                });
                 Tensor::zeros(s, dtype, dev)
             }
             Some(t) if !is_float(t.dtype()) => {
-                st.report.wrong_dtype.push((name.to_string(), format!("{:?}", t.dtype())));
+                st.report
+                    .wrong_dtype
+                    .push((name.to_string(), format!("{:?}", t.dtype())));
                 Tensor::zeros(s, dtype, dev)
             }
             Some(t) => t.to_dtype(dtype)?.to_device(dev),
@@ -403,10 +516,17 @@ fn non_finite(tensors: &HashMap<String, Tensor>, names: &HashSet<String>) -> Res
 /// Builds the model from a (prefix-stripped) state dict, checking it exactly matches `cfg`:
 /// every missing, unexpected, wrongly shaped or non-float key is reported in one error, then
 /// NaN/Inf values are refused. Float weights of other widths are converted to f32.
-pub fn model_from_state_dict(cfg: &GridMMConfig, tensors: HashMap<String, Tensor>, device: &Device) -> Result<GridMM> {
+pub fn model_from_state_dict(
+    cfg: &GridMMConfig,
+    tensors: HashMap<String, Tensor>,
+    device: &Device,
+) -> Result<GridMM> {
     let tensors = Arc::new(tensors);
     let state = Arc::new(Mutex::new(CheckState::default()));
-    let backend = CheckingBackend { tensors: tensors.clone(), state: state.clone() };
+    let backend = CheckingBackend {
+        tensors: tensors.clone(),
+        state: state.clone(),
+    };
     let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
     let model = GridMM::new(cfg, vb)?;
     let mut st = std::mem::take(&mut *state.lock().expect("weight check state poisoned"));
@@ -437,11 +557,20 @@ pub fn load_model(cfg: &GridMMConfig, path: &Path, device: &Device) -> Result<Gr
 /// The weight names and shapes a config needs (upstream names without `vln_bert.`), sorted.
 pub fn expected_weights(cfg: &GridMMConfig) -> Result<Vec<(String, Vec<usize>)>> {
     let state = Arc::new(Mutex::new(CheckState::default()));
-    let backend = CheckingBackend { tensors: Arc::new(HashMap::new()), state: state.clone() };
+    let backend = CheckingBackend {
+        tensors: Arc::new(HashMap::new()),
+        state: state.clone(),
+    };
     // Built on an empty dict: every weight is reported missing with its expected shape.
     let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, Device::Cpu);
     GridMM::new(cfg, vb)?;
-    let mut v = std::mem::take(&mut state.lock().expect("weight check state poisoned").report.missing);
+    let mut v = std::mem::take(
+        &mut state
+            .lock()
+            .expect("weight check state poisoned")
+            .report
+            .missing,
+    );
     v.sort();
     Ok(v)
 }
@@ -468,5 +597,10 @@ pub fn convert(in_pt: &Path, out_safetensors: &Path) -> Result<ConvertReport> {
     let parameters = sd.values().map(|t| t.elem_count()).sum();
     let tensors = sd.len();
     candle_core::safetensors::save(&sd, out_safetensors)?;
-    Ok(ConvertReport { input: in_pt.to_path_buf(), output: out_safetensors.to_path_buf(), tensors, parameters })
+    Ok(ConvertReport {
+        input: in_pt.to_path_buf(),
+        output: out_safetensors.to_path_buf(),
+        tensors,
+        parameters,
+    })
 }

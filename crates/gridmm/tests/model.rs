@@ -6,7 +6,10 @@ use gridmm::{fuse_logits, GridMM, GridMMConfig};
 
 fn count(cfg: &GridMMConfig) -> (usize, usize) {
     let w = gridmm::weights::expected_weights(cfg).unwrap();
-    (w.len(), w.iter().map(|(_, s)| s.iter().product::<usize>()).sum())
+    (
+        w.len(),
+        w.iter().map(|(_, s)| s.iter().product::<usize>()).sum(),
+    )
 }
 
 #[test]
@@ -19,11 +22,23 @@ fn full_config_matches_upstream_checkpoint_size() {
     assert!((p as f64 / 1e6 - 161.6).abs() < 0.1, "REVERIE params {p}");
     let w = gridmm::weights::expected_weights(&GridMMConfig::full()).unwrap();
     let get = |k: &str| w.iter().find(|(n, _)| n == k).map(|(_, s)| s.clone());
-    assert_eq!(get("img_embeddings.pano_encoder.layers.1.self_attn.in_proj_weight"), Some(vec![2304, 768]));
+    assert_eq!(
+        get("img_embeddings.pano_encoder.layers.1.self_attn.in_proj_weight"),
+        Some(vec![2304, 768])
+    );
     assert_eq!(get("sap_fuse_linear.net.0.weight"), Some(vec![768, 1536]));
-    assert_eq!(get("global_encoder.gmap_step_embeddings.weight"), Some(vec![100, 768]));
-    assert_eq!(get("local_encoder.vp_pos_embeddings.0.weight"), Some(vec![768, 14]));
-    assert_eq!(get("local_encoder.encoder.x_layers.3.visn_output.dense.weight"), Some(vec![768, 3072]));
+    assert_eq!(
+        get("global_encoder.gmap_step_embeddings.weight"),
+        Some(vec![100, 768])
+    );
+    assert_eq!(
+        get("local_encoder.vp_pos_embeddings.0.weight"),
+        Some(vec![768, 14])
+    );
+    assert_eq!(
+        get("local_encoder.encoder.x_layers.3.visn_output.dense.weight"),
+        Some(vec![768, 3072])
+    );
     assert_eq!(get("og_head.net.0.weight"), None);
 }
 
@@ -36,7 +51,10 @@ fn config_json_ignores_unknown_keys_and_validates() {
         "some_future_flag": [1, 2, 3]
     });
     let c = GridMMConfig::from_json_value(&v).unwrap();
-    assert_eq!((c.grid_cells, c.obj_feat_size, c.layer_norm_eps), (196, 0, 1e-12));
+    assert_eq!(
+        (c.grid_cells, c.obj_feat_size, c.layer_norm_eps),
+        (196, 0, 1e-12)
+    );
     let mut bad = v.clone();
     bad["num_attention_heads"] = serde_json::json!(3);
     assert!(GridMMConfig::from_json_value(&bad).is_err());
@@ -74,7 +92,10 @@ fn fusion_adds_candidate_or_backtrack_mass() {
 #[test]
 fn forward_pass_is_differentiable() {
     let dev = Device::Cpu;
-    let cfg = GridMMConfig { obj_feat_size: 0, ..GridMMConfig::tiny() };
+    let cfg = GridMMConfig {
+        obj_feat_size: 0,
+        ..GridMMConfig::tiny()
+    };
     let vm = VarMap::new();
     let model = GridMM::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
     let (b, l) = (1usize, 6usize);
@@ -101,26 +122,49 @@ fn forward_pass_is_differentiable() {
         gmap_masks: Tensor::ones((b, 4), DType::U8, &dev).unwrap(),
         gmap_visited_masks: Tensor::new(&[[0u8, 1, 0, 0]], &dev).unwrap(),
         gmap_vpids: vec![ids(&[None, Some("a"), Some("b"), Some("c")])],
-        vp_img_embeds: Tensor::cat(&[&Tensor::zeros((b, 1, h), DType::F32, &dev).unwrap(), &pano], 1).unwrap(),
-        vp_pos_fts: Tensor::randn(0f32, 1.0, (b, nv + 1, 2 * cfg.angle_feat_size + 6), &dev).unwrap(),
+        vp_img_embeds: Tensor::cat(
+            &[&Tensor::zeros((b, 1, h), DType::F32, &dev).unwrap(), &pano],
+            1,
+        )
+        .unwrap(),
+        vp_pos_fts: Tensor::randn(0f32, 1.0, (b, nv + 1, 2 * cfg.angle_feat_size + 6), &dev)
+            .unwrap(),
         vp_masks: Tensor::ones((b, nv + 1), DType::U8, &dev).unwrap(),
         vp_nav_masks: Tensor::new(&[[1u8, 1, 1, 0, 0, 0]], &dev).unwrap(),
         vp_obj_masks: None,
         vp_obj_text_match: None,
         vp_cand_vpids: vec![ids(&[None, Some("b"), Some("a"), None, None, None])],
         grid: vec![GridItem {
-            features: GridFeatures::Raw(Tensor::randn(0f32, 1.0, (n_p, cfg.grid_feat_size), &dev).unwrap()),
+            features: GridFeatures::Raw(
+                Tensor::randn(0f32, 1.0, (n_p, cfg.grid_feat_size), &dev).unwrap(),
+            ),
             cell_ids: vec![0, 0, 0, 5, 5, -1, 7, 7, 7, 7, 190, 3],
-            memory_weights: Some(vec![0.9, 0.5, 0.35, 1.0, 0.6, 0.7, 0.4, 0.8, 0.9, 0.36, 0.5, 0.5]),
+            memory_weights: Some(vec![
+                0.9, 0.5, 0.35, 1.0, 0.6, 0.7, 0.4, 0.8, 0.9, 0.36, 0.5, 0.5,
+            ]),
         }],
         gridmap_pos_fts: Tensor::randn(0f32, 1.0, (b, cfg.grid_cells, 5), &dev).unwrap(),
     };
     let out = model.forward_navigation(&text, &inp).unwrap();
     let fused: Vec<f32> = out.fused_logits.flatten_all().unwrap().to_vec1().unwrap();
-    assert!(fused[1].is_infinite() && fused.iter().enumerate().all(|(j, x)| j == 1 || x.is_finite()), "{fused:?}");
+    assert!(
+        fused[1].is_infinite()
+            && fused
+                .iter()
+                .enumerate()
+                .all(|(j, x)| j == 1 || x.is_finite()),
+        "{fused:?}"
+    );
     // Cross-entropy towards node 2 over the finite logits.
     let logits = out.fused_logits.narrow(1, 2, 2).unwrap();
-    let loss = (candle_nn::ops::log_softmax(&logits, 1).unwrap().narrow(1, 0, 1).unwrap().sum_all().unwrap() * -1.0).unwrap();
+    let loss = (candle_nn::ops::log_softmax(&logits, 1)
+        .unwrap()
+        .narrow(1, 0, 1)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        * -1.0)
+        .unwrap();
     let grads = loss.backward().unwrap();
     let data = vm.data().lock().unwrap();
     for name in [
@@ -134,8 +178,16 @@ fn forward_pass_is_differentiable() {
         "sap_fuse_linear.net.0.weight",
     ] {
         let var = data.get(name).unwrap_or_else(|| panic!("no var {name}"));
-        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
-        let n = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        let g = grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no gradient for {name}"));
+        let n = g
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(n.is_finite() && n > 0.0, "{name}: |grad|² = {n}");
     }
 }
@@ -145,8 +197,15 @@ fn text_features_replace_word_embeddings() {
     let mut cfg = gridmm::GridMMConfig::tiny();
     cfg.text_feature_size = 24;
     cfg.vocab_size = 1;
-    let names: Vec<String> = gridmm::weights::expected_weights(&cfg).unwrap().into_iter().map(|(n, _)| n).collect();
-    assert!(names.iter().any(|n| n == "text_in.weight"), "text_in is a weight of this config");
+    let names: Vec<String> = gridmm::weights::expected_weights(&cfg)
+        .unwrap()
+        .into_iter()
+        .map(|(n, _)| n)
+        .collect();
+    assert!(
+        names.iter().any(|n| n == "text_in.weight"),
+        "text_in is a weight of this config"
+    );
     let (model, _) = gridmm::bench::random_model(&cfg, &candle_core::Device::Cpu).unwrap();
     let dev = candle_core::Device::Cpu;
     let feats = candle_core::Tensor::randn(0f32, 1.0, (2, 7, 24), &dev).unwrap();
@@ -154,10 +213,16 @@ fn text_features_replace_word_embeddings() {
     let out = model.forward_text_features(&feats, &masks).unwrap();
     assert_eq!(out.dims(), [2, 7, cfg.hidden_size]);
     let wrong = candle_core::Tensor::randn(0f32, 1.0, (2, 7, 23), &dev).unwrap();
-    let err = model.forward_text_features(&wrong, &masks).unwrap_err().to_string();
+    let err = model
+        .forward_text_features(&wrong, &masks)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("text_feature_size 24"), "{err}");
     let (ids_model, _) = gridmm::bench::random_model(&gridmm::GridMMConfig::tiny(), &dev).unwrap();
-    assert!(ids_model.forward_text_features(&feats, &masks).is_err(), "an ids model has no text_in");
+    assert!(
+        ids_model.forward_text_features(&feats, &masks).is_err(),
+        "an ids model has no text_in"
+    );
 }
 
 /// `og_text_match` adds `og_match_scale · cos(name, sentence)` to the object logits (and
@@ -166,9 +231,25 @@ fn text_features_replace_word_embeddings() {
 fn og_text_match_adds_the_scaled_name_cosine() {
     let dev = Device::Cpu;
     let (tf, of) = (8usize, 10usize);
-    let bad = GridMMConfig { og_text_match: true, text_feature_size: tf, obj_feat_size: 4, vocab_size: 1, ..GridMMConfig::tiny() };
-    assert!(bad.validate().unwrap_err().to_string().contains("og_text_match"));
-    let cfg = GridMMConfig { og_text_match: true, text_feature_size: tf, obj_feat_size: of, vocab_size: 1, ..GridMMConfig::tiny() };
+    let bad = GridMMConfig {
+        og_text_match: true,
+        text_feature_size: tf,
+        obj_feat_size: 4,
+        vocab_size: 1,
+        ..GridMMConfig::tiny()
+    };
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("og_text_match"));
+    let cfg = GridMMConfig {
+        og_text_match: true,
+        text_feature_size: tf,
+        obj_feat_size: of,
+        vocab_size: 1,
+        ..GridMMConfig::tiny()
+    };
     cfg.validate().unwrap();
     let vm = VarMap::new();
     let model = GridMM::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
@@ -177,12 +258,23 @@ fn og_text_match_adds_the_scaled_name_cosine() {
     let txt = model.forward_text_features(&feats, &masks).unwrap();
     let text = model.text_context(&txt, &masks).unwrap();
     let objs = Tensor::randn(0f32, 1.0, (1, 2, of), &dev).unwrap();
-    assert!(model.object_text_match(&text, &objs).is_err(), "no sentence vector yet");
+    assert!(
+        model.object_text_match(&text, &objs).is_err(),
+        "no sentence vector yet"
+    );
     let text = text.with_text_features(&feats, &masks).unwrap();
-    let matched: Vec<f32> = model.object_text_match(&text, &objs).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let matched: Vec<f32> = model
+        .object_text_match(&text, &objs)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     // By hand: unit mean of the 4 unmasked tokens against each unit name (first tf dims).
     let f: Vec<Vec<f32>> = feats.squeeze(0).unwrap().to_vec2().unwrap();
-    let mean: Vec<f32> = (0..tf).map(|k| f[..4].iter().map(|r| r[k]).sum::<f32>() / 4.0).collect();
+    let mean: Vec<f32> = (0..tf)
+        .map(|k| f[..4].iter().map(|r| r[k]).sum::<f32>() / 4.0)
+        .collect();
     let unit = |v: &[f32]| {
         let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
         v.iter().map(|x| x / n).collect::<Vec<f32>>()
@@ -191,7 +283,11 @@ fn og_text_match_adds_the_scaled_name_cosine() {
     let o: Vec<Vec<f32>> = objs.squeeze(0).unwrap().to_vec2().unwrap();
     for (j, row) in o.iter().enumerate() {
         let want: f32 = unit(&row[..tf]).iter().zip(&s).map(|(a, b)| a * b).sum();
-        assert!((matched[j] - want).abs() < 1e-5, "object {j}: {} vs {want}", matched[j]);
+        assert!(
+            (matched[j] - want).abs() < 1e-5,
+            "object {j}: {} vs {want}",
+            matched[j]
+        );
     }
 
     let nv = 3;
@@ -213,32 +309,90 @@ fn og_text_match_adds_the_scaled_name_cosine() {
         gmap_masks: Tensor::ones((1, 3), DType::U8, &dev).unwrap(),
         gmap_visited_masks: Tensor::new(&[[0u8, 1, 0]], &dev).unwrap(),
         gmap_vpids: vec![ids(&[None, Some("a"), Some("b")])],
-        vp_img_embeds: Tensor::cat(&[&Tensor::zeros((1, 1, h), DType::F32, &dev).unwrap(), &pano], 1).unwrap(),
+        vp_img_embeds: Tensor::cat(
+            &[&Tensor::zeros((1, 1, h), DType::F32, &dev).unwrap(), &pano],
+            1,
+        )
+        .unwrap(),
         vp_pos_fts: Tensor::ones((1, m, 2 * cfg.angle_feat_size + 6), DType::F32, &dev).unwrap(),
         vp_masks: Tensor::ones((1, m), DType::U8, &dev).unwrap(),
         vp_nav_masks: Tensor::new(&[[1u8, 1, 0, 0, 0, 0]], &dev).unwrap(),
         vp_obj_masks: Some(Tensor::new(&[[0u8, 0, 0, 0, 1, 1]], &dev).unwrap()),
         vp_obj_text_match,
         vp_cand_vpids: vec![ids(&[None, Some("b"), None, None, None, None])],
-        grid: vec![GridItem { features: GridFeatures::Raw(Tensor::ones((2, cfg.grid_feat_size), DType::F32, &dev).unwrap()), cell_ids: vec![0, 3], memory_weights: None }],
+        grid: vec![GridItem {
+            features: GridFeatures::Raw(
+                Tensor::ones((2, cfg.grid_feat_size), DType::F32, &dev).unwrap(),
+            ),
+            cell_ids: vec![0, 3],
+            memory_weights: None,
+        }],
         gridmap_pos_fts: Tensor::ones((1, cfg.grid_cells, 5), DType::F32, &dev).unwrap(),
     };
-    let err = model.forward_navigation(&text, &with(None)).unwrap_err().to_string();
+    let err = model
+        .forward_navigation(&text, &with(None))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("vp_obj_text_match"), "{err}");
     let pad = |v: [f32; 2]| Tensor::new(&[[0f32, 0.0, 0.0, 0.0, v[0], v[1]]], &dev).unwrap();
-    let base = model.forward_navigation(&text, &with(Some(pad([0.0, 0.0])))).unwrap();
-    let out = model.forward_navigation(&text, &with(Some(pad([matched[0], matched[1]])))).unwrap();
+    let base = model
+        .forward_navigation(&text, &with(Some(pad([0.0, 0.0]))))
+        .unwrap();
+    let out = model
+        .forward_navigation(&text, &with(Some(pad([matched[0], matched[1]]))))
+        .unwrap();
     let (b0, o1): (Vec<f32>, Vec<f32>) = (
-        base.obj_logits.unwrap().flatten_all().unwrap().to_vec1().unwrap(),
-        out.obj_logits.as_ref().unwrap().flatten_all().unwrap().to_vec1().unwrap(),
+        base.obj_logits
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap(),
+        out.obj_logits
+            .as_ref()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap(),
     );
-    assert!(b0[..4].iter().chain(&o1[..4]).all(|x| x.is_infinite()), "only object tokens are scored");
+    assert!(
+        b0[..4].iter().chain(&o1[..4]).all(|x| x.is_infinite()),
+        "only object tokens are scored"
+    );
     for j in 0..2 {
-        assert!((o1[4 + j] - b0[4 + j] - 10.0 * matched[j]).abs() < 1e-4, "object {j}: {} - {} vs 10·{}", o1[4 + j], b0[4 + j], matched[j]);
+        assert!(
+            (o1[4 + j] - b0[4 + j] - 10.0 * matched[j]).abs() < 1e-4,
+            "object {j}: {} - {} vs 10·{}",
+            o1[4 + j],
+            b0[4 + j],
+            matched[j]
+        );
     }
-    let loss = (candle_nn::ops::log_softmax(&out.obj_logits.unwrap().narrow(1, 4, 2).unwrap(), 1).unwrap().narrow(1, 0, 1).unwrap().sum_all().unwrap() * -1.0).unwrap();
+    let loss = (candle_nn::ops::log_softmax(&out.obj_logits.unwrap().narrow(1, 4, 2).unwrap(), 1)
+        .unwrap()
+        .narrow(1, 0, 1)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        * -1.0)
+        .unwrap();
     let grads = loss.backward().unwrap();
     let data = vm.data().lock().unwrap();
-    let g = grads.get(data.get("og_match_scale").expect("a trainable scale").as_tensor()).expect("gradient for og_match_scale");
-    assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    let g = grads
+        .get(
+            data.get("og_match_scale")
+                .expect("a trainable scale")
+                .as_tensor(),
+        )
+        .expect("gradient for og_match_scale");
+    assert!(
+        g.abs()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            > 0.0
+    );
 }

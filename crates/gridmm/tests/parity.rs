@@ -8,7 +8,11 @@ fn parity_on_shared_fixture() {
     let dir = common::fixture_dir();
     let report = run_parity(&dir, None, None).expect("parity run");
     println!("{}", report.table());
-    assert!(report.diffs.len() >= 17, "too few tensors compared:\n{}", report.table());
+    assert!(
+        report.diffs.len() >= 17,
+        "too few tensors compared:\n{}",
+        report.table()
+    );
     assert!(report.passed(), "parity failed:\n{}", report.table());
 }
 
@@ -23,9 +27,15 @@ fn convert_to_safetensors_then_parity() {
     assert_eq!(conv.tensors, n_keys, "converted tensor count");
     // Only inference weights, names stripped of `module.vln_bert.`.
     let sd = gridmm::read_state_dict(&out).unwrap();
-    assert!(sd.keys().all(|k| !k.starts_with("module.") && !k.starts_with("vln_bert.") && !k.starts_with("state2value")));
+    assert!(sd.keys().all(|k| !k.starts_with("module.")
+        && !k.starts_with("vln_bert.")
+        && !k.starts_with("state2value")));
     let report = run_parity(&dir, Some(&out), None).expect("parity run on safetensors");
-    assert!(report.passed(), "parity failed on converted weights:\n{}", report.table());
+    assert!(
+        report.passed(),
+        "parity failed on converted weights:\n{}",
+        report.table()
+    );
 }
 
 /// The names/shapes the config asks for are exactly the fixture's state dict.
@@ -40,7 +50,14 @@ fn expected_weights_match_fixture_state_dict() {
         .unwrap()
         .iter()
         .map(|(k, v)| {
-            (gridmm::weights::strip_prefix(k).to_string(), v.as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect())
+            (
+                gridmm::weights::strip_prefix(k).to_string(),
+                v.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_u64().unwrap() as usize)
+                    .collect(),
+            )
         })
         .collect();
     want.sort();

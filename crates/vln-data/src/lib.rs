@@ -73,7 +73,9 @@ impl std::str::FromStr for Task {
 /// workspace that built this crate (so `cargo test` works from any directory).
 fn shared_candidates(sub: &str) -> Vec<PathBuf> {
     let mut out = vec![PathBuf::from("../shared").join(sub)];
-    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared").join(sub);
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared")
+        .join(sub);
     out.push(ws);
     out
 }
@@ -83,7 +85,10 @@ pub fn shared_dir() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("DART_VLN_SHARED") {
         return Some(PathBuf::from(p));
     }
-    shared_candidates("").into_iter().find(|p| p.is_dir()).map(|p| clean(&p))
+    shared_candidates("")
+        .into_iter()
+        .find(|p| p.is_dir())
+        .map(|p| clean(&p))
 }
 
 fn clean(p: &Path) -> PathBuf {
@@ -115,7 +120,9 @@ impl DataDir {
     /// Uses `root` as the data folder; it must exist.
     pub fn at(root: &Path) -> Result<Self, DataError> {
         if root.is_dir() {
-            Ok(DataDir { root: root.to_path_buf() })
+            Ok(DataDir {
+                root: root.to_path_buf(),
+            })
         } else {
             Err(DataError::Missing(root.to_path_buf()))
         }
@@ -130,14 +137,18 @@ impl DataDir {
     }
 
     pub fn connectivity_file(&self, scan: &str) -> PathBuf {
-        self.connectivity_dir().join(format!("{scan}_connectivity.json"))
+        self.connectivity_dir()
+            .join(format!("{scan}_connectivity.json"))
     }
 
     /// Episode file of a split, e.g. `R2R/R2R_val_unseen.json`.
     pub fn split_file(&self, task: Task, split: &str) -> PathBuf {
         match task {
             Task::R2r => self.root.join("R2R").join(format!("R2R_{split}.json")),
-            Task::Reverie => self.root.join("REVERIE").join(format!("REVERIE_{split}.json")),
+            Task::Reverie => self
+                .root
+                .join("REVERIE")
+                .join(format!("REVERIE_{split}.json")),
         }
     }
 
@@ -161,7 +172,10 @@ impl DataDir {
         if path.exists() {
             Ok(path)
         } else {
-            Err(DataError::MissingFile { what: what.to_string(), path })
+            Err(DataError::MissingFile {
+                what: what.to_string(),
+                path,
+            })
         }
     }
 }
@@ -187,11 +201,19 @@ pub fn cache_dir() -> PathBuf {
 /// Locates the MiniLM text-encoder folder (`tokenizer.json`, `config.json`, `model.safetensors`).
 pub fn locate_text_encoder(explicit: Option<&Path>) -> Result<PathBuf, DataError> {
     if let Some(p) = explicit {
-        return if p.is_dir() { Ok(p.to_path_buf()) } else { Err(DataError::Missing(p.to_path_buf())) };
+        return if p.is_dir() {
+            Ok(p.to_path_buf())
+        } else {
+            Err(DataError::Missing(p.to_path_buf()))
+        };
     }
     if let Some(p) = std::env::var_os(TEXT_ENCODER_ENV) {
         let p = PathBuf::from(p);
-        return if p.is_dir() { Ok(p) } else { Err(DataError::Missing(p)) };
+        return if p.is_dir() {
+            Ok(p)
+        } else {
+            Err(DataError::Missing(p))
+        };
     }
     // `dart-vln setup` installs into the cache folder; the shared copy comes first when present.
     shared_candidates("models/minilm-l6")
@@ -216,14 +238,28 @@ mod tests {
     #[test]
     fn explicit_missing_folder_is_named() {
         let err = DataDir::locate(Some(Path::new("/nonexistent/dart-vln-data"))).unwrap_err();
-        assert!(err.to_string().contains("/nonexistent/dart-vln-data"), "{err}");
+        assert!(
+            err.to_string().contains("/nonexistent/dart-vln-data"),
+            "{err}"
+        );
     }
 
     #[test]
     fn layout_paths() {
-        let d = DataDir { root: PathBuf::from("/d") };
-        assert_eq!(d.split_file(Task::R2r, "val_seen"), PathBuf::from("/d/R2R/R2R_val_seen.json"));
-        assert_eq!(d.split_file(Task::Reverie, "train"), PathBuf::from("/d/REVERIE/REVERIE_train.json"));
-        assert_eq!(d.connectivity_file("abc"), PathBuf::from("/d/connectivity/abc_connectivity.json"));
+        let d = DataDir {
+            root: PathBuf::from("/d"),
+        };
+        assert_eq!(
+            d.split_file(Task::R2r, "val_seen"),
+            PathBuf::from("/d/R2R/R2R_val_seen.json")
+        );
+        assert_eq!(
+            d.split_file(Task::Reverie, "train"),
+            PathBuf::from("/d/REVERIE/REVERIE_train.json")
+        );
+        assert_eq!(
+            d.connectivity_file("abc"),
+            PathBuf::from("/d/connectivity/abc_connectivity.json")
+        );
     }
 }

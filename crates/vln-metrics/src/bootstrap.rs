@@ -29,7 +29,9 @@ pub fn stat_rgspl(r: &[EpisodeScore], idx: &[usize]) -> f64 {
 }
 /// Pooled share of backtracking moves, as in [`crate::Summary::backtrack_rate`].
 pub fn stat_backtrack(r: &[EpisodeScore], idx: &[usize]) -> f64 {
-    let (b, m) = idx.iter().fold((0usize, 0usize), |(b, m), &i| (b + r[i].backtracks, m + r[i].steps));
+    let (b, m) = idx.iter().fold((0usize, 0usize), |(b, m), &i| {
+        (b + r[i].backtracks, m + r[i].steps)
+    });
     if m == 0 {
         0.0
     } else {
@@ -76,12 +78,29 @@ impl SplitMix {
 
 /// Paired bootstrap of `stats` between `base` and `variant`, whose rows must be the same
 /// episodes in the same order.
-pub fn paired_bootstrap(base: &[EpisodeScore], variant: &[EpisodeScore], stats: &[(&str, Statistic)], resamples: usize, seed: u64) -> Result<Vec<Delta>, String> {
+pub fn paired_bootstrap(
+    base: &[EpisodeScore],
+    variant: &[EpisodeScore],
+    stats: &[(&str, Statistic)],
+    resamples: usize,
+    seed: u64,
+) -> Result<Vec<Delta>, String> {
     if base.len() != variant.len() {
-        return Err(format!("paired bootstrap needs the same episodes: {} vs {} rows", base.len(), variant.len()));
+        return Err(format!(
+            "paired bootstrap needs the same episodes: {} vs {} rows",
+            base.len(),
+            variant.len()
+        ));
     }
-    if let Some((a, b)) = base.iter().zip(variant).find(|(a, b)| a.instr_id != b.instr_id) {
-        return Err(format!("paired bootstrap rows differ: {} vs {}", a.instr_id, b.instr_id));
+    if let Some((a, b)) = base
+        .iter()
+        .zip(variant)
+        .find(|(a, b)| a.instr_id != b.instr_id)
+    {
+        return Err(format!(
+            "paired bootstrap rows differ: {} vs {}",
+            a.instr_id, b.instr_id
+        ));
     }
     let n = base.len();
     let all: Vec<usize> = (0..n).collect();
@@ -101,9 +120,21 @@ pub fn paired_bootstrap(base: &[EpisodeScore], variant: &[EpisodeScore], stats: 
         .zip(samples)
         .map(|((name, f), mut s)| {
             s.sort_by(f64::total_cmp);
-            let q = |p: f64| if s.is_empty() { 0.0 } else { s[((p * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)] };
+            let q = |p: f64| {
+                if s.is_empty() {
+                    0.0
+                } else {
+                    s[((p * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)]
+                }
+            };
             let (lo, hi) = (q(0.025), q(0.975));
-            Delta { metric: name.to_string(), delta: f(variant, &all) - f(base, &all), ci_low: lo, ci_high: hi, significant: lo > 0.0 || hi < 0.0 }
+            Delta {
+                metric: name.to_string(),
+                delta: f(variant, &all) - f(base, &all),
+                ci_low: lo,
+                ci_high: hi,
+                significant: lo > 0.0 || hi < 0.0,
+            }
         })
         .collect())
 }
@@ -134,23 +165,39 @@ mod tests {
 
     #[test]
     fn a_clear_improvement_is_significant_and_identical_runs_are_not() {
-        let base: Vec<_> = (0..200).map(|i| row(i, (i % 4 == 0) as u8 as f64, 10.0)).collect();
-        let better: Vec<_> = (0..200).map(|i| row(i, (i % 4 != 3) as u8 as f64, 9.0)).collect();
+        let base: Vec<_> = (0..200)
+            .map(|i| row(i, (i % 4 == 0) as u8 as f64, 10.0))
+            .collect();
+        let better: Vec<_> = (0..200)
+            .map(|i| row(i, (i % 4 != 3) as u8 as f64, 9.0))
+            .collect();
         let stats: [(&str, Statistic); 2] = [("SR", stat_sr), ("TL", stat_tl)];
         let d = paired_bootstrap(&base, &better, &stats, 2000, 1).unwrap();
         assert!((d[0].delta - 50.0).abs() < 1e-9 && d[0].significant && d[0].ci_low > 0.0);
-        assert!((d[1].delta + 1.0).abs() < 1e-9, "TL differs by exactly −1 on every episode");
-        assert!((d[1].ci_low + 1.0).abs() < 1e-9 && (d[1].ci_high + 1.0).abs() < 1e-9 && d[1].significant);
+        assert!(
+            (d[1].delta + 1.0).abs() < 1e-9,
+            "TL differs by exactly −1 on every episode"
+        );
+        assert!(
+            (d[1].ci_low + 1.0).abs() < 1e-9
+                && (d[1].ci_high + 1.0).abs() < 1e-9
+                && d[1].significant
+        );
         let same = paired_bootstrap(&base, &base, &stats, 500, 1).unwrap();
         assert!(same.iter().all(|x| x.delta == 0.0 && !x.significant));
         // Deterministic for a seed.
-        assert_eq!(paired_bootstrap(&base, &better, &stats, 300, 9).unwrap(), paired_bootstrap(&base, &better, &stats, 300, 9).unwrap());
+        assert_eq!(
+            paired_bootstrap(&base, &better, &stats, 300, 9).unwrap(),
+            paired_bootstrap(&base, &better, &stats, 300, 9).unwrap()
+        );
     }
 
     #[test]
     fn mismatched_rows_are_refused() {
         let a = vec![row(1, 1.0, 1.0)];
         let b = vec![row(2, 1.0, 1.0)];
-        assert!(paired_bootstrap(&a, &b, &[("SR", stat_sr)], 10, 0).unwrap_err().contains("1_0 vs 2_0"));
+        assert!(paired_bootstrap(&a, &b, &[("SR", stat_sr)], 10, 0)
+            .unwrap_err()
+            .contains("1_0 vs 2_0"));
     }
 }

@@ -21,13 +21,30 @@ use vln_tasks::Episode;
 #[derive(Debug, thiserror::Error)]
 pub enum MetricsError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{file}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json { file: String, line: usize, column: usize, msg: String },
+    Json {
+        file: String,
+        line: usize,
+        column: usize,
+        msg: String,
+    },
     #[error("{file}: {item}: {msg}")]
-    Invalid { file: String, item: String, msg: String },
+    Invalid {
+        file: String,
+        item: String,
+        msg: String,
+    },
     #[error("{file}: {missing} of {total} episodes have no trajectory (first: {first}); pass --allow-partial to score the others")]
-    Missing { file: String, missing: usize, total: usize, first: String },
+    Missing {
+        file: String,
+        missing: usize,
+        total: usize,
+        first: String,
+    },
     #[error("{0}")]
     Scan(#[from] ScanError),
     #[error("the split has no reference paths to score against (e.g. the test split)")]
@@ -100,7 +117,11 @@ impl Summary {
             cls: 100.0 * mean(&|s| s.cls),
             rgs: 100.0 * mean(&|s| s.rgs.unwrap_or(0.0)),
             rgspl: 100.0 * mean(&|s| s.rgspl.unwrap_or(0.0)),
-            backtrack_rate: if moves == 0 { 0.0 } else { 100.0 * backs as f64 / moves as f64 },
+            backtrack_rate: if moves == 0 {
+                0.0
+            } else {
+                100.0 * backs as f64 / moves as f64
+            },
             steps: mean(&|s| s.steps as f64),
         }
     }
@@ -109,7 +130,13 @@ impl Summary {
     pub fn to_json(&self) -> serde_json::Value {
         let mut m = serde_json::Map::new();
         m.insert("episodes".into(), self.episodes.into());
-        for (k, v) in [("TL", self.tl), ("NE", self.ne), ("SR", self.sr), ("OSR", self.osr), ("SPL", self.spl)] {
+        for (k, v) in [
+            ("TL", self.tl),
+            ("NE", self.ne),
+            ("SR", self.sr),
+            ("OSR", self.osr),
+            ("SPL", self.spl),
+        ] {
             m.insert(k.into(), v.into());
         }
         let extra: [(&str, f64); 3] = match self.task {
@@ -130,7 +157,11 @@ impl Summary {
         let obj = j.as_object().expect("summary is an object");
         let (mut head, mut row) = (String::new(), String::new());
         for (k, v) in obj {
-            let cell = if k == "episodes" { format!("{}", v) } else { format!("{:.2}", v.as_f64().unwrap_or(f64::NAN)) };
+            let cell = if k == "episodes" {
+                format!("{}", v)
+            } else {
+                format!("{:.2}", v.as_f64().unwrap_or(f64::NAN))
+            };
             let w = k.len().max(cell.len());
             head.push_str(&format!("{k:>w$}  "));
             row.push_str(&format!("{cell:>w$}  "));
@@ -140,7 +171,15 @@ impl Summary {
 }
 
 /// Scores one validated episode; `path` holds viewpoint indices, one per hop.
-pub fn score_episode(task: Task, scan: &Scan, ep: &Episode, path: &[usize], reference: &[usize], goals: &[usize], pred_obj: Option<&str>) -> EpisodeScore {
+pub fn score_episode(
+    task: Task,
+    scan: &Scan,
+    ep: &Episode,
+    path: &[usize],
+    reference: &[usize],
+    goals: &[usize],
+    pred_obj: Option<&str>,
+) -> EpisodeScore {
     let d = |a: usize, b: usize| scan.distance(a, b);
     let tl = measures::path_length(path, &d);
     let ref_len = measures::path_length(reference, &d);
@@ -148,8 +187,15 @@ pub fn score_episode(task: Task, scan: &Scan, ep: &Episode, path: &[usize], refe
     let goal_end = *reference.last().expect("reference is non-empty");
     let ne = d(last, goal_end);
     let (success, oracle) = match task {
-        Task::R2r => (ne < measures::SUCCESS_RADIUS, path.iter().any(|&p| d(p, goal_end) < measures::SUCCESS_RADIUS)),
-        Task::Reverie => (goals.contains(&last), path.iter().any(|p| goals.contains(p))),
+        Task::R2r => (
+            ne < measures::SUCCESS_RADIUS,
+            path.iter()
+                .any(|&p| d(p, goal_end) < measures::SUCCESS_RADIUS),
+        ),
+        Task::Reverie => (
+            goals.contains(&last),
+            path.iter().any(|p| goals.contains(p)),
+        ),
     };
     let success = success as u8 as f64;
     let eff = measures::efficiency(ref_len, tl);
@@ -195,50 +241,120 @@ pub struct Evaluation {
 }
 
 /// Validates `trajs` against `episodes` and scores them. `file` names the submission in errors.
-pub fn score(task: Task, episodes: &[Episode], trajs: &[Trajectory], scans: &ScanSet, file: &str, opts: &ScoreOptions) -> Result<Evaluation, MetricsError> {
-    let invalid = |item: String, msg: String| MetricsError::Invalid { file: file.to_string(), item, msg };
+pub fn score(
+    task: Task,
+    episodes: &[Episode],
+    trajs: &[Trajectory],
+    scans: &ScanSet,
+    file: &str,
+    opts: &ScoreOptions,
+) -> Result<Evaluation, MetricsError> {
+    let invalid = |item: String, msg: String| MetricsError::Invalid {
+        file: file.to_string(),
+        item,
+        msg,
+    };
     // Episodes without a reference path cannot be scored (R2R's evaluator skips them too).
-    let scorable: HashMap<&str, &Episode> = episodes.iter().filter(|e| e.has_reference()).map(|e| (e.instr_id.as_str(), e)).collect();
+    let scorable: HashMap<&str, &Episode> = episodes
+        .iter()
+        .filter(|e| e.has_reference())
+        .map(|e| (e.instr_id.as_str(), e))
+        .collect();
     if scorable.is_empty() {
         return Err(MetricsError::NoReference);
     }
     let mut by_id: HashMap<&str, &Trajectory> = HashMap::with_capacity(trajs.len());
     for (i, t) in trajs.iter().enumerate() {
         if !scorable.contains_key(t.instr_id.as_str()) {
-            return Err(invalid(format!("item {i}"), format!("unknown instr_id {} (not in this split)", t.instr_id)));
+            return Err(invalid(
+                format!("item {i}"),
+                format!("unknown instr_id {} (not in this split)", t.instr_id),
+            ));
         }
         if by_id.insert(t.instr_id.as_str(), t).is_some() {
-            return Err(invalid(format!("item {i}"), format!("duplicate instr_id {}", t.instr_id)));
+            return Err(invalid(
+                format!("item {i}"),
+                format!("duplicate instr_id {}", t.instr_id),
+            ));
         }
     }
-    let missing: Vec<&Episode> = episodes.iter().filter(|e| e.has_reference() && !by_id.contains_key(e.instr_id.as_str())).collect();
+    let missing: Vec<&Episode> = episodes
+        .iter()
+        .filter(|e| e.has_reference() && !by_id.contains_key(e.instr_id.as_str()))
+        .collect();
     if !missing.is_empty() && !opts.allow_partial {
-        return Err(MetricsError::Missing { file: file.to_string(), missing: missing.len(), total: scorable.len(), first: missing[0].instr_id.clone() });
+        return Err(MetricsError::Missing {
+            file: file.to_string(),
+            missing: missing.len(),
+            total: scorable.len(),
+            first: missing[0].instr_id.clone(),
+        });
     }
     let mut per_episode = Vec::with_capacity(by_id.len());
     for ep in episodes.iter().filter(|e| e.has_reference()) {
-        let Some(t) = by_id.get(ep.instr_id.as_str()) else { continue };
+        let Some(t) = by_id.get(ep.instr_id.as_str()) else {
+            continue;
+        };
         let what = || format!("instr_id {}", ep.instr_id);
         let scan = scans.get(&ep.scan)?;
         let mut path = Vec::with_capacity(t.path.len());
         for vp in &t.path {
-            let i = scan.index_of(vp).map_err(|_| invalid(what(), format!("unknown viewpoint {vp} in scan {}", ep.scan)))?;
+            let i = scan.index_of(vp).map_err(|_| {
+                invalid(
+                    what(),
+                    format!("unknown viewpoint {vp} in scan {}", ep.scan),
+                )
+            })?;
             path.push(i);
         }
         if t.path[0] != ep.start() {
-            return Err(invalid(what(), format!("trajectory starts at {} but the episode starts at {}", t.path[0], ep.start())));
+            return Err(invalid(
+                what(),
+                format!(
+                    "trajectory starts at {} but the episode starts at {}",
+                    t.path[0],
+                    ep.start()
+                ),
+            ));
         }
         for (k, w) in path.windows(2).enumerate() {
             if !scan.connected(w[0], w[1]) {
-                return Err(invalid(what(), format!("hop {k} from {} to {} is not a navigable edge of scan {}", t.path[k], t.path[k + 1], ep.scan)));
+                return Err(invalid(
+                    what(),
+                    format!(
+                        "hop {k} from {} to {} is not a navigable edge of scan {}",
+                        t.path[k],
+                        t.path[k + 1],
+                        ep.scan
+                    ),
+                ));
             }
         }
-        let reference: Vec<usize> = ep.path.iter().map(|v| scan.index_of(v)).collect::<Result<_, _>>()?;
-        let goals: Vec<usize> = ep.goals.iter().filter_map(|v| scan.index_of(v).ok()).collect();
-        per_episode.push(score_episode(task, &scan, ep, &path, &reference, &goals, t.pred_obj_id.as_deref()));
+        let reference: Vec<usize> = ep
+            .path
+            .iter()
+            .map(|v| scan.index_of(v))
+            .collect::<Result<_, _>>()?;
+        let goals: Vec<usize> = ep
+            .goals
+            .iter()
+            .filter_map(|v| scan.index_of(v).ok())
+            .collect();
+        per_episode.push(score_episode(
+            task,
+            &scan,
+            ep,
+            &path,
+            &reference,
+            &goals,
+            t.pred_obj_id.as_deref(),
+        ));
     }
     let summary = Summary::from_scores(task, &per_episode);
-    Ok(Evaluation { per_episode, summary })
+    Ok(Evaluation {
+        per_episode,
+        summary,
+    })
 }
 
 /// Per-episode rows as CSV (header first).
@@ -248,8 +364,21 @@ pub fn per_episode_csv(rows: &[EpisodeScore]) -> String {
     for r in rows {
         s.push_str(&format!(
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.instr_id, r.scan, r.trajectory_length, r.nav_error, r.success, r.oracle_success, r.spl, r.ndtw, r.sdtw, r.cls,
-            opt(r.rgs), opt(r.rgspl), r.reference_length, r.steps, r.backtracks
+            r.instr_id,
+            r.scan,
+            r.trajectory_length,
+            r.nav_error,
+            r.success,
+            r.oracle_success,
+            r.spl,
+            r.ndtw,
+            r.sdtw,
+            r.cls,
+            opt(r.rgs),
+            opt(r.rgspl),
+            r.reference_length,
+            r.steps,
+            r.backtracks
         ));
     }
     s

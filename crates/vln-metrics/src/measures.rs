@@ -45,7 +45,9 @@ pub fn cls(pred: &[usize], reference: &[usize], d: &impl Fn(usize, usize) -> f64
     }
     let pc = reference
         .iter()
-        .map(|&r| (-pred.iter().map(|&p| d(r, p)).fold(f64::INFINITY, f64::min) / SUCCESS_RADIUS).exp())
+        .map(|&r| {
+            (-pred.iter().map(|&p| d(r, p)).fold(f64::INFINITY, f64::min) / SUCCESS_RADIUS).exp()
+        })
         .sum::<f64>()
         / reference.len() as f64;
     let expected = pc * path_length(reference, d);

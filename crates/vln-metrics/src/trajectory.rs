@@ -33,7 +33,10 @@ fn id_of(v: &Value) -> Option<String> {
 
 /// Reads a trajectory file; errors name the file, the item and what is wrong.
 pub fn read_trajectories(path: &Path) -> Result<Vec<Trajectory>, MetricsError> {
-    let bytes = std::fs::read(path).map_err(|source| MetricsError::Io { path: path.to_path_buf(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| MetricsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     parse_trajectories(&bytes, path)
 }
 
@@ -46,13 +49,21 @@ pub fn parse_trajectories(bytes: &[u8], path: &Path) -> Result<Vec<Trajectory>, 
         column: e.column(),
         msg: e.to_string(),
     })?;
-    let items = root
-        .as_array()
-        .ok_or_else(|| MetricsError::Invalid { file: file.clone(), item: "top level".into(), msg: "expected a JSON array of {instr_id, trajectory}".into() })?;
+    let items = root.as_array().ok_or_else(|| MetricsError::Invalid {
+        file: file.clone(),
+        item: "top level".into(),
+        msg: "expected a JSON array of {instr_id, trajectory}".into(),
+    })?;
     let mut out = Vec::with_capacity(items.len());
     for (i, item) in items.iter().enumerate() {
-        let bad = |what: String, msg: String| MetricsError::Invalid { file: file.clone(), item: what, msg };
-        let obj = item.as_object().ok_or_else(|| bad(format!("item {i}"), "expected an object".into()))?;
+        let bad = |what: String, msg: String| MetricsError::Invalid {
+            file: file.clone(),
+            item: what,
+            msg,
+        };
+        let obj = item
+            .as_object()
+            .ok_or_else(|| bad(format!("item {i}"), "expected an object".into()))?;
         let instr_id = obj
             .get("instr_id")
             .and_then(id_of)
@@ -72,7 +83,10 @@ pub fn parse_trajectories(bytes: &[u8], path: &Path) -> Result<Vec<Trajectory>, 
             match entry {
                 Value::String(vp) => push(vp),
                 Value::Array(parts) => {
-                    let triple = parts.len() == 3 && parts[0].is_string() && parts[1].is_number() && parts[2].is_number();
+                    let triple = parts.len() == 3
+                        && parts[0].is_string()
+                        && parts[1].is_number()
+                        && parts[2].is_number();
                     if triple {
                         push(parts[0].as_str().unwrap_or_default());
                     } else if !parts.is_empty() && parts.iter().all(Value::is_string) {
@@ -81,14 +95,27 @@ pub fn parse_trajectories(bytes: &[u8], path: &Path) -> Result<Vec<Trajectory>, 
                         return Err(bad(what(), format!("trajectory entry {k} is neither [vp, …] nor [vp, heading, elevation]: {entry}")));
                     }
                 }
-                other => return Err(bad(what(), format!("trajectory entry {k} is not a viewpoint list: {other}"))),
+                other => {
+                    return Err(bad(
+                        what(),
+                        format!("trajectory entry {k} is not a viewpoint list: {other}"),
+                    ))
+                }
             }
         }
         if flat.is_empty() {
             return Err(bad(what(), "empty trajectory".into()));
         }
-        let pred_obj_id = obj.get("predObjId").or_else(|| obj.get("pred_objid")).filter(|v| !v.is_null()).and_then(id_of);
-        out.push(Trajectory { instr_id, path: flat, pred_obj_id });
+        let pred_obj_id = obj
+            .get("predObjId")
+            .or_else(|| obj.get("pred_objid"))
+            .filter(|v| !v.is_null())
+            .and_then(id_of);
+        out.push(Trajectory {
+            instr_id,
+            path: flat,
+            pred_obj_id,
+        });
     }
     Ok(out)
 }
@@ -119,11 +146,17 @@ mod tests {
 
     #[test]
     fn errors_name_file_item_and_position() {
-        let e = parse("[{\"instr_id\": \"1_0\",\n \"trajectory\": [[\"a\"]").unwrap_err().to_string();
+        let e = parse("[{\"instr_id\": \"1_0\",\n \"trajectory\": [[\"a\"]")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("t.json") && e.contains("line 2"), "{e}");
-        let e = parse(r#"[{"instr_id":"1_0","trajectory":[["a", 1]]}]"#).unwrap_err().to_string();
+        let e = parse(r#"[{"instr_id":"1_0","trajectory":[["a", 1]]}]"#)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("instr_id 1_0") && e.contains("entry 0"), "{e}");
-        let e = parse(r#"[{"trajectory":[["a"]]}]"#).unwrap_err().to_string();
+        let e = parse(r#"[{"trajectory":[["a"]]}]"#)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("item 0") && e.contains("instr_id"), "{e}");
         let e = parse(r#"{"a": 1}"#).unwrap_err().to_string();
         assert!(e.contains("JSON array"), "{e}");

@@ -18,7 +18,14 @@ use vln_scans::ScanSet;
 use vln_tasks::Episode;
 
 fn toy_dir() -> PathBuf {
-    let vps = [("a", 0.0, 0.0), ("b", 3.0, 0.0), ("c", 3.0, 4.0), ("d", 0.0, 4.0), ("e", 6.0, 0.0), ("f", 6.0, 5.0)];
+    let vps = [
+        ("a", 0.0, 0.0),
+        ("b", 3.0, 0.0),
+        ("c", 3.0, 4.0),
+        ("d", 0.0, 4.0),
+        ("e", 6.0, 0.0),
+        ("f", 6.0, 5.0),
+    ];
     let edges = [(0, 1), (1, 2), (2, 3), (1, 4), (4, 5)];
     let n = vps.len();
     let items: Vec<_> = vps
@@ -35,7 +42,11 @@ fn toy_dir() -> PathBuf {
     let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
     let dir = std::env::temp_dir().join(format!("vln-metrics-toy-{}-{n}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("toy_connectivity.json"), serde_json::to_string(&items).unwrap()).unwrap();
+    std::fs::write(
+        dir.join("toy_connectivity.json"),
+        serde_json::to_string(&items).unwrap(),
+    )
+    .unwrap();
     dir
 }
 
@@ -53,10 +64,19 @@ fn ep(id: &str, path: &[&str], obj: Option<&str>, goals: &[&str]) -> Episode {
 }
 
 fn traj(id: &str, path: &[&str], obj: Option<&str>) -> Trajectory {
-    Trajectory { instr_id: id.into(), path: path.iter().map(|s| s.to_string()).collect(), pred_obj_id: obj.map(String::from) }
+    Trajectory {
+        instr_id: id.into(),
+        path: path.iter().map(|s| s.to_string()).collect(),
+        pred_obj_id: obj.map(String::from),
+    }
 }
 
-fn run(task: Task, eps: &[Episode], trajs: &[Trajectory], opts: &ScoreOptions) -> Result<Evaluation, String> {
+fn run(
+    task: Task,
+    eps: &[Episode],
+    trajs: &[Trajectory],
+    opts: &ScoreOptions,
+) -> Result<Evaluation, String> {
     let scans = ScanSet::new(toy_dir());
     score(task, eps, trajs, &scans, "sub.json", opts).map_err(|e| e.to_string())
 }
@@ -70,8 +90,14 @@ fn r2r_metrics_by_hand() {
     // Reference a→b→c (7 m). Episode 0 goes a→b→e→b→c (TL 3+3+3+4 = 13), ends at the goal.
     // Episode 1 goes a→b→e→f (TL 11): NE = d(f,c) = 5+3+4 = 12, fails; it passed b, 4 m from c,
     // so no oracle success either (min distance 4 ≥ 3).
-    let eps = [ep("1_0", &["a", "b", "c"], None, &["c"]), ep("1_1", &["a", "b", "c"], None, &["c"])];
-    let trajs = [traj("1_0", &["a", "b", "e", "b", "c"], None), traj("1_1", &["a", "b", "e", "f"], None)];
+    let eps = [
+        ep("1_0", &["a", "b", "c"], None, &["c"]),
+        ep("1_1", &["a", "b", "c"], None, &["c"]),
+    ];
+    let trajs = [
+        traj("1_0", &["a", "b", "e", "b", "c"], None),
+        traj("1_1", &["a", "b", "e", "f"], None),
+    ];
     let ev = run(Task::R2r, &eps, &trajs, &ScoreOptions::default()).unwrap();
     let (s0, s1) = (&ev.per_episode[0], &ev.per_episode[1]);
     assert!(close(s0.trajectory_length, 13.0) && close(s0.nav_error, 0.0));
@@ -100,15 +126,36 @@ fn r2r_metrics_by_hand() {
     assert!(close(sm.backtrack_rate, 100.0 / 7.0));
     assert!(close(sm.steps, 3.5));
     let keys: Vec<String> = sm.to_json().as_object().unwrap().keys().cloned().collect();
-    assert_eq!(keys, ["episodes", "TL", "NE", "SR", "OSR", "SPL", "nDTW", "SDTW", "CLS", "backtrack_rate", "steps"]);
+    assert_eq!(
+        keys,
+        [
+            "episodes",
+            "TL",
+            "NE",
+            "SR",
+            "OSR",
+            "SPL",
+            "nDTW",
+            "SDTW",
+            "CLS",
+            "backtrack_rate",
+            "steps"
+        ]
+    );
 }
 
 #[test]
 fn oracle_success_within_radius() {
     // Goal d; the agent passes c (3 m from d, not < 3) then stops at b: no oracle success.
     // A second agent stops at e but passed d itself: oracle success, NE = d(e,d) = 10.
-    let eps = [ep("2_0", &["a", "b", "c", "d"], None, &["d"]), ep("2_1", &["a", "b", "c", "d"], None, &["d"])];
-    let trajs = [traj("2_0", &["a", "b", "c", "b"], None), traj("2_1", &["a", "b", "c", "d", "c", "b", "e"], None)];
+    let eps = [
+        ep("2_0", &["a", "b", "c", "d"], None, &["d"]),
+        ep("2_1", &["a", "b", "c", "d"], None, &["d"]),
+    ];
+    let trajs = [
+        traj("2_0", &["a", "b", "c", "b"], None),
+        traj("2_1", &["a", "b", "c", "d", "c", "b", "e"], None),
+    ];
     let ev = run(Task::R2r, &eps, &trajs, &ScoreOptions::default()).unwrap();
     assert_eq!(ev.per_episode[0].oracle_success, 0.0);
     assert_eq!(ev.per_episode[1].oracle_success, 1.0);
@@ -120,38 +167,101 @@ fn reverie_goals_and_grounding() {
     // Object 9 is visible from c and d. Reference a→b→c (7 m).
     // Episode 0 stops at d (TL 10) with the right object: SR 1, SPL 0.7, RGS 1, RGSPL 0.7.
     // Episode 1 stops at b with the wrong object, having passed nowhere near: SR 0, OSR 0.
-    let eps = [ep("3_9_0", &["a", "b", "c"], Some("9"), &["c", "d"]), ep("3_9_1", &["a", "b", "c"], Some("9"), &["c", "d"])];
-    let trajs = [traj("3_9_0", &["a", "b", "c", "d"], Some("9")), traj("3_9_1", &["a", "b"], Some("4"))];
+    let eps = [
+        ep("3_9_0", &["a", "b", "c"], Some("9"), &["c", "d"]),
+        ep("3_9_1", &["a", "b", "c"], Some("9"), &["c", "d"]),
+    ];
+    let trajs = [
+        traj("3_9_0", &["a", "b", "c", "d"], Some("9")),
+        traj("3_9_1", &["a", "b"], Some("4")),
+    ];
     let ev = run(Task::Reverie, &eps, &trajs, &ScoreOptions::default()).unwrap();
     let s0 = &ev.per_episode[0];
-    assert_eq!((s0.success, s0.oracle_success, s0.rgs), (1.0, 1.0, Some(1.0)));
+    assert_eq!(
+        (s0.success, s0.oracle_success, s0.rgs),
+        (1.0, 1.0, Some(1.0))
+    );
     assert!(close(s0.spl, 0.7) && close(s0.rgspl.unwrap(), 0.7));
     let s1 = &ev.per_episode[1];
-    assert_eq!((s1.success, s1.oracle_success, s1.rgs, s1.rgspl), (0.0, 0.0, Some(0.0), Some(0.0)));
+    assert_eq!(
+        (s1.success, s1.oracle_success, s1.rgs, s1.rgspl),
+        (0.0, 0.0, Some(0.0), Some(0.0))
+    );
     assert!(close(ev.summary.rgs, 50.0) && close(ev.summary.rgspl, 35.0));
-    let keys: Vec<String> = ev.summary.to_json().as_object().unwrap().keys().cloned().collect();
-    assert_eq!(keys, ["episodes", "TL", "NE", "SR", "OSR", "SPL", "RGS", "RGSPL", "backtrack_rate", "steps"]);
+    let keys: Vec<String> = ev
+        .summary
+        .to_json()
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect();
+    assert_eq!(
+        keys,
+        [
+            "episodes",
+            "TL",
+            "NE",
+            "SR",
+            "OSR",
+            "SPL",
+            "RGS",
+            "RGSPL",
+            "backtrack_rate",
+            "steps"
+        ]
+    );
 }
 
 #[test]
 fn bad_submissions_are_named() {
-    let eps = [ep("1_0", &["a", "b", "c"], None, &["c"]), ep("1_1", &["a", "b", "c"], None, &["c"])];
-    let err = |trajs: &[Trajectory], opts: &ScoreOptions| run(Task::R2r, &eps, trajs, opts).unwrap_err();
+    let eps = [
+        ep("1_0", &["a", "b", "c"], None, &["c"]),
+        ep("1_1", &["a", "b", "c"], None, &["c"]),
+    ];
+    let err =
+        |trajs: &[Trajectory], opts: &ScoreOptions| run(Task::R2r, &eps, trajs, opts).unwrap_err();
     let strict = ScoreOptions::default();
     let both = |a: Trajectory| [a, traj("1_1", &["a"], None)];
     let e = err(&both(traj("9_9", &["a"], None)), &strict);
-    assert!(e.contains("sub.json") && e.contains("unknown instr_id 9_9"), "{e}");
-    let e = err(&[traj("1_0", &["a"], None), traj("1_0", &["a"], None)], &strict);
+    assert!(
+        e.contains("sub.json") && e.contains("unknown instr_id 9_9"),
+        "{e}"
+    );
+    let e = err(
+        &[traj("1_0", &["a"], None), traj("1_0", &["a"], None)],
+        &strict,
+    );
     assert!(e.contains("duplicate instr_id 1_0"), "{e}");
     let e = err(&both(traj("1_0", &["b", "c"], None)), &strict);
-    assert!(e.contains("instr_id 1_0") && e.contains("starts at b") && e.contains("starts at a"), "{e}");
+    assert!(
+        e.contains("instr_id 1_0") && e.contains("starts at b") && e.contains("starts at a"),
+        "{e}"
+    );
     let e = err(&both(traj("1_0", &["a", "b", "c", "a"], None)), &strict);
-    assert!(e.contains("hop 2 from c to a") && e.contains("not a navigable edge"), "{e}");
+    assert!(
+        e.contains("hop 2 from c to a") && e.contains("not a navigable edge"),
+        "{e}"
+    );
     let e = err(&both(traj("1_0", &["a", "zz"], None)), &strict);
-    assert!(e.contains("unknown viewpoint zz") && e.contains("toy"), "{e}");
+    assert!(
+        e.contains("unknown viewpoint zz") && e.contains("toy"),
+        "{e}"
+    );
     let e = err(&[traj("1_0", &["a"], None)], &strict);
-    assert!(e.contains("1 of 2 episodes") && e.contains("1_1") && e.contains("--allow-partial"), "{e}");
-    let ok = run(Task::R2r, &eps, &[traj("1_0", &["a", "b", "c"], None)], &ScoreOptions { allow_partial: true }).unwrap();
+    assert!(
+        e.contains("1 of 2 episodes") && e.contains("1_1") && e.contains("--allow-partial"),
+        "{e}"
+    );
+    let ok = run(
+        Task::R2r,
+        &eps,
+        &[traj("1_0", &["a", "b", "c"], None)],
+        &ScoreOptions {
+            allow_partial: true,
+        },
+    )
+    .unwrap();
     assert_eq!(ok.summary.episodes, 1);
     assert!(close(ok.summary.sr, 100.0));
     // Unknown scan: the episode's building has no connectivity file.

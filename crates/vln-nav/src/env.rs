@@ -18,13 +18,23 @@ const VIEW_STEP: f64 = PI / 6.0;
 
 /// `[sin h, cos h, sin e, cos e]` repeated to `size` (DUET `angle_feature`).
 pub fn angle_feature(heading: f64, elevation: f64, size: usize) -> Vec<f32> {
-    let base = [heading.sin() as f32, heading.cos() as f32, elevation.sin() as f32, elevation.cos() as f32];
+    let base = [
+        heading.sin() as f32,
+        heading.cos() as f32,
+        elevation.sin() as f32,
+        elevation.cos() as f32,
+    ];
     (0..size).map(|i| base[i % 4]).collect()
 }
 
 /// Relative heading, elevation and 3-D distance of `b` seen from `a` (DUET
 /// `calculate_vp_rel_pos_fts`; heading clockwise from +y, then minus `base_heading`).
-pub fn rel_pos(a: [f64; 3], b: [f64; 3], base_heading: f64, base_elevation: f64) -> (f64, f64, f64) {
+pub fn rel_pos(
+    a: [f64; 3],
+    b: [f64; 3],
+    base_heading: f64,
+    base_elevation: f64,
+) -> (f64, f64, f64) {
     let (dx, dy, dz) = (b[0] - a[0], b[1] - a[1], b[2] - a[2]);
     let xy = (dx * dx + dy * dy).sqrt().max(1e-8);
     let xyz = (dx * dx + dy * dy + dz * dz).sqrt().max(1e-8);
@@ -60,7 +70,10 @@ pub fn view_index(heading: f64, elevation: f64) -> usize {
 
 /// Heading and elevation of the centre of view `ix`.
 pub fn view_angles(ix: usize) -> (f64, f64) {
-    ((ix % 12) as f64 * VIEW_STEP, ((ix / 12) as f64 - 1.0) * VIEW_STEP)
+    (
+        (ix % 12) as f64 * VIEW_STEP,
+        ((ix / 12) as f64 - 1.0) * VIEW_STEP,
+    )
 }
 
 /// Running extremes of the memory's positions (`max_x`, `min_x`, … in upstream).
@@ -72,7 +85,10 @@ pub struct Extent {
 
 impl Default for Extent {
     fn default() -> Self {
-        Extent { min: [f64::INFINITY; 2], max: [f64::NEG_INFINITY; 2] }
+        Extent {
+            min: [f64::INFINITY; 2],
+            max: [f64::NEG_INFINITY; 2],
+        }
     }
 }
 
@@ -92,7 +108,9 @@ impl Extent {
         let mut m: f64 = 0.0;
         for k in 0..2 {
             if self.min[k].is_finite() {
-                m = m.max((self.max[k] - cur[k]).abs()).max((self.min[k] - cur[k]).abs());
+                m = m
+                    .max((self.max[k] - cur[k]).abs())
+                    .max((self.min[k] - cur[k]).abs());
             }
         }
         (2.0 / 3.0) * m
@@ -103,7 +121,13 @@ impl Extent {
 ///
 /// Upstream quirks copied on purpose: the index multiplier is 13 (not 14) with truncation,
 /// and slots outside the square are clamped onto border cells rather than dropped.
-pub fn grid_cells(xy: &[[f32; 2]], valid: &[bool], cur: [f64; 2], heading: f64, half: f64) -> Vec<i64> {
+pub fn grid_cells(
+    xy: &[[f32; 2]],
+    valid: &[bool],
+    cur: [f64; 2],
+    heading: f64,
+    half: f64,
+) -> Vec<i64> {
     let (c, s) = ((-heading).cos(), (-heading).sin());
     let span = (2.0 * half).max(1e-12);
     xy.iter()
@@ -135,7 +159,13 @@ pub fn gridmap_pos_fts(half: f64) -> Vec<[f32; 5]> {
             let cx = i as f64 * cl - half + cl / 2.0;
             let cy = j as f64 * cl - half + cl / 2.0;
             let (h, e, d) = rel_pos([0.0, 0.0, 0.0], [cx, cy, 0.0], 0.0, 0.0);
-            out.push([h.sin() as f32, h.cos() as f32, e.sin() as f32, e.cos() as f32, (d / MAX_DIST) as f32]);
+            out.push([
+                h.sin() as f32,
+                h.cos() as f32,
+                e.sin() as f32,
+                e.cos() as f32,
+                (d / MAX_DIST) as f32,
+            ]);
         }
     }
     out
@@ -161,7 +191,10 @@ mod tests {
         let (h, _, _) = rel_pos([0.0; 3], [0.0, -1.0, 0.0], 0.0, 0.0);
         assert!((h - PI).abs() < 1e-9);
         let (h, _, _) = rel_pos([0.0; 3], [-1.0, 0.0, 0.0], PI / 2.0, 0.0);
-        assert!((h.cos() + 1.0).abs() < 1e-9 && h.sin().abs() < 1e-9, "west seen facing east is behind, got {h}");
+        assert!(
+            (h.cos() + 1.0).abs() < 1e-9 && h.sin().abs() < 1e-9,
+            "west seen facing east is behind, got {h}"
+        );
         let (_, e, _) = rel_pos([0.0; 3], [1.0, 0.0, 1.0], 0.0, 0.1);
         assert!((e - (PI / 4.0 - 0.1)).abs() < 1e-9);
     }
@@ -181,7 +214,14 @@ mod tests {
     fn grid_cell_formula_uses_13_and_clamps() {
         // Agent at the origin facing +y (heading 0), half side 7 m: span 14 m.
         let half = 7.0;
-        let pts = [[0.0f32, 0.0], [-7.0, -7.0], [6.99, 6.99], [100.0, 0.0], [0.0, -100.0], [3.0, 1.0]];
+        let pts = [
+            [0.0f32, 0.0],
+            [-7.0, -7.0],
+            [6.99, 6.99],
+            [100.0, 0.0],
+            [0.0, -100.0],
+            [3.0, 1.0],
+        ];
         let valid = [true, true, true, true, true, false];
         let cells = grid_cells(&pts, &valid, [0.0, 0.0], 0.0, half);
         // Centre: (0+7)/14·13 = 6.5 → 6 → cell 6·14 + 6.

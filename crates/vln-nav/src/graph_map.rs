@@ -50,14 +50,22 @@ impl GraphMap {
         self.set_position(cur, cur_pos);
         for &(c, p) in cands {
             self.set_position(c, p);
-            let d = ((p[0] - cur_pos[0]).powi(2) + (p[1] - cur_pos[1]).powi(2) + (p[2] - cur_pos[2]).powi(2)).sqrt();
+            let d = ((p[0] - cur_pos[0]).powi(2)
+                + (p[1] - cur_pos[1]).powi(2)
+                + (p[2] - cur_pos[2]).powi(2))
+            .sqrt();
             self.graph.add_edge(&cur, &c, d);
         }
         self.graph.update(&cur);
     }
 
     /// Upstream `update_node_embed`: `rewrite` replaces, otherwise a running mean.
-    pub fn update_node_embed(&mut self, n: Node, embed: Tensor, rewrite: bool) -> candle_core::Result<()> {
+    pub fn update_node_embed(
+        &mut self,
+        n: Node,
+        embed: Tensor,
+        rewrite: bool,
+    ) -> candle_core::Result<()> {
         match self.embeds.get_mut(&n) {
             Some(e) if !rewrite => {
                 e.0 = (&e.0 + &embed)?;

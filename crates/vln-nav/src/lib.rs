@@ -19,7 +19,9 @@ pub use graph_map::GraphMap;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use dart::{AntiLoop, AntiLoopCounters, AntiLoopState, DartConfig, SlotMemory};
 use env::{Extent, GRID_CELLS};
-use gridmm::{GridFeatures, GridItem, GridMM, GridPatches, NavigationInputs, PanoramaInputs, TextContext};
+use gridmm::{
+    GridFeatures, GridItem, GridMM, GridPatches, NavigationInputs, PanoramaInputs, TextContext,
+};
 use std::time::Instant;
 use vln_observe::{Observation, ObservationSource};
 use vln_scans::{Scan, ScanSet};
@@ -28,15 +30,30 @@ use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 #[derive(Debug, thiserror::Error)]
 pub enum NavError {
     #[error("{instr_id}: {source}")]
-    Model { instr_id: String, source: gridmm::GridMMError },
+    Model {
+        instr_id: String,
+        source: gridmm::GridMMError,
+    },
     #[error("{instr_id}: {source}")]
-    Tensor { instr_id: String, source: candle_core::Error },
+    Tensor {
+        instr_id: String,
+        source: candle_core::Error,
+    },
     #[error("{instr_id}: observation: {source}")]
-    Observe { instr_id: String, source: vln_observe::ObserveError },
+    Observe {
+        instr_id: String,
+        source: vln_observe::ObserveError,
+    },
     #[error("{instr_id}: {source}")]
-    Scan { instr_id: String, source: vln_scans::ScanError },
+    Scan {
+        instr_id: String,
+        source: vln_scans::ScanError,
+    },
     #[error("{instr_id}: DART: {source}")]
-    Dart { instr_id: String, source: dart::DartError },
+    Dart {
+        instr_id: String,
+        source: dart::DartError,
+    },
     #[error("{instr_id}: {msg}")]
     Input { instr_id: String, msg: String },
 }
@@ -51,7 +68,11 @@ pub struct NavConfig {
 
 impl Default for NavConfig {
     fn default() -> Self {
-        NavConfig { max_action_len: 15, max_instr_len: 200, dart: DartConfig::default() }
+        NavConfig {
+            max_action_len: 15,
+            max_instr_len: 200,
+            dart: DartConfig::default(),
+        }
     }
 }
 
@@ -137,20 +158,36 @@ impl<'a> Navigator<'a> {
 
     /// Tokenizes and encodes the instruction once (language encoder + cached text projections).
     pub fn encode_text(&self, ep: &Episode) -> Result<EncodedText, NavError> {
-        let e = |source| NavError::Model { instr_id: ep.instr_id.clone(), source };
-        let t = |source| NavError::Tensor { instr_id: ep.instr_id.clone(), source };
+        let e = |source| NavError::Model {
+            instr_id: ep.instr_id.clone(),
+            source,
+        };
+        let t = |source| NavError::Tensor {
+            instr_id: ep.instr_id.clone(),
+            source,
+        };
         let max_pos = self.model.config().max_position_embeddings;
         if self.model.config().text_feature_size > 0 {
             // The instruction comes from a frozen external encoder; no token ids are involved.
             let Some(enc) = self.text_features else {
-                return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: "the model takes text-encoder features but no text encoder was given".into() });
+                return Err(NavError::Input {
+                    instr_id: ep.instr_id.clone(),
+                    msg: "the model takes text-encoder features but no text encoder was given"
+                        .into(),
+                });
             };
             let feats = enc
                 .features(&ep.instruction, self.cfg.max_instr_len.min(max_pos))
-                .map_err(|msg| NavError::Input { instr_id: ep.instr_id.clone(), msg })?;
+                .map_err(|msg| NavError::Input {
+                    instr_id: ep.instr_id.clone(),
+                    msg,
+                })?;
             let l = feats.dim(1).map_err(t)?;
             let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;
-            let embeds = self.model.forward_text_features(&feats, &masks).map_err(e)?;
+            let embeds = self
+                .model
+                .forward_text_features(&feats, &masks)
+                .map_err(e)?;
             let mut ctx = self.model.text_context(&embeds, &masks).map_err(e)?;
             if self.model.config().og_text_match {
                 ctx = ctx.with_text_features(&feats, &masks).map_err(e)?;
@@ -160,15 +197,29 @@ impl<'a> Navigator<'a> {
         let ids = self
             .tokenizer
             .encode(&ep.instruction, Some(self.cfg.max_instr_len.min(max_pos)))
-            .map_err(|err| NavError::Input { instr_id: ep.instr_id.clone(), msg: err.to_string() })?;
+            .map_err(|err| NavError::Input {
+                instr_id: ep.instr_id.clone(),
+                msg: err.to_string(),
+            })?;
         let vocab = self.model.config().vocab_size as u32;
         if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
-            return Err(NavError::Input { instr_id: ep.instr_id.clone(), msg: format!("token id {bad} is outside the model's vocabulary ({vocab})") });
+            return Err(NavError::Input {
+                instr_id: ep.instr_id.clone(),
+                msg: format!("token id {bad} is outside the model's vocabulary ({vocab})"),
+            });
         }
         let n = ids.len();
         let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
-        let txt_ids = Tensor::from_vec(ids.iter().map(|&i| i as i64).collect::<Vec<_>>(), (1, n), self.device()).map_err(t)?;
-        let embeds = self.model.forward_language(&txt_ids, &txt_masks).map_err(e)?;
+        let txt_ids = Tensor::from_vec(
+            ids.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+            (1, n),
+            self.device(),
+        )
+        .map_err(t)?;
+        let embeds = self
+            .model
+            .forward_language(&txt_ids, &txt_masks)
+            .map_err(e)?;
         let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
         Ok(EncodedText { ctx })
     }
@@ -180,9 +231,17 @@ impl<'a> Navigator<'a> {
 
     /// As [`Self::run`], with actions chosen by `policy` when given (DART's anti-loop is then
     /// not applied; the memory controls still are).
-    pub fn run_with<'p>(&self, ep: &Episode, text: &EncodedText, policy: Option<&mut (dyn Policy + 'p)>) -> Result<EpisodeResult, NavError> {
+    pub fn run_with<'p>(
+        &self,
+        ep: &Episode,
+        text: &EncodedText,
+        policy: Option<&mut (dyn Policy + 'p)>,
+    ) -> Result<EpisodeResult, NavError> {
         let id = || ep.instr_id.clone();
-        let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan { instr_id: id(), source })?;
+        let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
+            instr_id: id(),
+            source,
+        })?;
         let mut r = Rollout::new(self, ep, &scan, text)?;
         r.policy = policy;
         r.run()
@@ -211,9 +270,23 @@ struct Rollout<'n, 'a, 'p> {
 }
 
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
-    fn new(nav: &'n Navigator<'a>, ep: &'n Episode, scan: &'n Scan, text: &'n EncodedText) -> Result<Self, NavError> {
-        let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan { instr_id: ep.instr_id.clone(), source })?;
-        let memory = SlotMemory::new(nav.observations.grid_dim(), &nav.cfg.dart).map_err(|source| NavError::Dart { instr_id: ep.instr_id.clone(), source })?;
+    fn new(
+        nav: &'n Navigator<'a>,
+        ep: &'n Episode,
+        scan: &'n Scan,
+        text: &'n EncodedText,
+    ) -> Result<Self, NavError> {
+        let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan {
+            instr_id: ep.instr_id.clone(),
+            source,
+        })?;
+        let memory =
+            SlotMemory::new(nav.observations.grid_dim(), &nav.cfg.dart).map_err(|source| {
+                NavError::Dart {
+                    instr_id: ep.instr_id.clone(),
+                    source,
+                }
+            })?;
         // The simulator snaps the start heading to the nearest of the 12 view columns.
         let (heading, elevation) = env::view_angles(env::view_index(ep.heading, 0.0));
         Ok(Rollout {
@@ -238,11 +311,17 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     }
 
     fn t_err(&self, source: candle_core::Error) -> NavError {
-        NavError::Tensor { instr_id: self.ep.instr_id.clone(), source }
+        NavError::Tensor {
+            instr_id: self.ep.instr_id.clone(),
+            source,
+        }
     }
 
     fn m_err(&self, source: gridmm::GridMMError) -> NavError {
-        NavError::Model { instr_id: self.ep.instr_id.clone(), source }
+        NavError::Model {
+            instr_id: self.ep.instr_id.clone(),
+            source,
+        }
     }
 
     fn pos(&self, vp: usize) -> [f64; 3] {
@@ -302,11 +381,19 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     /// view heading the simulator would face on arrival.
     fn move_to(&mut self, target: usize) {
         let hops = self.gmap.path(self.cur, target);
-        self.loop_state.record_move(&self.gmap.graph, &self.cur, &target);
+        self.loop_state
+            .record_move(&self.gmap.graph, &self.cur, &target);
         let mut prev = self.cur;
         for &h in &hops {
-            let view = self.scan.candidates(prev).into_iter().find(|c| c.viewpoint == h).map(|c| c.view);
-            let (hd, el) = view.map(env::view_angles).unwrap_or((self.heading, self.elevation));
+            let view = self
+                .scan
+                .candidates(prev)
+                .into_iter()
+                .find(|c| c.viewpoint == h)
+                .map(|c| c.view);
+            let (hd, el) = view
+                .map(env::view_angles)
+                .unwrap_or((self.heading, self.elevation));
             self.heading = hd;
             self.elevation = el;
             self.path.push(h);

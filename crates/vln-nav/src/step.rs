@@ -20,7 +20,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let obs = nav
             .observations
             .observe(&self.ep.scan, &cur_id)
-            .map_err(|source| NavError::Observe { instr_id: self.ep.instr_id.clone(), source })?;
+            .map_err(|source| NavError::Observe {
+                instr_id: self.ep.instr_id.clone(),
+                source,
+            })?;
         self.check_obs(&obs)?;
         self.loop_state.begin_step(&cur);
         self.gmap.step_ids.insert(cur, t + 1);
@@ -28,19 +31,29 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         // Candidates, in the order the simulator discovers them (by view index).
         let mut cands = self.scan.candidates(cur);
         cands.sort_by_key(|c| c.view);
-        let cand_pos: Vec<(usize, [f64; 3])> = cands.iter().map(|c| (c.viewpoint, self.pos(c.viewpoint))).collect();
+        let cand_pos: Vec<(usize, [f64; 3])> = cands
+            .iter()
+            .map(|c| (c.viewpoint, self.pos(c.viewpoint)))
+            .collect();
         self.gmap.update_graph(cur, self.pos(cur), &cand_pos);
 
         // Panorama: candidates first (their closest view), then the other views, then objects.
         let (local, pano_inputs) = self.panorama_inputs(&obs, cands)?;
-        let (pano_embeds, _pano_masks) = nav.model.forward_panorama(&pano_inputs).map_err(|e| self.m_err(e))?;
+        let (pano_embeds, _pano_masks) = nav
+            .model
+            .forward_panorama(&pano_inputs)
+            .map_err(|e| self.m_err(e))?;
         let pano = pano_embeds.i(0).map_err(|e| self.t_err(e))?;
         let avg = pano.mean(0).map_err(|e| self.t_err(e))?;
-        self.gmap.update_node_embed(cur, avg, true).map_err(|e| self.t_err(e))?;
+        self.gmap
+            .update_node_embed(cur, avg, true)
+            .map_err(|e| self.t_err(e))?;
         for (j, c) in local.cands.iter().enumerate() {
             if !self.gmap.visited(c.viewpoint) {
                 let e = pano.i(j).map_err(|e| self.t_err(e))?;
-                self.gmap.update_node_embed(c.viewpoint, e, false).map_err(|e| self.t_err(e))?;
+                self.gmap
+                    .update_node_embed(c.viewpoint, e, false)
+                    .map_err(|e| self.t_err(e))?;
             }
         }
 
@@ -48,7 +61,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let grid = self.grid_item(&obs)?;
         let half = self.extent.half_len([self.pos(cur)[0], self.pos(cur)[1]]);
         let gpos: Vec<f32> = env::gridmap_pos_fts(half).into_iter().flatten().collect();
-        let gridmap_pos_fts = Tensor::from_vec(gpos, (1, GRID_CELLS, 5), &dev).map_err(|e| self.t_err(e))?;
+        let gridmap_pos_fts =
+            Tensor::from_vec(gpos, (1, GRID_CELLS, 5), &dev).map_err(|e| self.t_err(e))?;
 
         // Graph nodes: [STOP] + visited + unvisited.
         let (visited, unvisited) = self.gmap.split_nodes();
@@ -60,16 +74,30 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         for &v in &nodes {
             embeds.push(self.gmap.node_embed(v).map_err(|e| self.t_err(e))?);
         }
-        let gmap_img_embeds = Tensor::stack(&embeds, 0).and_then(|x| x.unsqueeze(0)).map_err(|e| self.t_err(e))?;
+        let gmap_img_embeds = Tensor::stack(&embeds, 0)
+            .and_then(|x| x.unsqueeze(0))
+            .map_err(|e| self.t_err(e))?;
         let max_step = cfg.max_action_steps as i64 - 1;
-        let step_ids: Vec<i64> = std::iter::once(0).chain(nodes.iter().map(|v| self.gmap.step_ids.get(v).copied().unwrap_or(0) as i64)).map(|s| s.min(max_step)).collect();
+        let step_ids: Vec<i64> = std::iter::once(0)
+            .chain(
+                nodes
+                    .iter()
+                    .map(|v| self.gmap.step_ids.get(v).copied().unwrap_or(0) as i64),
+            )
+            .map(|s| s.min(max_step))
+            .collect();
         let mut pos_fts = vec![0f32; 7];
         for &v in &nodes {
             pos_fts.extend_from_slice(&self.node_pos_feature(v));
         }
-        let visited_mask: Vec<u8> = std::iter::once(0).chain(visited.iter().map(|_| 1)).chain(unvisited.iter().map(|_| 0)).collect();
+        let visited_mask: Vec<u8> = std::iter::once(0)
+            .chain(visited.iter().map(|_| 1))
+            .chain(unvisited.iter().map(|_| 0))
+            .collect();
         let vp_str = |v: &usize| Some(self.scan.viewpoint(*v).id.clone());
-        let gmap_vpids: Vec<Option<String>> = std::iter::once(None).chain(nodes.iter().map(vp_str)).collect();
+        let gmap_vpids: Vec<Option<String>> = std::iter::once(None)
+            .chain(nodes.iter().map(vp_str))
+            .collect();
 
         // Local (viewpoint) tokens: [STOP] + panorama tokens.
         let m = 1 + pano_inputs.nav_types.dim(1).map_err(|e| self.t_err(e))?;
@@ -84,14 +112,26 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             let r = j + 1;
             vp_pos[r * 14 + 7..r * 14 + 14].copy_from_slice(&self.node_pos_feature(c.viewpoint));
         }
-        let nav_types: Vec<i64> = pano_inputs.nav_types.i(0).and_then(|x| x.to_vec1::<i64>()).map_err(|e| self.t_err(e))?;
-        let vp_nav: Vec<u8> = std::iter::once(1).chain(nav_types.iter().map(|&k| (k == 1) as u8)).collect();
-        let vp_obj: Vec<u8> = std::iter::once(0).chain(nav_types.iter().map(|&k| (k == 2) as u8)).collect();
+        let nav_types: Vec<i64> = pano_inputs
+            .nav_types
+            .i(0)
+            .and_then(|x| x.to_vec1::<i64>())
+            .map_err(|e| self.t_err(e))?;
+        let vp_nav: Vec<u8> = std::iter::once(1)
+            .chain(nav_types.iter().map(|&k| (k == 1) as u8))
+            .collect();
+        let vp_obj: Vec<u8> = std::iter::once(0)
+            .chain(nav_types.iter().map(|&k| (k == 2) as u8))
+            .collect();
         // The name-match term of `og_text_match` models: 0 at [STOP] and the views.
         let vp_obj_text_match = match (&pano_inputs.obj_img_fts, cfg.og_text_match) {
             (Some(objs), true) => {
-                let matched = nav.model.object_text_match(&self.text.ctx, objs).map_err(|e| self.m_err(e))?;
-                let pad = Tensor::zeros((1, 1 + local.view_len), DType::F32, &dev).map_err(|e| self.t_err(e))?;
+                let matched = nav
+                    .model
+                    .object_text_match(&self.text.ctx, objs)
+                    .map_err(|e| self.m_err(e))?;
+                let pad = Tensor::zeros((1, 1 + local.view_len), DType::F32, &dev)
+                    .map_err(|e| self.t_err(e))?;
                 Some(Tensor::cat(&[&pad, &matched], 1).map_err(|e| self.t_err(e))?)
             }
             _ => None,
@@ -118,7 +158,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 vp_pos_fts: tf(vp_pos, (1, m, 14))?,
                 vp_masks: Tensor::ones((1, m), DType::U8, &dev)?,
                 vp_nav_masks: tu(vp_nav)?,
-                vp_obj_masks: if cfg.obj_feat_size > 0 { Some(tu(vp_obj)?) } else { None },
+                vp_obj_masks: if cfg.obj_feat_size > 0 {
+                    Some(tu(vp_obj)?)
+                } else {
+                    None
+                },
                 vp_obj_text_match,
                 vp_cand_vpids: vec![vp_cand_vpids],
                 grid: vec![grid],
@@ -126,17 +170,30 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             })
         })()
         .map_err(|e| self.t_err(e))?;
-        let out = nav.model.forward_navigation(&self.text.ctx, &inputs).map_err(|e| self.m_err(e))?;
-        let logits: Vec<f32> = out.fused_logits.i(0).and_then(|x| x.to_vec1::<f32>()).map_err(|e| self.t_err(e))?;
+        let out = nav
+            .model
+            .forward_navigation(&self.text.ctx, &inputs)
+            .map_err(|e| self.m_err(e))?;
+        let logits: Vec<f32> = out
+            .fused_logits
+            .i(0)
+            .and_then(|x| x.to_vec1::<f32>())
+            .map_err(|e| self.t_err(e))?;
         let (probs, selectable) = dart::masked_softmax(&logits);
 
         // REVERIE grounding: the best object token at this node.
         let og = match (&out.obj_logits, local.obj_ids.is_empty()) {
             (Some(ol), false) => {
-                let ol: Vec<f32> = ol.i(0).and_then(|x| x.to_vec1::<f32>()).map_err(|e| self.t_err(e))?;
+                let ol: Vec<f32> = ol
+                    .i(0)
+                    .and_then(|x| x.to_vec1::<f32>())
+                    .map_err(|e| self.t_err(e))?;
                 let first = 1 + local.view_len;
                 let scores = &ol[first..first + local.obj_ids.len()];
-                let best = scores.iter().enumerate().fold(0, |b, (k, &s)| if s > scores[b] { k } else { b });
+                let best = scores
+                    .iter()
+                    .enumerate()
+                    .fold(0, |b, (k, &s)| if s > scores[b] { k } else { b });
                 Some(local.obj_ids[best].clone())
             }
             _ => None,
@@ -160,16 +217,32 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 };
                 let a = policy.choose(&view)?;
                 if a >= probs.len() || (a > 0 && !selectable[a]) {
-                    return Err(NavError::Input { instr_id: self.ep.instr_id.clone(), msg: format!("policy chose {a}, not a selectable node") });
+                    return Err(NavError::Input {
+                        instr_id: self.ep.instr_id.clone(),
+                        msg: format!("policy chose {a}, not a selectable node"),
+                    });
                 }
                 a
             }
             None => {
-                let candidates: Vec<Option<usize>> = std::iter::once(None).chain(nodes.iter().map(|&v| Some(v))).collect();
+                let candidates: Vec<Option<usize>> = std::iter::once(None)
+                    .chain(nodes.iter().map(|&v| Some(v)))
+                    .collect();
                 let outcome = self
                     .anti_loop
-                    .apply(&probs, &selectable, &candidates, &self.gmap.graph, &cur, &self.loop_state, t)
-                    .map_err(|source| NavError::Dart { instr_id: self.ep.instr_id.clone(), source })?;
+                    .apply(
+                        &probs,
+                        &selectable,
+                        &candidates,
+                        &self.gmap.graph,
+                        &cur,
+                        &self.loop_state,
+                        t,
+                    )
+                    .map_err(|source| NavError::Dart {
+                        instr_id: self.ep.instr_id.clone(),
+                        source,
+                    })?;
                 self.counters.record(&outcome);
                 outcome.action
             }
@@ -187,13 +260,28 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
 
     fn check_obs(&self, obs: &Observation) -> Result<(), NavError> {
         let want = self.nav.model.config().image_feat_size;
-        let bad = |msg: String| Err(NavError::Input { instr_id: self.ep.instr_id.clone(), msg });
+        let bad = |msg: String| {
+            Err(NavError::Input {
+                instr_id: self.ep.instr_id.clone(),
+                msg,
+            })
+        };
         if obs.view_dim != want || obs.views.len() != 36 * want {
-            return bad(format!("view features are {}×{} but the model takes 36×{want}", obs.views.len() / obs.view_dim.max(1), obs.view_dim));
+            return bad(format!(
+                "view features are {}×{} but the model takes 36×{want}",
+                obs.views.len() / obs.view_dim.max(1),
+                obs.view_dim
+            ));
         }
         let g = self.nav.model.config().grid_feat_size;
-        if obs.patches.dim != g || obs.patches.feats.len() != obs.patches.len() * g || obs.patches.valid.len() != obs.patches.len() {
-            return bad(format!("grid patches have width {} (model: {g}) or inconsistent lengths", obs.patches.dim));
+        if obs.patches.dim != g
+            || obs.patches.feats.len() != obs.patches.len() * g
+            || obs.patches.valid.len() != obs.patches.len()
+        {
+            return bad(format!(
+                "grid patches have width {} (model: {g}) or inconsistent lengths",
+                obs.patches.dim
+            ));
         }
         Ok(())
     }
@@ -201,11 +289,24 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     /// The 7-d position feature of graph node `v` seen from the agent.
     fn node_pos_feature(&self, v: usize) -> [f32; 7] {
         let cur = self.cur;
-        let rel = env::rel_pos(self.gmap.position(cur), self.gmap.position(v), self.heading, self.elevation);
-        env::pos_feature(rel, self.gmap.distance(cur, v), self.gmap.path(cur, v).len())
+        let rel = env::rel_pos(
+            self.gmap.position(cur),
+            self.gmap.position(v),
+            self.heading,
+            self.elevation,
+        );
+        env::pos_feature(
+            rel,
+            self.gmap.distance(cur, v),
+            self.gmap.path(cur, v).len(),
+        )
     }
 
-    fn panorama_inputs(&self, obs: &Observation, cands: Vec<vln_scans::Candidate>) -> Result<(Local, PanoramaInputs), NavError> {
+    fn panorama_inputs(
+        &self,
+        obs: &Observation,
+        cands: Vec<vln_scans::Candidate>,
+    ) -> Result<(Local, PanoramaInputs), NavError> {
         let cfg = self.nav.model.config();
         let dev = self.nav.device();
         let (dv, na) = (obs.view_dim, cfg.angle_feat_size);
@@ -235,7 +336,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             let objs = obs.objects.clone().unwrap_or_default();
             let no = objs.len();
             if no > 0 && objs.dim != cfg.obj_feat_size {
-                return Err(NavError::Input { instr_id: self.ep.instr_id.clone(), msg: format!("object features have width {} (model: {})", objs.dim, cfg.obj_feat_size) });
+                return Err(NavError::Input {
+                    instr_id: self.ep.instr_id.clone(),
+                    msg: format!(
+                        "object features have width {} (model: {})",
+                        objs.dim, cfg.obj_feat_size
+                    ),
+                });
             }
             for k in 0..no {
                 let [oh, oe] = objs.directions[k];
@@ -245,7 +352,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 types.push(2);
             }
             obj_ids = objs.ids.clone();
-            let t = if no > 0 { Tensor::from_vec(objs.feats, (1, no, cfg.obj_feat_size), dev) } else { Tensor::zeros((1, 0, cfg.obj_feat_size), DType::F32, dev) };
+            let t = if no > 0 {
+                Tensor::from_vec(objs.feats, (1, no, cfg.obj_feat_size), dev)
+            } else {
+                Tensor::zeros((1, 0, cfg.obj_feat_size), DType::F32, dev)
+            };
             obj_img = Some(t.map_err(|e| self.t_err(e))?);
         }
         let l = types.len();
@@ -261,7 +372,14 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             })
         })()
         .map_err(|e| self.t_err(e))?;
-        Ok((Local { cands, view_len, obj_ids }, inputs))
+        Ok((
+            Local {
+                cands,
+                view_len,
+                obj_ids,
+            },
+            inputs,
+        ))
     }
 
     /// Writes the observation's patches into the slot memory and returns this step's grid input,
@@ -270,7 +388,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let p = &obs.patches;
         self.memory
             .observe(&p.feats, &p.xy, &p.valid)
-            .map_err(|source| NavError::Dart { instr_id: self.ep.instr_id.clone(), source })?;
+            .map_err(|source| NavError::Dart {
+                instr_id: self.ep.instr_id.clone(),
+                source,
+            })?;
         if self.nav.cfg.dart.write_update {
             // Update mode: the extent is over the (moving) slot positions.
             self.extent = Extent::default();
@@ -286,7 +407,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let dev = self.nav.device().clone();
         let mut cache = match self.patches.take() {
             Some(c) => c,
-            None => GridPatches::empty(self.nav.model.config().hidden_size, &dev).map_err(|e| self.m_err(e))?,
+            None => GridPatches::empty(self.nav.model.config().hidden_size, &dev)
+                .map_err(|e| self.m_err(e))?,
         };
         let g = self.memory.dim();
         let rows = |idx: &mut dyn Iterator<Item = usize>| -> Vec<f32> {
@@ -300,11 +422,16 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let new = rows(&mut delta.new.clone());
         let project = |v: Vec<f32>, n: usize| -> Result<GridPatches, NavError> {
             let t = Tensor::from_vec(v, (n, g), &dev).map_err(|e| self.t_err(e))?;
-            self.nav.model.project_grid_patches(&self.text.ctx, 0, &t).map_err(|e| self.m_err(e))
+            self.nav
+                .model
+                .project_grid_patches(&self.text.ctx, 0, &t)
+                .map_err(|e| self.m_err(e))
         };
         if !delta.changed.is_empty() {
             let upd = project(changed, delta.changed.len())?;
-            cache.replace_rows(&delta.changed, &upd).map_err(|e| self.m_err(e))?;
+            cache
+                .replace_rows(&delta.changed, &upd)
+                .map_err(|e| self.m_err(e))?;
         }
         if !delta.new.is_empty() {
             let add = project(new, delta.new.len())?;
@@ -312,9 +439,23 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         }
         let pos = self.pos(self.cur);
         let half = self.extent.half_len([pos[0], pos[1]]);
-        let cell_ids = env::grid_cells(self.memory.positions(), self.memory.valid(), [pos[0], pos[1]], self.heading, half);
-        let memory_weights = if self.nav.cfg.dart.read_decay { Some(self.memory.decay_weights()) } else { None };
+        let cell_ids = env::grid_cells(
+            self.memory.positions(),
+            self.memory.valid(),
+            [pos[0], pos[1]],
+            self.heading,
+            half,
+        );
+        let memory_weights = if self.nav.cfg.dart.read_decay {
+            Some(self.memory.decay_weights())
+        } else {
+            None
+        };
         self.patches = Some(cache.clone());
-        Ok(GridItem { features: GridFeatures::Projected(cache), cell_ids, memory_weights })
+        Ok(GridItem {
+            features: GridFeatures::Projected(cache),
+            cell_ids,
+            memory_weights,
+        })
     }
 }

@@ -1,10 +1,10 @@
 //! A tiny random GridMM navigates real scan graphs with synthetic features: every DART
 //! variant must produce trajectories that the standard scorer accepts.
 
-use std::sync::Arc;
 use candle_core::Device;
 use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
+use std::sync::Arc;
 use vln_data::{DataDir, Task};
 use vln_metrics::{score, ScoreOptions, Trajectory};
 use vln_nav::{NavConfig, Navigator};
@@ -24,33 +24,75 @@ fn tiny_config(obj: bool) -> GridMMConfig {
 }
 
 fn run_task(task: Task, n: usize) {
-    let data = DataDir::locate(None).expect("benchmark data (../shared/data or DART_VLN_DATA) is required");
-    let enc = vln_data::locate_text_encoder(None).expect("text encoder (../shared/models/minilm-l6) is required");
+    let data = DataDir::locate(None)
+        .expect("benchmark data (../shared/data or DART_VLN_DATA) is required");
+    let enc = vln_data::locate_text_encoder(None)
+        .expect("text encoder (../shared/models/minilm-l6) is required");
     let tok = InstructionTokenizer::from_file(&enc.join("tokenizer.json")).unwrap();
-    let episodes: Vec<_> = vln_tasks::load_split(&data, task, "val_unseen").unwrap().into_iter().step_by(97).take(n).collect();
+    let episodes: Vec<_> = vln_tasks::load_split(&data, task, "val_unseen")
+        .unwrap()
+        .into_iter()
+        .step_by(97)
+        .take(n)
+        .collect();
     let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
     let cfg = tiny_config(task == Task::Reverie);
     // Seeded weights: the same random model on every run.
     let model = gridmm::bench::seeded_model(&cfg, &Device::Cpu, 5).unwrap();
-    let obs = SyntheticObservations { scans: scans.clone(), view_dim: cfg.image_feat_size, grid_dim: cfg.grid_feat_size, obj_dim: (task == Task::Reverie).then_some(16), seed: 3 };
+    let obs = SyntheticObservations {
+        scans: scans.clone(),
+        view_dim: cfg.image_feat_size,
+        grid_dim: cfg.grid_feat_size,
+        obj_dim: (task == Task::Reverie).then_some(16),
+        seed: 3,
+    };
     let mut baseline_paths = None;
     let mut moved = 0.0;
     for v in Variant::ALL {
-        let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, text_features: None, cfg: NavConfig { dart: DartConfig::for_variant(v), ..NavConfig::default() } };
+        let nav = Navigator {
+            model: &model,
+            scans: &scans,
+            observations: &obs,
+            tokenizer: &tok,
+            text_features: None,
+            cfg: NavConfig {
+                dart: DartConfig::for_variant(v),
+                ..NavConfig::default()
+            },
+        };
         let mut trajs = Vec::new();
         for ep in &episodes {
             let text = nav.encode_text(ep).unwrap();
             let r = nav.run(ep, &text).unwrap_or_else(|e| panic!("{v}: {e}"));
-            assert!(r.decisions >= 1 && r.decisions <= 15, "{v}: {} decisions", r.decisions);
+            assert!(
+                r.decisions >= 1 && r.decisions <= 15,
+                "{v}: {} decisions",
+                r.decisions
+            );
             assert_eq!(r.path[0], ep.start());
             assert_eq!(r.headings.len(), r.path.len());
             if task == Task::Reverie {
                 // The grounded object, when given, is one the agent saw.
-                assert!(r.pred_obj_id.is_none() || r.pred_obj_id.as_deref().is_some_and(|s| !s.is_empty()));
+                assert!(
+                    r.pred_obj_id.is_none()
+                        || r.pred_obj_id.as_deref().is_some_and(|s| !s.is_empty())
+                );
             }
-            trajs.push(Trajectory { instr_id: r.instr_id, path: r.path, pred_obj_id: r.pred_obj_id });
+            trajs.push(Trajectory {
+                instr_id: r.instr_id,
+                path: r.path,
+                pred_obj_id: r.pred_obj_id,
+            });
         }
-        let ev = score(task, &episodes, &trajs, &scans, "tiny", &ScoreOptions::default()).unwrap_or_else(|e| panic!("{v}: {e}"));
+        let ev = score(
+            task,
+            &episodes,
+            &trajs,
+            &scans,
+            "tiny",
+            &ScoreOptions::default(),
+        )
+        .unwrap_or_else(|e| panic!("{v}: {e}"));
         assert_eq!(ev.summary.episodes, episodes.len());
         moved += ev.summary.steps;
         if v == Variant::Baseline {
@@ -59,8 +101,18 @@ fn run_task(task: Task, n: usize) {
     }
     assert!(moved > 0.0, "no variant ever moved the agent");
     // Re-running the baseline gives the same trajectories (no hidden state across runs).
-    let nav = Navigator { model: &model, scans: &scans, observations: &obs, tokenizer: &tok, text_features: None, cfg: NavConfig::default() };
-    let again: Vec<_> = episodes.iter().map(|ep| nav.run(ep, &nav.encode_text(ep).unwrap()).unwrap().path).collect();
+    let nav = Navigator {
+        model: &model,
+        scans: &scans,
+        observations: &obs,
+        tokenizer: &tok,
+        text_features: None,
+        cfg: NavConfig::default(),
+    };
+    let again: Vec<_> = episodes
+        .iter()
+        .map(|ep| nav.run(ep, &nav.encode_text(ep).unwrap()).unwrap().path)
+        .collect();
     assert_eq!(Some(again), baseline_paths);
 }
 

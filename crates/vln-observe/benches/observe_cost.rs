@@ -15,7 +15,6 @@ fn main() {
     observe_cost_parts();
 }
 
-
 fn observe_cost() {
     fn sp(n: usize) -> Vec<(&'static str, &'static str, [f64; 3])> {
         (0..n)
@@ -25,9 +24,19 @@ fn observe_cost() {
             })
             .collect()
     }
-    for (label, chunked, extra) in [("contiguous", false, 0), ("contiguous", false, 10_000), ("chunked+gzip", true, 0)] {
+    for (label, chunked, extra) in [
+        ("contiguous", false, 0),
+        ("contiguous", false, 10_000),
+        ("chunked+gzip", true, 0),
+    ] {
         let n = 200;
-        let spec = Spec { vps: sp(n), objects: Some(vec![Some(20); n]), chunked, extra_keys: extra, ..Spec::new() };
+        let spec = Spec {
+            vps: sp(n),
+            objects: Some(vec![Some(20); n]),
+            chunked,
+            extra_keys: extra,
+            ..Spec::new()
+        };
         let t = std::time::Instant::now();
         let (dir, _) = setup(&spec);
         let write_s = t.elapsed().as_secs_f64();
@@ -35,7 +44,13 @@ fn observe_cost() {
         let src = open(dir.path(), with_objects());
         let open_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = std::time::Instant::now();
-        let indexed = open(dir.path(), UpstreamOptions { index_on_open: true, ..with_objects() });
+        let indexed = open(
+            dir.path(),
+            UpstreamOptions {
+                index_on_open: true,
+                ..with_objects()
+            },
+        );
         let index_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = std::time::Instant::now();
         for &(scan, vp, _) in &spec.vps {
@@ -72,9 +87,20 @@ fn observe_cost() {
 
 fn observe_cost_parts() {
     let n = 50;
-    let vps: Vec<(&'static str, &'static str, [f64; 3])> =
-        (0..n).map(|i| ("S", &*Box::leak(format!("{i:032x}").into_boxed_str()), [0.0, 0.0, 0.0])).collect();
-    let spec = Spec { vps, objects: Some(vec![Some(20); n]), ..Spec::new() };
+    let vps: Vec<(&'static str, &'static str, [f64; 3])> = (0..n)
+        .map(|i| {
+            (
+                "S",
+                &*Box::leak(format!("{i:032x}").into_boxed_str()),
+                [0.0, 0.0, 0.0],
+            )
+        })
+        .collect();
+    let spec = Spec {
+        vps,
+        objects: Some(vec![Some(20); n]),
+        ..Spec::new()
+    };
     let (dir, _) = setup(&spec);
     let src = open(dir.path(), with_objects());
     for &(s, v, _) in &spec.vps {
@@ -87,7 +113,10 @@ fn observe_cost_parts() {
                 f(&key(s, v));
             }
         }
-        println!("{name}: {:.3} ms", t.elapsed().as_secs_f64() * 1e3 / (5 * n) as f64);
+        println!(
+            "{name}: {:.3} ms",
+            t.elapsed().as_secs_f64() * 1e3 / (5 * n) as f64
+        );
     };
     time("views", &|k| drop(src.view_features(k).unwrap()));
     time("grid", &|k| drop(src.grid_features(k).unwrap()));

@@ -139,29 +139,55 @@ pub struct UpstreamFeatures {
 
 impl std::fmt::Debug for UpstreamFeatures {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("UpstreamFeatures").field("opts", &self.opts).finish_non_exhaustive()
+        f.debug_struct("UpstreamFeatures")
+            .field("opts", &self.opts)
+            .finish_non_exhaustive()
     }
 }
 
 fn shape_err(path: &Path, key: &str, expected: impl Into<String>, got: &[usize]) -> ObserveError {
-    ObserveError::Shape { path: path.to_path_buf(), key: key.to_string(), expected: expected.into(), got: got.to_vec() }
+    ObserveError::Shape {
+        path: path.to_path_buf(),
+        key: key.to_string(),
+        expected: expected.into(),
+        got: got.to_vec(),
+    }
 }
 
 fn invalid(path: &Path, key: &str, msg: impl Into<String>) -> ObserveError {
-    ObserveError::Invalid { path: path.to_path_buf(), key: key.to_string(), msg: msg.into() }
+    ObserveError::Invalid {
+        path: path.to_path_buf(),
+        key: key.to_string(),
+        msg: msg.into(),
+    }
 }
 
 fn need_float(file: &H5File, key: &str, e: &Entry) -> Result<(), ObserveError> {
     if e.ty.elem.is_float() {
         Ok(())
     } else {
-        Err(invalid(&file.path, key, format!("expected float16/float32/float64 features, got {}", e.ty.elem.name())))
+        Err(invalid(
+            &file.path,
+            key,
+            format!(
+                "expected float16/float32/float64 features, got {}",
+                e.ty.elem.name()
+            ),
+        ))
     }
 }
 
 /// Appends `rows` rows of the first `keep` of `row_elems` floats each (after skipping `skip`
 /// leading elements of every row) from `buf` to `out`.
-fn gather_floats(e: &Entry, buf: &[u8], rows: usize, row_elems: usize, skip: usize, keep: usize, out: &mut Vec<f32>) {
+fn gather_floats(
+    e: &Entry,
+    buf: &[u8],
+    rows: usize,
+    row_elems: usize,
+    skip: usize,
+    keep: usize,
+    out: &mut Vec<f32>,
+) {
     let sz = e.ty.size;
     if keep == row_elems {
         decode_floats(&buf[skip * sz..(skip + rows * row_elems) * sz], e.ty, out);
@@ -178,7 +204,9 @@ fn gather_floats(e: &Entry, buf: &[u8], rows: usize, row_elems: usize, skip: usi
 fn first_non_finite(v: &[f32]) -> Option<usize> {
     // Exponent all ones = Inf or NaN. Branch-free per block so the scan vectorises.
     let bad = |x: &f32| (x.to_bits() & 0x7f80_0000) == 0x7f80_0000;
-    if v.chunks(256).all(|c| !c.iter().fold(false, |acc, x| acc | bad(x))) {
+    if v.chunks(256)
+        .all(|c| !c.iter().fold(false, |acc, x| acc | bad(x)))
+    {
         None
     } else {
         v.iter().position(bad)
@@ -191,7 +219,11 @@ fn first_non_finite(v: &[f32]) -> Option<usize> {
 /// column `9 + 18c` of horizon view `v` (absolute view `12 + v`, heading `v·30°`, clockwise from
 /// +y). Returns world xy and validity (depth > 0) per patch.
 pub fn project_patches(depth: &[u16], origin: [f64; 2]) -> (Vec<[f32; 2]>, Vec<bool>) {
-    assert_eq!(depth.len(), PATCHES, "project_patches takes 12 × 49 depth samples");
+    assert_eq!(
+        depth.len(),
+        PATCHES,
+        "project_patches takes 12 × 49 depth samples"
+    );
     let tan30 = (30f64).to_radians().tan();
     let mut xy = Vec::with_capacity(PATCHES);
     let mut valid = Vec::with_capacity(PATCHES);
@@ -221,7 +253,10 @@ impl UpstreamFeatures {
     /// `viewpoint_info.json` nor a connectivity graph (`opts.scans`) to place viewpoints.
     pub fn open(dir: &Path, opts: UpstreamOptions) -> Result<UpstreamFeatures, ObserveError> {
         if opts.view_dim == 0 || opts.grid_dim == 0 || opts.obj_dim == 0 {
-            return Err(ObserveError::Io { path: dir.to_path_buf(), msg: "feature widths must be positive".into() });
+            return Err(ObserveError::Io {
+                path: dir.to_path_buf(),
+                msg: "feature widths must be positive".into(),
+            });
         }
         let views = H5File::open(&dir.join(&opts.view_file), false)?;
         let grid = H5File::open(&dir.join(&opts.grid_file), false)?;
@@ -241,7 +276,14 @@ impl UpstreamFeatures {
         } else {
             None
         };
-        let src = UpstreamFeatures { views, grid, depth, objects, info, opts };
+        let src = UpstreamFeatures {
+            views,
+            grid,
+            depth,
+            objects,
+            info,
+            opts,
+        };
         if src.opts.index_on_open {
             src.index_all()?;
         }
@@ -265,9 +307,17 @@ impl UpstreamFeatures {
     }
 
     fn read_info(path: &Path) -> Result<HashMap<String, [f64; 3]>, ObserveError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ObserveError::Io { path: path.to_path_buf(), msg: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ObserveError::Io {
+            path: path.to_path_buf(),
+            msg: e.to_string(),
+        })?;
         let raw: HashMap<String, InfoPos> = serde_json::from_str(&text).map_err(|e| {
-            ObserveError::Scan(ScanError::Json { path: path.to_path_buf(), line: e.line(), column: e.column(), msg: e.to_string() })
+            ObserveError::Scan(ScanError::Json {
+                path: path.to_path_buf(),
+                line: e.line(),
+                column: e.column(),
+                msg: e.to_string(),
+            })
         })?;
         Ok(raw.into_iter().map(|(k, p)| (k, [p.x, p.y, p.z])).collect())
     }
@@ -291,7 +341,10 @@ impl UpstreamFeatures {
                 let p = s.viewpoint(s.index_of(vp)?).pos;
                 Ok([p.x, p.y, p.z])
             }
-            None => Err(ObserveError::Scan(ScanError::UnknownViewpoint { scan: scan.to_string(), viewpoint: vp.to_string() })),
+            None => Err(ObserveError::Scan(ScanError::UnknownViewpoint {
+                scan: scan.to_string(),
+                viewpoint: vp.to_string(),
+            })),
         }
     }
 
@@ -305,9 +358,20 @@ impl UpstreamFeatures {
         }
         need_float(f, key, &e)?;
         let mut out = Vec::with_capacity(NUM_VIEWS * dim);
-        f.with_rows(key, &e, 0..NUM_VIEWS, |buf| gather_floats(&e, buf, NUM_VIEWS, e.shape[1], 0, dim, &mut out))?;
+        f.with_rows(key, &e, 0..NUM_VIEWS, |buf| {
+            gather_floats(&e, buf, NUM_VIEWS, e.shape[1], 0, dim, &mut out)
+        })?;
         if let Some(i) = first_non_finite(&out) {
-            return Err(invalid(&f.path, key, format!("non-finite feature value {} at view {}, column {}", out[i], i / dim, i % dim)));
+            return Err(invalid(
+                &f.path,
+                key,
+                format!(
+                    "non-finite feature value {} at view {}, column {}",
+                    out[i],
+                    i / dim,
+                    i % dim
+                ),
+            ));
         }
         Ok(out)
     }
@@ -317,8 +381,17 @@ impl UpstreamFeatures {
         let f = &self.grid;
         let e = f.entry(key)?;
         let dim = self.opts.grid_dim;
-        if e.shape.len() != 3 || e.shape[0] != GRID_VIEWS || e.shape[1] < GRID_TOKENS || e.shape[2] < dim {
-            return Err(shape_err(&f.path, key, format!("(12, >=50, >={dim})"), &e.shape));
+        if e.shape.len() != 3
+            || e.shape[0] != GRID_VIEWS
+            || e.shape[1] < GRID_TOKENS
+            || e.shape[2] < dim
+        {
+            return Err(shape_err(
+                &f.path,
+                key,
+                format!("(12, >=50, >={dim})"),
+                &e.shape,
+            ));
         }
         need_float(f, key, &e)?;
         let (tokens, width) = (e.shape[1], e.shape[2]);
@@ -335,7 +408,12 @@ impl UpstreamFeatures {
             return Err(invalid(
                 &f.path,
                 key,
-                format!("non-finite feature value {} at view {}, patch {}, column {j}", out[i], p / PATCHES_PER_VIEW, p % PATCHES_PER_VIEW),
+                format!(
+                    "non-finite feature value {} at view {}, patch {}, column {j}",
+                    out[i],
+                    p / PATCHES_PER_VIEW,
+                    p % PATCHES_PER_VIEW
+                ),
             ));
         }
         Ok(out)
@@ -349,18 +427,35 @@ impl UpstreamFeatures {
         let px = DEPTH_SIDE * DEPTH_SIDE;
         let layout_ok = match s.as_slice() {
             [n, p] => *p == px && (*n == NUM_VIEWS || *n == GRID_VIEWS),
-            [n, h, w] => *h == DEPTH_SIDE && *w == DEPTH_SIDE && (*n == NUM_VIEWS || *n == GRID_VIEWS),
-            [n, h, w, 1] => *h == DEPTH_SIDE && *w == DEPTH_SIDE && (*n == NUM_VIEWS || *n == GRID_VIEWS),
+            [n, h, w] => {
+                *h == DEPTH_SIDE && *w == DEPTH_SIDE && (*n == NUM_VIEWS || *n == GRID_VIEWS)
+            }
+            [n, h, w, 1] => {
+                *h == DEPTH_SIDE && *w == DEPTH_SIDE && (*n == NUM_VIEWS || *n == GRID_VIEWS)
+            }
             _ => false,
         };
         if !layout_ok {
-            return Err(shape_err(&f.path, key, "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)", s));
+            return Err(shape_err(
+                &f.path,
+                key,
+                "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)",
+                s,
+            ));
         }
         if e.ty.elem != Elem::U16 {
-            return Err(invalid(&f.path, key, format!("expected uint16 depth, got {}", e.ty.elem.name())));
+            return Err(invalid(
+                &f.path,
+                key,
+                format!("expected uint16 depth, got {}", e.ty.elem.name()),
+            ));
         }
         // 36 views: the horizon row is views 12..24; 12 views: the file holds only that row.
-        let first = if s[0] == NUM_VIEWS { FIRST_GRID_VIEW } else { 0 };
+        let first = if s[0] == NUM_VIEWS {
+            FIRST_GRID_VIEW
+        } else {
+            0
+        };
         let mut out = Vec::with_capacity(PATCHES);
         f.with_rows(key, &e, first..first + GRID_VIEWS, |buf| {
             for v in 0..GRID_VIEWS {
@@ -377,60 +472,129 @@ impl UpstreamFeatures {
     /// REVERIE object candidates, `None` when no object file is configured. A viewpoint the
     /// file has no entry for has no objects (as upstream's `ObjectFeatureDB`).
     pub fn objects(&self, key: &str) -> Result<Option<Objects>, ObserveError> {
-        let Some(f) = &self.objects else { return Ok(None) };
+        let Some(f) = &self.objects else {
+            return Ok(None);
+        };
         let dim = self.opts.obj_dim;
         let Some(e) = f.find(key)? else {
-            return Ok(Some(Objects { dim, ..Objects::default() }));
+            return Ok(Some(Objects {
+                dim,
+                ..Objects::default()
+            }));
         };
         if e.shape.len() != 2 || e.shape[1] < dim {
-            return Err(shape_err(&f.path, key, format!("(n_obj, >={dim})"), &e.shape));
+            return Err(shape_err(
+                &f.path,
+                key,
+                format!("(n_obj, >={dim})"),
+                &e.shape,
+            ));
         }
         need_float(f, key, &e)?;
         let n_all = e.shape[0];
         let n = n_all.min(self.opts.max_objects);
         let mut feats = Vec::new();
         if n > 0 {
-            f.with_rows(key, &e, 0..n, |buf| gather_floats(&e, buf, n, e.shape[1], 0, dim, &mut feats))?;
+            f.with_rows(key, &e, 0..n, |buf| {
+                gather_floats(&e, buf, n, e.shape[1], 0, dim, &mut feats)
+            })?;
             if let Some(i) = first_non_finite(&feats) {
-                return Err(invalid(&f.path, key, format!("non-finite feature value {} at object {}, column {}", feats[i], i / dim, i % dim)));
+                return Err(invalid(
+                    &f.path,
+                    key,
+                    format!(
+                        "non-finite feature value {} at object {}, column {}",
+                        feats[i],
+                        i / dim,
+                        i % dim
+                    ),
+                ));
             }
         }
         let attrs = f.attrs(key, &e)?;
         let pairs = |name: &str| -> Result<Vec<[f32; 2]>, ObserveError> {
-            let a = attrs.get(name).ok_or_else(|| invalid(&f.path, key, format!("missing attribute {name:?}")))?;
-            let v = a
-                .to_f64s()
-                .ok_or_else(|| invalid(&f.path, key, format!("attribute {name:?} is {}, expected numbers", a.type_name())))?;
+            let a = attrs
+                .get(name)
+                .ok_or_else(|| invalid(&f.path, key, format!("missing attribute {name:?}")))?;
+            let v = a.to_f64s().ok_or_else(|| {
+                invalid(
+                    &f.path,
+                    key,
+                    format!("attribute {name:?} is {}, expected numbers", a.type_name()),
+                )
+            })?;
             if v.len() != 2 * n_all {
-                return Err(invalid(&f.path, key, format!("attribute {name:?} holds {} numbers, expected {n_all} × 2", v.len())));
+                return Err(invalid(
+                    &f.path,
+                    key,
+                    format!(
+                        "attribute {name:?} holds {} numbers, expected {n_all} × 2",
+                        v.len()
+                    ),
+                ));
             }
             if let Some(x) = v.iter().find(|x| !x.is_finite()) {
-                return Err(invalid(&f.path, key, format!("attribute {name:?} holds a non-finite value {x}")));
+                return Err(invalid(
+                    &f.path,
+                    key,
+                    format!("attribute {name:?} holds a non-finite value {x}"),
+                ));
             }
-            Ok(v.chunks_exact(2).take(n).map(|p| [p[0] as f32, p[1] as f32]).collect())
+            Ok(v.chunks_exact(2)
+                .take(n)
+                .map(|p| [p[0] as f32, p[1] as f32])
+                .collect())
         };
         let directions = pairs("directions")?;
         let sizes = pairs("sizes")?;
-        let ids_attr = attrs.get("obj_ids").ok_or_else(|| invalid(&f.path, key, "missing attribute \"obj_ids\""))?;
+        let ids_attr = attrs
+            .get("obj_ids")
+            .ok_or_else(|| invalid(&f.path, key, "missing attribute \"obj_ids\""))?;
         let ids: Vec<String> = if let Some(s) = ids_attr.as_strings() {
             s.to_vec()
         } else if let Some(v) = ids_attr.to_i64s() {
             v.iter().map(|x| x.to_string()).collect()
         } else {
-            return Err(invalid(&f.path, key, format!("attribute \"obj_ids\" is {}, expected strings or integers", ids_attr.type_name())));
+            return Err(invalid(
+                &f.path,
+                key,
+                format!(
+                    "attribute \"obj_ids\" is {}, expected strings or integers",
+                    ids_attr.type_name()
+                ),
+            ));
         };
         if ids.len() != n_all {
-            return Err(invalid(&f.path, key, format!("attribute \"obj_ids\" holds {} ids, expected {n_all}", ids.len())));
+            return Err(invalid(
+                &f.path,
+                key,
+                format!(
+                    "attribute \"obj_ids\" holds {} ids, expected {n_all}",
+                    ids.len()
+                ),
+            ));
         }
         let ids = ids.into_iter().take(n).collect();
-        Ok(Some(Objects { feats, dim, directions, sizes, ids }))
+        Ok(Some(Objects {
+            feats,
+            dim,
+            directions,
+            sizes,
+            ids,
+        }))
     }
 }
 
 impl ObservationSource for UpstreamFeatures {
     fn setting(&self) -> String {
-        let obj = if self.objects.is_some() { ", REVERIE objects" } else { "" };
-        format!("image features (upstream GridMM HDF5: ViT-B/16 views, CLIP ViT-B/32 grid, depth{obj})")
+        let obj = if self.objects.is_some() {
+            ", REVERIE objects"
+        } else {
+            ""
+        };
+        format!(
+            "image features (upstream GridMM HDF5: ViT-B/16 views, CLIP ViT-B/32 grid, depth{obj})"
+        )
     }
 
     fn view_dim(&self) -> usize {
@@ -456,7 +620,12 @@ impl ObservationSource for UpstreamFeatures {
         Ok(Observation {
             views,
             view_dim: self.opts.view_dim,
-            patches: Patches { feats, dim: self.opts.grid_dim, xy, valid },
+            patches: Patches {
+                feats,
+                dim: self.opts.grid_dim,
+                xy,
+                valid,
+            },
             objects,
         })
     }

@@ -23,9 +23,18 @@ pub enum ObserveError {
     #[error("{path}: no entry {key:?}")]
     MissingKey { path: PathBuf, key: String },
     #[error("{path}: {key}: expected shape {expected}, got {got:?}")]
-    Shape { path: PathBuf, key: String, expected: String, got: Vec<usize> },
+    Shape {
+        path: PathBuf,
+        key: String,
+        expected: String,
+        got: Vec<usize>,
+    },
     #[error("{path}: {key}: {msg}")]
-    Invalid { path: PathBuf, key: String, msg: String },
+    Invalid {
+        path: PathBuf,
+        key: String,
+        msg: String,
+    },
     #[error("{0}")]
     Scan(#[from] vln_scans::ScanError),
 }

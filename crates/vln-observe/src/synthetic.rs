@@ -71,9 +71,13 @@ impl ObservationSource for SyntheticObservations {
         let s = self.scans.get(scan)?;
         let pos = s.viewpoint(s.index_of(vp)?).pos;
         let mut rng = Rng(hash(self.seed, &[scan, vp]));
-        let views: Vec<f32> = (0..36 * self.view_dim).map(|_| rng.unit() * 2.0 - 1.0).collect();
+        let views: Vec<f32> = (0..36 * self.view_dim)
+            .map(|_| rng.unit() * 2.0 - 1.0)
+            .collect();
         let n = 12 * 49;
-        let feats: Vec<f32> = (0..n * self.grid_dim).map(|_| rng.unit() * 2.0 - 1.0).collect();
+        let feats: Vec<f32> = (0..n * self.grid_dim)
+            .map(|_| rng.unit() * 2.0 - 1.0)
+            .collect();
         let mut xy = Vec::with_capacity(n);
         let mut valid = Vec::with_capacity(n);
         for v in 0..12 {
@@ -92,12 +96,28 @@ impl ObservationSource for SyntheticObservations {
             Objects {
                 feats: (0..k * dim).map(|_| rng.unit() * 2.0 - 1.0).collect(),
                 dim,
-                directions: (0..k).map(|_| [rng.unit() * 6.28, rng.unit() - 0.5]).collect(),
-                sizes: (0..k).map(|_| [20.0 + 200.0 * rng.unit(), 20.0 + 200.0 * rng.unit()]).collect(),
-                ids: (0..k).map(|i| format!("{}", (rng.next_u64() % 50) as usize * 4 + i)).collect(),
+                directions: (0..k)
+                    .map(|_| [rng.unit() * 6.28, rng.unit() - 0.5])
+                    .collect(),
+                sizes: (0..k)
+                    .map(|_| [20.0 + 200.0 * rng.unit(), 20.0 + 200.0 * rng.unit()])
+                    .collect(),
+                ids: (0..k)
+                    .map(|i| format!("{}", (rng.next_u64() % 50) as usize * 4 + i))
+                    .collect(),
             }
         });
-        Ok(Observation { views, view_dim: self.view_dim, patches: Patches { feats, dim: self.grid_dim, xy, valid }, objects })
+        Ok(Observation {
+            views,
+            view_dim: self.view_dim,
+            patches: Patches {
+                feats,
+                dim: self.grid_dim,
+                xy,
+                valid,
+            },
+            objects,
+        })
     }
 }
 
@@ -107,16 +127,26 @@ mod tests {
 
     #[test]
     fn deterministic_and_order_free() {
-        let Some(data) = std::env::var_os("DART_VLN_DATA").map(std::path::PathBuf::from).or_else(|| {
-            let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
-            p.is_dir().then_some(p)
-        }) else {
+        let Some(data) = std::env::var_os("DART_VLN_DATA")
+            .map(std::path::PathBuf::from)
+            .or_else(|| {
+                let p =
+                    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+                p.is_dir().then_some(p)
+            })
+        else {
             panic!("benchmark data (../shared/data or DART_VLN_DATA) is required");
         };
         let scans = Arc::new(ScanSet::new(data.join("connectivity")));
         let s = scans.get("17DRP5sb8fy").unwrap();
         let (a, b) = (s.viewpoint(0).id.clone(), s.viewpoint(1).id.clone());
-        let src = SyntheticObservations { scans: scans.clone(), view_dim: 8, grid_dim: 4, obj_dim: Some(6), seed: 7 };
+        let src = SyntheticObservations {
+            scans: scans.clone(),
+            view_dim: 8,
+            grid_dim: 4,
+            obj_dim: Some(6),
+            seed: 7,
+        };
         let oa = src.observe("17DRP5sb8fy", &a).unwrap();
         let _ = src.observe("17DRP5sb8fy", &b).unwrap();
         assert_eq!(oa, src.observe("17DRP5sb8fy", &a).unwrap());

@@ -24,11 +24,21 @@ fn views_keep_the_first_768_columns() {
         assert_eq!(obs.view_dim, 768);
         assert_eq!(obs.views.len(), 36 * 768);
         for v in 0..36 {
-            assert_eq!(&obs.views[v * 768..(v + 1) * 768], &t[v * 1768..v * 1768 + 768], "{scan}_{vp} view {v}");
+            assert_eq!(
+                &obs.views[v * 768..(v + 1) * 768],
+                &t[v * 1768..v * 1768 + 768],
+                "{scan}_{vp} view {v}"
+            );
         }
     }
     // A configurable width.
-    let src = open(dir.path(), UpstreamOptions { view_dim: 16, ..UpstreamOptions::default() });
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            view_dim: 16,
+            ..UpstreamOptions::default()
+        },
+    );
     let obs = src.observe("scanA", "vp1").unwrap();
     let t = &truth.views["scanA_vp1"];
     assert_eq!(obs.views.len(), 36 * 16);
@@ -45,14 +55,21 @@ fn grid_drops_cls_and_orders_patches_view_major() {
     let t = &truth.grid["scanA_vp2"];
     let p = &obs.patches;
     assert_eq!((p.len(), p.dim, p.feats.len()), (588, 768, 588 * 768));
-    assert!(!p.feats.contains(&100.0), "a CLS token leaked into the patches");
+    assert!(
+        !p.feats.contains(&100.0),
+        "a CLS token leaked into the patches"
+    );
     for v in 0..12 {
         for r in 0..7 {
             for c in 0..7 {
                 let i = v * 49 + r * 7 + c;
                 let token = 1 + r * 7 + c;
                 let want = &t[(v * 50 + token) * 768..(v * 50 + token + 1) * 768];
-                assert_eq!(&p.feats[i * 768..(i + 1) * 768], want, "view {v} patch ({r},{c})");
+                assert_eq!(
+                    &p.feats[i * 768..(i + 1) * 768],
+                    want,
+                    "view {v} patch ({r},{c})"
+                );
             }
         }
     }
@@ -60,14 +77,27 @@ fn grid_drops_cls_and_orders_patches_view_major() {
 
 #[test]
 fn f32_grid_features_and_narrow_grid_dim() {
-    let spec = Spec { grid_f16: false, grid_width: 800, ..Spec::new() };
+    let spec = Spec {
+        grid_f16: false,
+        grid_width: 800,
+        ..Spec::new()
+    };
     let (dir, truth) = setup(&spec);
-    let src = open(dir.path(), UpstreamOptions { grid_dim: 768, ..UpstreamOptions::default() });
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            grid_dim: 768,
+            ..UpstreamOptions::default()
+        },
+    );
     let obs = src.observe("scanB", "vp0").unwrap();
     let t = &truth.grid["scanB_vp0"];
     // Patch (view 11, row 6, col 6) = token 49 of view 11.
     let i = 11 * 49 + 48;
-    assert_eq!(&obs.patches.feats[i * 768..(i + 1) * 768], &t[(11 * 50 + 49) * 800..(11 * 50 + 49) * 800 + 768]);
+    assert_eq!(
+        &obs.patches.feats[i * 768..(i + 1) * 768],
+        &t[(11 * 50 + 49) * 800..(11 * 50 + 49) * 800 + 768]
+    );
 }
 
 #[test]
@@ -83,7 +113,10 @@ fn patches_are_projected_with_depth() {
     for r in 0..7 {
         let (xy, ok) = at(3, r, 3);
         assert!(ok);
-        assert!(close(xy[0], x0 + 2.0) && close(xy[1], y0), "east centre r={r}: {xy:?}");
+        assert!(
+            close(xy[0], x0 + 2.0) && close(xy[1], y0),
+            "east centre r={r}: {xy:?}"
+        );
     }
     // View 12+0 faces north (+y).
     let (xy, _) = at(0, 0, 3);
@@ -101,7 +134,10 @@ fn patches_are_projected_with_depth() {
     assert!(close(xy[0], x0 + 2.0) && close(xy[1], y0 + lat), "{xy:?}");
     // View 12+1 (30°): centre at (2 sin 30°, 2 cos 30°).
     let (xy, _) = at(1, 5, 3);
-    assert!(close(xy[0], x0 + 1.0) && close(xy[1], y0 + 3f64.sqrt()), "{xy:?}");
+    assert!(
+        close(xy[0], x0 + 1.0) && close(xy[1], y0 + 3f64.sqrt()),
+        "{xy:?}"
+    );
 }
 
 #[test]
@@ -130,18 +166,27 @@ fn depth_by_row(w_abs: usize, row: usize, col: usize) -> u16 {
 
 #[test]
 fn depth_rows_and_columns_follow_the_spec() {
-    let spec = Spec { depth_fn: depth_by_row, ..Spec::new() };
+    let spec = Spec {
+        depth_fn: depth_by_row,
+        ..Spec::new()
+    };
     let (dir, _) = setup(&spec);
     let src = open(dir.path(), UpstreamOptions::default());
     let obs = src.observe("scanB", "vp0").unwrap();
     for r in 0..7 {
         let d = (4000.0 + 100.0 * (9 + 18 * r) as f64) / 4000.0;
         let xy = obs.patches.xy[r * 7 + 3]; // view 0 faces north, centre column
-        assert!(close(xy[0], 0.0) && close(xy[1], d), "patch row {r}: {xy:?}, want d = {d}");
+        assert!(
+            close(xy[0], 0.0) && close(xy[1], d),
+            "patch row {r}: {xy:?}, want d = {d}"
+        );
         // And the lateral offset of column 0 scales with the same row's depth.
         let xy = obs.patches.xy[r * 7];
         let lat = d * (-6.0 / 7.0) * (30f64).to_radians().tan();
-        assert!(close(xy[0], lat) && close(xy[1], d), "patch row {r} col 0: {xy:?}");
+        assert!(
+            close(xy[0], lat) && close(xy[1], d),
+            "patch row {r} col 0: {xy:?}"
+        );
     }
 }
 
@@ -149,7 +194,10 @@ fn depth_rows_and_columns_follow_the_spec() {
 fn both_depth_layouts_agree() {
     let mut got = Vec::new();
     for layout in [DepthLayout::V36x4, DepthLayout::V12x3, DepthLayout::V36Flat] {
-        let spec = Spec { depth: layout, ..Spec::new() };
+        let spec = Spec {
+            depth: layout,
+            ..Spec::new()
+        };
         let (dir, _) = setup(&spec);
         let src = open(dir.path(), UpstreamOptions::default());
         let obs = src.observe("scanA", "vp0").unwrap();
@@ -160,7 +208,10 @@ fn both_depth_layouts_agree() {
             let a = (v as f64 * 30.0).to_radians();
             let (xy, ok) = (p.xy[v * 49 + 3], p.valid[v * 49 + 3]);
             assert!(ok);
-            assert!(close(xy[0], 1.5 + 2.0 * a.sin()) && close(xy[1], -2.0 + 2.0 * a.cos()), "view {v}: {xy:?}");
+            assert!(
+                close(xy[0], 1.5 + 2.0 * a.sin()) && close(xy[1], -2.0 + 2.0 * a.cos()),
+                "view {v}: {xy:?}"
+            );
         }
         got.push((p.xy.clone(), p.valid.clone()));
     }
@@ -182,10 +233,16 @@ fn project_patches_by_hand() {
 #[test]
 fn chunked_gzip_files_read_the_same() {
     let (d1, _) = setup(&Spec::new());
-    let (d2, _) = setup(&Spec { chunked: true, ..Spec::new() });
+    let (d2, _) = setup(&Spec {
+        chunked: true,
+        ..Spec::new()
+    });
     let a = open(d1.path(), with_objects());
     let b = open(d2.path(), with_objects());
-    let lazy = UpstreamOptions { index_on_open: false, ..with_objects() };
+    let lazy = UpstreamOptions {
+        index_on_open: false,
+        ..with_objects()
+    };
     let (a_lazy, b_lazy) = (open(d1.path(), lazy.clone()), open(d2.path(), lazy));
     for &(scan, vp, _) in &Spec::new().vps {
         let want = a.observe(scan, vp).unwrap();
@@ -208,8 +265,15 @@ fn objects_and_their_attributes() {
     let (feats, dirs, sizes, ids) = &truth.objects["scanA_vp0"];
     assert_eq!((o.len(), o.dim, o.feats.len()), (20, 768, 20 * 768));
     for j in 0..20 {
-        assert_eq!(&o.feats[j * 768..(j + 1) * 768], &feats[j * 1768..j * 1768 + 768], "object {j}");
-        assert_eq!(o.directions[j], [dirs[2 * j] as f32, dirs[2 * j + 1] as f32]);
+        assert_eq!(
+            &o.feats[j * 768..(j + 1) * 768],
+            &feats[j * 1768..j * 1768 + 768],
+            "object {j}"
+        );
+        assert_eq!(
+            o.directions[j],
+            [dirs[2 * j] as f32, dirs[2 * j + 1] as f32]
+        );
         assert_eq!(o.sizes[j], [sizes[2 * j] as f32, sizes[2 * j + 1] as f32]);
     }
     assert_eq!(o.ids, ids[..20].to_vec());
@@ -220,28 +284,54 @@ fn objects_and_their_attributes() {
     let o = src.observe("scanA", "vp2").unwrap().objects.unwrap();
     assert!(o.is_empty() && o.feats.is_empty() && o.dim == 768);
     // A smaller cap.
-    let src = open(dir.path(), UpstreamOptions { max_objects: 2, ..with_objects() });
-    assert_eq!(src.observe("scanA", "vp0").unwrap().objects.unwrap().ids, vec!["100", "101"]);
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            max_objects: 2,
+            ..with_objects()
+        },
+    );
+    assert_eq!(
+        src.observe("scanA", "vp0").unwrap().objects.unwrap().ids,
+        vec!["100", "101"]
+    );
     // Without an object file configured, no objects at all.
     let src = open(dir.path(), UpstreamOptions::default());
     assert_eq!(src.obj_dim(), None);
     assert!(src.observe("scanA", "vp0").unwrap().objects.is_none());
     assert!(!src.setting().contains("objects"));
-    assert!(src.setting().starts_with("image features (upstream GridMM HDF5"));
+    assert!(src
+        .setting()
+        .starts_with("image features (upstream GridMM HDF5"));
 }
 
 #[test]
 fn integer_object_ids() {
     let dir = tempfile::tempdir().unwrap();
-    let spec = Spec { objects: None, ..Spec::new() };
+    let spec = Spec {
+        objects: None,
+        ..Spec::new()
+    };
     write_fixture(dir.path(), &spec);
     let mut fo = FileBuilder::new();
-    put(&mut fo, "scanA_vp0", &[2, 768], Data::F32(&[0.5; 2 * 768]), false)
-        .set_attr("directions", AttrValue::F64Array(vec![0.1, 0.2, 0.3, 0.4]))
-        .set_attr("sizes", AttrValue::F64Array(vec![10.0, 20.0, 30.0, 40.0]))
-        .set_attr("obj_ids", AttrValue::I64Array(vec![7, 1234]));
+    put(
+        &mut fo,
+        "scanA_vp0",
+        &[2, 768],
+        Data::F32(&[0.5; 2 * 768]),
+        false,
+    )
+    .set_attr("directions", AttrValue::F64Array(vec![0.1, 0.2, 0.3, 0.4]))
+    .set_attr("sizes", AttrValue::F64Array(vec![10.0, 20.0, 30.0, 40.0]))
+    .set_attr("obj_ids", AttrValue::I64Array(vec![7, 1234]));
     fo.write(dir.path().join("objs.h5")).unwrap();
-    let src = open(dir.path(), UpstreamOptions { object_file: Some("objs.h5".into()), ..Default::default() });
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            object_file: Some("objs.h5".into()),
+            ..Default::default()
+        },
+    );
     let o = src.observe("scanA", "vp0").unwrap().objects.unwrap();
     assert_eq!(o.ids, vec!["7", "1234"]);
     assert_eq!(o.sizes, vec![[10.0, 20.0], [30.0, 40.0]]);
@@ -250,24 +340,44 @@ fn integer_object_ids() {
 
 #[test]
 fn positions_from_the_connectivity_graph() {
-    let spec = Spec { info: false, ..Spec::new() };
+    let spec = Spec {
+        info: false,
+        ..Spec::new()
+    };
     let (dir, _) = setup(&spec);
     let conn = tempfile::tempdir().unwrap();
     write_connectivity(conn.path(), &spec);
     // No viewpoint_info.json and no graph: refused at open, naming the file.
     let err = UpstreamFeatures::open(dir.path(), UpstreamOptions::default()).unwrap_err();
-    assert!(matches!(&err, ObserveError::Io { path, .. } if path.ends_with("viewpoint_info.json")), "{err}");
+    assert!(
+        matches!(&err, ObserveError::Io { path, .. } if path.ends_with("viewpoint_info.json")),
+        "{err}"
+    );
     let scans = Arc::new(ScanSet::new(conn.path()));
-    let src = open(dir.path(), UpstreamOptions { scans: Some(scans), ..Default::default() });
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            scans: Some(scans),
+            ..Default::default()
+        },
+    );
     assert_eq!(src.position("scanA", "vp1").unwrap(), [10.0, 20.0, 0.0]);
     let obs = src.observe("scanA", "vp1").unwrap();
-    assert!(close(obs.patches.xy[3 * 49 + 3][0], 12.0) && close(obs.patches.xy[3 * 49 + 3][1], 20.0));
+    assert!(
+        close(obs.patches.xy[3 * 49 + 3][0], 12.0) && close(obs.patches.xy[3 * 49 + 3][1], 20.0)
+    );
     // Unknown viewpoint / scan in the graph.
     let err = src.observe("scanA", "nope").unwrap_err();
-    assert!(matches!(&err, ObserveError::Scan(ScanError::UnknownViewpoint { viewpoint, .. }) if viewpoint == "nope"), "{err}");
+    assert!(
+        matches!(&err, ObserveError::Scan(ScanError::UnknownViewpoint { viewpoint, .. }) if viewpoint == "nope"),
+        "{err}"
+    );
     assert!(err.to_string().contains("nope"));
     let err = src.observe("scanZ", "vp0").unwrap_err();
-    assert!(matches!(&err, ObserveError::Scan(ScanError::UnknownScan { scan, .. }) if scan == "scanZ"), "{err}");
+    assert!(
+        matches!(&err, ObserveError::Scan(ScanError::UnknownScan { scan, .. }) if scan == "scanZ"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -275,16 +385,31 @@ fn viewpoint_info_wins_and_the_graph_fills_gaps() {
     let spec = Spec::new();
     let (dir, _) = setup(&spec);
     // The graph places scanA_vp1 elsewhere; the info file must win.
-    let moved = Spec { vps: vec![("scanA", "vp1", [99.0, 99.0, 9.0]), ("scanA", "extra", [7.0, 8.0, 9.0])], ..Spec::new() };
+    let moved = Spec {
+        vps: vec![
+            ("scanA", "vp1", [99.0, 99.0, 9.0]),
+            ("scanA", "extra", [7.0, 8.0, 9.0]),
+        ],
+        ..Spec::new()
+    };
     let conn = tempfile::tempdir().unwrap();
     write_connectivity(conn.path(), &moved);
-    let src = open(dir.path(), UpstreamOptions { scans: Some(Arc::new(ScanSet::new(conn.path()))), ..Default::default() });
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            scans: Some(Arc::new(ScanSet::new(conn.path()))),
+            ..Default::default()
+        },
+    );
     assert_eq!(src.position("scanA", "vp1").unwrap(), [10.0, 20.0, 0.0]);
     assert_eq!(src.position("scanA", "extra").unwrap(), [7.0, 8.0, 9.0]);
     // Info only: an unknown viewpoint is named.
     let src = open(dir.path(), UpstreamOptions::default());
     let err = src.observe("scanA", "ghost").unwrap_err();
-    assert!(matches!(&err, ObserveError::Scan(ScanError::UnknownViewpoint { scan, viewpoint }) if scan == "scanA" && viewpoint == "ghost"), "{err}");
+    assert!(
+        matches!(&err, ObserveError::Scan(ScanError::UnknownViewpoint { scan, viewpoint }) if scan == "scanA" && viewpoint == "ghost"),
+        "{err}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -300,7 +425,10 @@ fn expect_names(err: &ObserveError, items: &[&str]) {
 #[test]
 fn missing_files_are_named() {
     for (file, opts) in [
-        ("pth_vit_base_patch16_224_imagenet.hdf5", UpstreamOptions::default()),
+        (
+            "pth_vit_base_patch16_224_imagenet.hdf5",
+            UpstreamOptions::default(),
+        ),
         ("clip_p32.hdf5", UpstreamOptions::default()),
         ("depth.hdf5", UpstreamOptions::default()),
         (DEFAULT_OBJECT_FILE, with_objects()),
@@ -313,7 +441,14 @@ fn missing_files_are_named() {
     }
     // Overridden names are the ones looked for.
     let (dir, _) = setup(&Spec::new());
-    let err = UpstreamFeatures::open(dir.path(), UpstreamOptions { depth_file: "my_depth.h5".into(), ..Default::default() }).unwrap_err();
+    let err = UpstreamFeatures::open(
+        dir.path(),
+        UpstreamOptions {
+            depth_file: "my_depth.h5".into(),
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
     expect_names(&err, &["my_depth.h5"]);
     // Not an HDF5 file.
     std::fs::write(dir.path().join("clip_p32.hdf5"), b"not hdf5 at all").unwrap();
@@ -325,8 +460,19 @@ fn missing_files_are_named() {
 fn renamed_files_are_read() {
     let (dir, truth) = setup(&Spec::new());
     std::fs::rename(dir.path().join("depth.hdf5"), dir.path().join("d.h5")).unwrap();
-    std::fs::rename(dir.path().join("viewpoint_info.json"), dir.path().join("pos.json")).unwrap();
-    let src = open(dir.path(), UpstreamOptions { depth_file: "d.h5".into(), viewpoint_info: "pos.json".into(), ..Default::default() });
+    std::fs::rename(
+        dir.path().join("viewpoint_info.json"),
+        dir.path().join("pos.json"),
+    )
+    .unwrap();
+    let src = open(
+        dir.path(),
+        UpstreamOptions {
+            depth_file: "d.h5".into(),
+            viewpoint_info: "pos.json".into(),
+            ..Default::default()
+        },
+    );
     let obs = src.observe("scanA", "vp0").unwrap();
     assert_eq!(obs.views[..768], truth.views["scanA_vp0"][..768]);
 }
@@ -335,14 +481,29 @@ fn renamed_files_are_read() {
 fn missing_keys_name_file_and_key() {
     let (dir, _) = setup(&Spec::new());
     // A viewpoint with a position but no features.
-    let mut info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("viewpoint_info.json")).unwrap()).unwrap();
+    let mut info: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("viewpoint_info.json")).unwrap(),
+    )
+    .unwrap();
     info["scanA_lonely"] = serde_json::json!({"x": 0.0, "y": 0.0, "z": 0.0});
     std::fs::write(dir.path().join("viewpoint_info.json"), info.to_string()).unwrap();
     for index_on_open in [true, false] {
-        let src = open(dir.path(), UpstreamOptions { index_on_open, ..Default::default() });
+        let src = open(
+            dir.path(),
+            UpstreamOptions {
+                index_on_open,
+                ..Default::default()
+            },
+        );
         let err = src.observe("scanA", "lonely").unwrap_err();
-        assert!(matches!(&err, ObserveError::MissingKey { key, .. } if key == "scanA_lonely"), "{err}");
-        expect_names(&err, &["pth_vit_base_patch16_224_imagenet.hdf5", "scanA_lonely"]);
+        assert!(
+            matches!(&err, ObserveError::MissingKey { key, .. } if key == "scanA_lonely"),
+            "{err}"
+        );
+        expect_names(
+            &err,
+            &["pth_vit_base_patch16_224_imagenet.hdf5", "scanA_lonely"],
+        );
     }
     // Present in the view file but not in the grid file.
     let spec = Spec::new();
@@ -350,7 +511,9 @@ fn missing_keys_name_file_and_key() {
     let mut fg = FileBuilder::new();
     fg.create_dataset("other_key").with_u16_data(&[1]);
     fg.write(dir.path().join("clip_p32.hdf5")).unwrap();
-    let err = open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").unwrap_err();
+    let err = open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .unwrap_err();
     expect_names(&err, &["clip_p32.hdf5", "scanA_vp0"]);
     assert!(matches!(err, ObserveError::MissingKey { .. }));
 }
@@ -367,13 +530,33 @@ fn replace(dir: &Path, file: &str, shape: &[usize], data: Data) -> PathBuf {
 #[test]
 fn wrong_shapes_say_expected_and_got() {
     let cases: Vec<(&str, Vec<usize>, &str)> = vec![
-        ("pth_vit_base_patch16_224_imagenet.hdf5", vec![36, 512], "(36, >=768)"),
-        ("pth_vit_base_patch16_224_imagenet.hdf5", vec![12, 768], "(36, >=768)"),
+        (
+            "pth_vit_base_patch16_224_imagenet.hdf5",
+            vec![36, 512],
+            "(36, >=768)",
+        ),
+        (
+            "pth_vit_base_patch16_224_imagenet.hdf5",
+            vec![12, 768],
+            "(36, >=768)",
+        ),
         ("clip_p32.hdf5", vec![12, 49, 768], "(12, >=50, >=768)"),
         ("clip_p32.hdf5", vec![36, 50, 768], "(12, >=50, >=768)"),
-        ("depth.hdf5", vec![36, 64, 64], "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)"),
-        ("depth.hdf5", vec![24, 128, 128, 1], "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)"),
-        ("depth.hdf5", vec![36, 128, 128, 3], "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)"),
+        (
+            "depth.hdf5",
+            vec![36, 64, 64],
+            "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)",
+        ),
+        (
+            "depth.hdf5",
+            vec![24, 128, 128, 1],
+            "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)",
+        ),
+        (
+            "depth.hdf5",
+            vec![36, 128, 128, 3],
+            "(36 or 12, 128, 128[, 1]) or (36 or 12, 16384)",
+        ),
         (DEFAULT_OBJECT_FILE, vec![5, 100], "(n_obj, >=768)"),
     ];
     for (file, shape, expected) in cases {
@@ -384,10 +567,20 @@ fn wrong_shapes_say_expected_and_got() {
         } else {
             replace(dir.path(), file, &shape, Data::F32(&vec![0.25; n]));
         }
-        let err = open(dir.path(), with_objects()).observe("scanA", "vp0").unwrap_err();
+        let err = open(dir.path(), with_objects())
+            .observe("scanA", "vp0")
+            .unwrap_err();
         match &err {
-            ObserveError::Shape { path, key, expected: e, got } => {
-                assert!(path.ends_with(file) && key == "scanA_vp0" && e == expected && got == &shape, "{err}");
+            ObserveError::Shape {
+                path,
+                key,
+                expected: e,
+                got,
+            } => {
+                assert!(
+                    path.ends_with(file) && key == "scanA_vp0" && e == expected && got == &shape,
+                    "{err}"
+                );
             }
             _ => panic!("{file} {shape:?}: expected a shape error, got {err}"),
         }
@@ -398,21 +591,46 @@ fn wrong_shapes_say_expected_and_got() {
 #[test]
 fn wrong_dtypes_are_refused() {
     let (dir, _) = setup(&Spec::new());
-    replace(dir.path(), "depth.hdf5", &[36, 128, 128, 1], Data::F32(&vec![2.0; 36 * 128 * 128]));
-    let err = open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").unwrap_err();
+    replace(
+        dir.path(),
+        "depth.hdf5",
+        &[36, 128, 128, 1],
+        Data::F32(&vec![2.0; 36 * 128 * 128]),
+    );
+    let err = open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .unwrap_err();
     assert!(matches!(err, ObserveError::Invalid { .. }), "{err}");
     expect_names(&err, &["depth.hdf5", "scanA_vp0", "uint16", "float32"]);
 
     let (dir, _) = setup(&Spec::new());
-    replace(dir.path(), "pth_vit_base_patch16_224_imagenet.hdf5", &[36, 768], Data::U16(&vec![1; 36 * 768]));
-    let err = open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").unwrap_err();
-    expect_names(&err, &["pth_vit_base_patch16_224_imagenet.hdf5", "scanA_vp0", "uint16"]);
+    replace(
+        dir.path(),
+        "pth_vit_base_patch16_224_imagenet.hdf5",
+        &[36, 768],
+        Data::U16(&vec![1; 36 * 768]),
+    );
+    let err = open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .unwrap_err();
+    expect_names(
+        &err,
+        &[
+            "pth_vit_base_patch16_224_imagenet.hdf5",
+            "scanA_vp0",
+            "uint16",
+        ],
+    );
 
     let (dir, _) = setup(&Spec::new());
     let mut b = FileBuilder::new();
-    b.create_dataset("scanA_vp0").with_i32_data(&vec![1; 12 * 50 * 768]).with_shape(&[12, 50, 768]);
+    b.create_dataset("scanA_vp0")
+        .with_i32_data(&vec![1; 12 * 50 * 768])
+        .with_shape(&[12, 50, 768]);
     b.write(dir.path().join("clip_p32.hdf5")).unwrap();
-    let err = open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").unwrap_err();
+    let err = open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .unwrap_err();
     expect_names(&err, &["clip_p32.hdf5", "scanA_vp0", "int32"]);
 }
 
@@ -422,27 +640,72 @@ fn non_finite_features_are_refused() {
     let (dir, truth) = setup(&Spec::new());
     let mut v = truth.views["scanA_vp0"].clone();
     v[4 * 1768 + 10] = f32::NAN;
-    replace(dir.path(), "pth_vit_base_patch16_224_imagenet.hdf5", &[36, 1768], Data::F32(&v));
+    replace(
+        dir.path(),
+        "pth_vit_base_patch16_224_imagenet.hdf5",
+        &[36, 1768],
+        Data::F32(&v),
+    );
     let src = open(dir.path(), UpstreamOptions::default());
     let err = src.observe("scanA", "vp0").unwrap_err();
     assert!(matches!(err, ObserveError::Invalid { .. }), "{err}");
-    expect_names(&err, &["pth_vit_base_patch16_224_imagenet.hdf5", "scanA_vp0", "NaN", "view 4, column 10"]);
+    expect_names(
+        &err,
+        &[
+            "pth_vit_base_patch16_224_imagenet.hdf5",
+            "scanA_vp0",
+            "NaN",
+            "view 4, column 10",
+        ],
+    );
     // ...but NaN in a discarded logit column is ignored.
     let mut v = truth.views["scanA_vp0"].clone();
     v[4 * 1768 + 1500] = f32::NAN;
-    replace(dir.path(), "pth_vit_base_patch16_224_imagenet.hdf5", &[36, 1768], Data::F32(&v));
-    assert!(open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").is_ok());
+    replace(
+        dir.path(),
+        "pth_vit_base_patch16_224_imagenet.hdf5",
+        &[36, 1768],
+        Data::F32(&v),
+    );
+    assert!(open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .is_ok());
 
     // Inf in an f16 grid patch; a NaN in the (dropped) CLS token is ignored.
     let (dir, truth) = setup(&Spec::new());
-    let mut bits: Vec<u16> = truth.grid["scanA_vp0"].iter().map(|&x| f16_bits(x)).collect();
+    let mut bits: Vec<u16> = truth.grid["scanA_vp0"]
+        .iter()
+        .map(|&x| f16_bits(x))
+        .collect();
     bits[(2 * 50) * 768 + 5] = 0x7e00; // NaN in CLS of view 2
-    replace(dir.path(), "clip_p32.hdf5", &[12, 50, 768], Data::F16Bits(&bits));
-    assert!(open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").is_ok());
+    replace(
+        dir.path(),
+        "clip_p32.hdf5",
+        &[12, 50, 768],
+        Data::F16Bits(&bits),
+    );
+    assert!(open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .is_ok());
     bits[(2 * 50 + 8) * 768 + 5] = 0x7c00; // +Inf in view 2, token 8 = patch 7
-    replace(dir.path(), "clip_p32.hdf5", &[12, 50, 768], Data::F16Bits(&bits));
-    let err = open(dir.path(), UpstreamOptions::default()).observe("scanA", "vp0").unwrap_err();
-    expect_names(&err, &["clip_p32.hdf5", "scanA_vp0", "inf", "view 2, patch 7, column 5"]);
+    replace(
+        dir.path(),
+        "clip_p32.hdf5",
+        &[12, 50, 768],
+        Data::F16Bits(&bits),
+    );
+    let err = open(dir.path(), UpstreamOptions::default())
+        .observe("scanA", "vp0")
+        .unwrap_err();
+    expect_names(
+        &err,
+        &[
+            "clip_p32.hdf5",
+            "scanA_vp0",
+            "inf",
+            "view 2, patch 7, column 5",
+        ],
+    );
 
     // Objects.
     let (dir, truth) = setup(&Spec::new());
@@ -454,16 +717,34 @@ fn non_finite_features_are_refused() {
         .set_attr("sizes", AttrValue::F64Array(sizes))
         .set_attr("obj_ids", AttrValue::StringArray(ids));
     b.write(dir.path().join(DEFAULT_OBJECT_FILE)).unwrap();
-    let err = open(dir.path(), with_objects()).observe("scanA", "vp1").unwrap_err();
-    expect_names(&err, &[DEFAULT_OBJECT_FILE, "scanA_vp1", "object 1, column 3"]);
+    let err = open(dir.path(), with_objects())
+        .observe("scanA", "vp1")
+        .unwrap_err();
+    expect_names(
+        &err,
+        &[DEFAULT_OBJECT_FILE, "scanA_vp1", "object 1, column 3"],
+    );
 }
 
 #[test]
 fn bad_object_attributes_are_named() {
-    for (drop, bad) in [(Some("directions"), None), (Some("obj_ids"), None), (None, Some(("sizes", 5usize)))] {
-        let (dir, _) = setup(&Spec { objects: None, ..Spec::new() });
+    for (drop, bad) in [
+        (Some("directions"), None),
+        (Some("obj_ids"), None),
+        (None, Some(("sizes", 5usize))),
+    ] {
+        let (dir, _) = setup(&Spec {
+            objects: None,
+            ..Spec::new()
+        });
         let mut b = FileBuilder::new();
-        let ds = put(&mut b, "scanA_vp0", &[3, 768], Data::F32(&[0.5; 3 * 768]), false);
+        let ds = put(
+            &mut b,
+            "scanA_vp0",
+            &[3, 768],
+            Data::F32(&[0.5; 3 * 768]),
+            false,
+        );
         for name in ["directions", "sizes"] {
             if drop == Some(name) {
                 continue;
@@ -475,10 +756,15 @@ fn bad_object_attributes_are_named() {
             ds.set_attr(name, AttrValue::F64Array(vec![1.0; len]));
         }
         if drop != Some("obj_ids") {
-            ds.set_attr("obj_ids", AttrValue::StringArray(vec!["a".into(), "b".into(), "c".into()]));
+            ds.set_attr(
+                "obj_ids",
+                AttrValue::StringArray(vec!["a".into(), "b".into(), "c".into()]),
+            );
         }
         b.write(dir.path().join(DEFAULT_OBJECT_FILE)).unwrap();
-        let err = open(dir.path(), with_objects()).observe("scanA", "vp0").unwrap_err();
+        let err = open(dir.path(), with_objects())
+            .observe("scanA", "vp0")
+            .unwrap_err();
         let name = drop.or(bad.map(|b| b.0)).unwrap();
         expect_names(&err, &[DEFAULT_OBJECT_FILE, "scanA_vp0", name]);
     }
@@ -490,7 +776,9 @@ fn malformed_viewpoint_info_gives_line_and_column() {
     std::fs::write(dir.path().join("viewpoint_info.json"), "{\n  \"scanA_vp0\": {\"x\": 1.0, \"y\": 2.0, \"z\": 3.0},\n  \"scanA_vp1\": {\"x\": 1.0, \"y\": oops}\n}\n").unwrap();
     let err = UpstreamFeatures::open(dir.path(), UpstreamOptions::default()).unwrap_err();
     match &err {
-        ObserveError::Scan(ScanError::Json { path, line, column, .. }) => {
+        ObserveError::Scan(ScanError::Json {
+            path, line, column, ..
+        }) => {
             assert!(path.ends_with("viewpoint_info.json"));
             assert_eq!(*line, 3, "{err}");
             assert!(*column > 20, "{err}");
@@ -499,16 +787,29 @@ fn malformed_viewpoint_info_gives_line_and_column() {
     }
     expect_names(&err, &["viewpoint_info.json", "line 3"]);
     // Structurally wrong (missing "z").
-    std::fs::write(dir.path().join("viewpoint_info.json"), "{\"scanA_vp0\": {\"x\": 1.0, \"y\": 2.0}}").unwrap();
+    std::fs::write(
+        dir.path().join("viewpoint_info.json"),
+        "{\"scanA_vp0\": {\"x\": 1.0, \"y\": 2.0}}",
+    )
+    .unwrap();
     let err = UpstreamFeatures::open(dir.path(), UpstreamOptions::default()).unwrap_err();
     expect_names(&err, &["viewpoint_info.json", "line 1", "z"]);
 }
 
 #[test]
 fn many_keys_and_concurrent_observers() {
-    let spec = Spec { extra_keys: 500, ..Spec::new() };
+    let spec = Spec {
+        extra_keys: 500,
+        ..Spec::new()
+    };
     let (dir, truth) = setup(&spec);
-    let src = Arc::new(open(dir.path(), UpstreamOptions { index_on_open: false, ..with_objects() }));
+    let src = Arc::new(open(
+        dir.path(),
+        UpstreamOptions {
+            index_on_open: false,
+            ..with_objects()
+        },
+    ));
     std::thread::scope(|s| {
         for t in 0..2 {
             let src = src.clone();

@@ -88,7 +88,13 @@ pub fn candidates(scan: &Scan, vp: usize) -> Vec<Candidate> {
         .map(|n| {
             let there = scan.viewpoint(n).pos;
             let (heading, elevation) = heading_elevation(&here, &there);
-            Candidate { viewpoint: n, heading, elevation, distance: nalgebra::distance(&here, &there), view: closest_view(heading, elevation) }
+            Candidate {
+                viewpoint: n,
+                heading,
+                elevation,
+                distance: nalgebra::distance(&here, &there),
+                view: closest_view(heading, elevation),
+            }
         })
         .collect()
 }
@@ -135,10 +141,14 @@ mod tests {
 
     #[test]
     fn toy_candidates() {
-        let s = crate::Scan::from_json(&crate::toy::json(), std::path::Path::new("t"), "t").unwrap();
+        let s =
+            crate::Scan::from_json(&crate::toy::json(), std::path::Path::new("t"), "t").unwrap();
         let b = s.index_of("b").unwrap();
         let c = s.candidates(b);
-        let ids: Vec<&str> = c.iter().map(|c| s.viewpoint(c.viewpoint).id.as_str()).collect();
+        let ids: Vec<&str> = c
+            .iter()
+            .map(|c| s.viewpoint(c.viewpoint).id.as_str())
+            .collect();
         assert_eq!(ids, vec!["a", "c", "e"]);
         // b(3,0) → a(0,0) is west: 270°, view 12 + 9 = 21.
         assert!((c[0].heading - 1.5 * PI).abs() < 1e-12);

@@ -21,11 +21,23 @@ pub use geometry::{Candidate, NUM_VIEWS};
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json { path: PathBuf, line: usize, column: usize, msg: String },
+    Json {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        msg: String,
+    },
     #[error("{path}: viewpoint entry {index}: {msg}")]
-    Malformed { path: PathBuf, index: usize, msg: String },
+    Malformed {
+        path: PathBuf,
+        index: usize,
+        msg: String,
+    },
     #[error("unknown scan {scan:?} (no {path})")]
     UnknownScan { scan: String, path: PathBuf },
     #[error("unknown viewpoint {viewpoint:?} in scan {scan}")]
@@ -71,7 +83,10 @@ pub struct Scan {
 impl Scan {
     /// Loads `<scan>_connectivity.json`.
     pub fn load(path: &Path, id: &str) -> Result<Scan, ScanError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ScanError::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ScanError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_json(&text, path, id)
     }
 
@@ -84,33 +99,57 @@ impl Scan {
             msg: e.to_string(),
         })?;
         let n_all = raw.len();
-        let bad = |index: usize, msg: String| ScanError::Malformed { path: path.to_path_buf(), index, msg };
+        let bad = |index: usize, msg: String| ScanError::Malformed {
+            path: path.to_path_buf(),
+            index,
+            msg,
+        };
         // Map from file index to included index.
         let mut inc_of = vec![usize::MAX; n_all];
         let mut viewpoints = Vec::new();
         let mut index = HashMap::new();
         for (i, r) in raw.iter().enumerate() {
             if r.pose.len() != 16 {
-                return Err(bad(i, format!("pose has {} values, expected 16", r.pose.len())));
+                return Err(bad(
+                    i,
+                    format!("pose has {} values, expected 16", r.pose.len()),
+                ));
             }
             if r.unobstructed.len() != n_all {
-                return Err(bad(i, format!("unobstructed has {} flags, expected {n_all}", r.unobstructed.len())));
+                return Err(bad(
+                    i,
+                    format!(
+                        "unobstructed has {} flags, expected {n_all}",
+                        r.unobstructed.len()
+                    ),
+                ));
             }
             if !r.visible.is_empty() && r.visible.len() != n_all {
-                return Err(bad(i, format!("visible has {} flags, expected {n_all}", r.visible.len())));
+                return Err(bad(
+                    i,
+                    format!("visible has {} flags, expected {n_all}", r.visible.len()),
+                ));
             }
             if !r.included {
                 continue;
             }
             let pos = Point3::new(r.pose[3], r.pose[7], r.pose[11]);
             if !(pos.x.is_finite() && pos.y.is_finite() && pos.z.is_finite()) {
-                return Err(bad(i, format!("viewpoint {} has a non-finite position", r.image_id)));
+                return Err(bad(
+                    i,
+                    format!("viewpoint {} has a non-finite position", r.image_id),
+                ));
             }
             if index.insert(r.image_id.clone(), viewpoints.len()).is_some() {
                 return Err(bad(i, format!("duplicate viewpoint id {}", r.image_id)));
             }
             inc_of[i] = viewpoints.len();
-            viewpoints.push(Viewpoint { id: r.image_id.clone(), pos, height: r.height, visible: Vec::new() });
+            viewpoints.push(Viewpoint {
+                id: r.image_id.clone(),
+                pos,
+                height: r.height,
+                visible: Vec::new(),
+            });
         }
         let n = viewpoints.len();
         let mut graph = UnGraph::<(), f64>::with_capacity(n, n * 4);
@@ -149,7 +188,13 @@ impl Scan {
                 dist[s * n + node.index()] = v;
             }
         }
-        Ok(Scan { id: id.to_string(), viewpoints, index, graph, dist })
+        Ok(Scan {
+            id: id.to_string(),
+            viewpoints,
+            index,
+            graph,
+            dist,
+        })
     }
 
     pub fn id(&self) -> &str {
@@ -177,7 +222,10 @@ impl Scan {
         self.index
             .get(vp)
             .copied()
-            .ok_or_else(|| ScanError::UnknownViewpoint { scan: self.id.clone(), viewpoint: vp.to_string() })
+            .ok_or_else(|| ScanError::UnknownViewpoint {
+                scan: self.id.clone(),
+                viewpoint: vp.to_string(),
+            })
     }
 
     pub fn contains(&self, vp: &str) -> bool {
@@ -196,20 +244,32 @@ impl Scan {
 
     /// Whether `a` and `b` are joined by an unobstructed edge.
     pub fn connected(&self, a: usize, b: usize) -> bool {
-        self.graph.find_edge(NodeIndex::new(a), NodeIndex::new(b)).is_some()
+        self.graph
+            .find_edge(NodeIndex::new(a), NodeIndex::new(b))
+            .is_some()
     }
 
     /// Navigable neighbours of a viewpoint, in ascending index order.
     pub fn neighbours(&self, a: usize) -> Vec<usize> {
-        let mut n: Vec<usize> = self.graph.neighbors(NodeIndex::new(a)).map(|x| x.index()).collect();
+        let mut n: Vec<usize> = self
+            .graph
+            .neighbors(NodeIndex::new(a))
+            .map(|x| x.index())
+            .collect();
         n.sort_unstable();
         n
     }
 
     /// Shortest path `a → b` inclusive of both ends (Dijkstra with a zero heuristic).
     pub fn shortest_path(&self, a: usize, b: usize) -> Option<Vec<usize>> {
-        petgraph::algo::astar(&self.graph, NodeIndex::new(a), |n| n.index() == b, |e| *e.weight(), |_| 0.0)
-            .map(|(_, p)| p.into_iter().map(|n| n.index()).collect())
+        petgraph::algo::astar(
+            &self.graph,
+            NodeIndex::new(a),
+            |n| n.index() == b,
+            |e| *e.weight(),
+            |_| 0.0,
+        )
+        .map(|(_, p)| p.into_iter().map(|n| n.index()).collect())
     }
 
     /// Every navigable neighbour of `vp` as seen from it (see [`geometry::candidates`]).
@@ -226,7 +286,10 @@ pub struct ScanSet {
 
 impl ScanSet {
     pub fn new(connectivity_dir: impl Into<PathBuf>) -> Self {
-        ScanSet { dir: connectivity_dir.into(), cache: Mutex::new(HashMap::new()) }
+        ScanSet {
+            dir: connectivity_dir.into(),
+            cache: Mutex::new(HashMap::new()),
+        }
     }
 
     pub fn dir(&self) -> &Path {
@@ -245,10 +308,16 @@ impl ScanSet {
         }
         let path = self.file(scan);
         if !path.is_file() || scan.contains('/') || scan.is_empty() {
-            return Err(ScanError::UnknownScan { scan: scan.to_string(), path });
+            return Err(ScanError::UnknownScan {
+                scan: scan.to_string(),
+                path,
+            });
         }
         let s = Arc::new(Scan::load(&path, scan)?);
-        self.cache.lock().expect("scan cache poisoned").insert(scan.to_string(), s.clone());
+        self.cache
+            .lock()
+            .expect("scan cache poisoned")
+            .insert(scan.to_string(), s.clone());
         Ok(s)
     }
 
@@ -256,12 +325,25 @@ impl ScanSet {
     pub fn list(&self) -> Result<Vec<String>, ScanError> {
         let list = self.dir.join("scans.txt");
         if let Ok(t) = std::fs::read_to_string(&list) {
-            return Ok(t.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect());
+            return Ok(t
+                .lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty())
+                .map(String::from)
+                .collect());
         }
-        let rd = std::fs::read_dir(&self.dir).map_err(|source| ScanError::Io { path: self.dir.clone(), source })?;
+        let rd = std::fs::read_dir(&self.dir).map_err(|source| ScanError::Io {
+            path: self.dir.clone(),
+            source,
+        })?;
         let mut out: Vec<String> = rd
             .filter_map(|e| e.ok())
-            .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix("_connectivity.json")).map(String::from))
+            .filter_map(|e| {
+                e.file_name()
+                    .to_str()
+                    .and_then(|n| n.strip_suffix("_connectivity.json"))
+                    .map(String::from)
+            })
             .collect();
         out.sort();
         Ok(out)
@@ -276,14 +358,29 @@ pub(crate) mod toy {
     /// a(0,0) — b(3,0) — c(3,4) — d(0,4)   and   b — e(6,0);  x(9,9) excluded.
     /// Edges: a-b 3, b-c 4, c-d 3, b-e 3. a-d is obstructed.
     pub fn json() -> String {
-        let vps = [("a", 0.0, 0.0, 0.0), ("b", 3.0, 0.0, 0.0), ("c", 3.0, 4.0, 0.0), ("d", 0.0, 4.0, 0.0), ("e", 6.0, 0.0, 0.0), ("x", 9.0, 9.0, 0.0)];
+        let vps = [
+            ("a", 0.0, 0.0, 0.0),
+            ("b", 3.0, 0.0, 0.0),
+            ("c", 3.0, 4.0, 0.0),
+            ("d", 0.0, 4.0, 0.0),
+            ("e", 6.0, 0.0, 0.0),
+            ("x", 9.0, 9.0, 0.0),
+        ];
         let edges = [(0, 1), (1, 2), (2, 3), (1, 4), (4, 5)];
         let n = vps.len();
         let mut items = Vec::new();
         for (i, (id, x, y, z)) in vps.iter().enumerate() {
-            let unob: Vec<bool> = (0..n).map(|j| edges.iter().any(|&(p, q)| (p == i && q == j) || (q == i && p == j))).collect();
+            let unob: Vec<bool> = (0..n)
+                .map(|j| {
+                    edges
+                        .iter()
+                        .any(|&(p, q)| (p == i && q == j) || (q == i && p == j))
+                })
+                .collect();
             let vis: Vec<bool> = (0..n).map(|j| j != i).collect();
-            let pose = [1.0, 0.0, 0.0, *x, 0.0, 1.0, 0.0, *y, 0.0, 0.0, 1.0, *z, 0.0, 0.0, 0.0, 1.0];
+            let pose = [
+                1.0, 0.0, 0.0, *x, 0.0, 1.0, 0.0, *y, 0.0, 0.0, 1.0, *z, 0.0, 0.0, 0.0, 1.0,
+            ];
             items.push(serde_json::json!({
                 "image_id": id, "pose": pose, "included": *id != "x",
                 "visible": vis, "unobstructed": unob, "height": 1.5
@@ -314,10 +411,16 @@ mod tests {
     fn shortest_distances_follow_the_edges() {
         let s = toy();
         let i = |v: &str| s.index_of(v).unwrap();
-        assert!((s.distance(i("a"), i("d")) - 10.0).abs() < 1e-12, "a-b-c-d = 3+4+3");
+        assert!(
+            (s.distance(i("a"), i("d")) - 10.0).abs() < 1e-12,
+            "a-b-c-d = 3+4+3"
+        );
         assert!((s.euclidean(i("a"), i("d")) - 4.0).abs() < 1e-12);
         assert!((s.distance(i("d"), i("e")) - 10.0).abs() < 1e-12);
-        assert_eq!(s.shortest_path(i("a"), i("d")).unwrap(), vec![i("a"), i("b"), i("c"), i("d")]);
+        assert_eq!(
+            s.shortest_path(i("a"), i("d")).unwrap(),
+            vec![i("a"), i("b"), i("c"), i("d")]
+        );
         assert!(s.connected(i("a"), i("b")) && !s.connected(i("a"), i("d")));
     }
 
@@ -329,15 +432,22 @@ mod tests {
 
     #[test]
     fn malformed_json_reports_line_and_column() {
-        let err = Scan::from_json("[\n {\"image_id\": ", Path::new("bad.json"), "bad").unwrap_err().to_string();
+        let err = Scan::from_json("[\n {\"image_id\": ", Path::new("bad.json"), "bad")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("bad.json") && err.contains("line 2"), "{err}");
     }
 
     #[test]
     fn short_pose_is_rejected_with_its_index() {
         let text = r#"[{"image_id":"a","pose":[1,2,3],"included":true,"unobstructed":[false]}]"#;
-        let err = Scan::from_json(text, Path::new("p.json"), "p").unwrap_err().to_string();
-        assert!(err.contains("entry 0") && err.contains("pose has 3"), "{err}");
+        let err = Scan::from_json(text, Path::new("p.json"), "p")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("entry 0") && err.contains("pose has 3"),
+            "{err}"
+        );
     }
 
     #[test]

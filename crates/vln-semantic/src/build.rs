@@ -71,7 +71,12 @@ pub struct BuildOptions {
 
 impl Default for BuildOptions {
     fn default() -> Self {
-        BuildOptions { scans: None, los_cap: 40, obj_cap: 20, detections: false }
+        BuildOptions {
+            scans: None,
+            los_cap: 40,
+            obj_cap: 20,
+            detections: false,
+        }
     }
 }
 
@@ -165,7 +170,10 @@ pub struct ObjCandidate {
 
 /// `bath#cabinet` → `bath cabinet`.
 pub fn clean_name(raw: &str) -> String {
-    raw.split(['#', ' ']).filter(|w| !w.is_empty()).collect::<Vec<_>>().join(" ")
+    raw.split(['#', ' '])
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Matterport views are 640×480 with a 60° vertical field of view.
@@ -249,7 +257,11 @@ pub fn line_of_sight_objects<'a>(
         });
     }
     let total = out.len();
-    out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then_with(|| a.obj_id.cmp(&b.obj_id)));
+    out.sort_by(|a, b| {
+        a.distance
+            .total_cmp(&b.distance)
+            .then_with(|| a.obj_id.cmp(&b.obj_id))
+    });
     out.truncate(cap);
     (out, total)
 }
@@ -267,7 +279,9 @@ pub fn reverie_candidates(
     let mut out = Vec::with_capacity(own.len());
     for (id, o) in own {
         let lb = largest_box(o);
-        let size = lb.map(|i| [o.bbox2d[i][2], o.bbox2d[i][3]]).unwrap_or([0.0, 0.0]);
+        let size = lb
+            .map(|i| [o.bbox2d[i][2], o.bbox2d[i][3]])
+            .unwrap_or([0.0, 0.0]);
         let (heading, elevation, distance, dz) = match objpos.and_then(|m| m.get(id)) {
             Some(p) => {
                 let there = Point3::new(p[0], p[1], p[2]);
@@ -276,16 +290,30 @@ pub fn reverie_candidates(
             }
             None => {
                 let (h, e) = match (lb, o.visible_pos.first()) {
-                    (Some(i), _) if i < o.visible_pos.len() => bbox_direction(o.visible_pos[i], &o.bbox2d[i]),
+                    (Some(i), _) if i < o.visible_pos.len() => {
+                        bbox_direction(o.visible_pos[i], &o.bbox2d[i])
+                    }
                     (_, Some(&ix)) => (view_heading(ix), view_elevation(ix)),
                     _ => (0.0, 0.0),
                 };
                 (h, e, 0.0, 0.0)
             }
         };
-        out.push(ObjCandidate { obj_id: id.clone(), name: clean_name(&o.name), heading, elevation, distance, dz, size });
+        out.push(ObjCandidate {
+            obj_id: id.clone(),
+            name: clean_name(&o.name),
+            heading,
+            elevation,
+            distance,
+            dz,
+            size,
+        });
     }
-    out.sort_by(|a, b| a.distance.total_cmp(&b.distance).then_with(|| a.obj_id.cmp(&b.obj_id)));
+    out.sort_by(|a, b| {
+        a.distance
+            .total_cmp(&b.distance)
+            .then_with(|| a.obj_id.cmp(&b.obj_id))
+    });
     out.truncate(cap);
     out
 }
@@ -319,7 +347,12 @@ fn le_bytes<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u
 
 /// Builds the cache for the scans of `opts` and writes it to `out` (a file path, or a
 /// directory that receives [`CACHE_FILE`]). Deterministic: the same inputs give the same bytes.
-pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &BuildOptions) -> Result<CacheReport, SemanticError> {
+pub fn build_cache(
+    data: &DataDir,
+    text_encoder_dir: &Path,
+    out: &Path,
+    opts: &BuildOptions,
+) -> Result<CacheReport, SemanticError> {
     let t0 = std::time::Instant::now();
     if opts.detections {
         return Err(SemanticError::Malformed {
@@ -329,9 +362,19 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
                 .into(),
         });
     }
-    let out_path = if out.is_dir() { out.join(CACHE_FILE) } else { out.to_path_buf() };
-    let bbox_path = data.require(data.reverie_bboxes(), "REVERIE object annotations (BBoxes.json)")?;
-    let objpos_path = data.require(data.reverie_objpos(), "REVERIE object positions (objpos.json)")?;
+    let out_path = if out.is_dir() {
+        out.join(CACHE_FILE)
+    } else {
+        out.to_path_buf()
+    };
+    let bbox_path = data.require(
+        data.reverie_bboxes(),
+        "REVERIE object annotations (BBoxes.json)",
+    )?;
+    let objpos_path = data.require(
+        data.reverie_objpos(),
+        "REVERIE object positions (objpos.json)",
+    )?;
     let ann = ObjectAnnotations::load(&bbox_path)?;
     let objpos: BTreeMap<String, BTreeMap<String, [f64; 3]>> = vln_tasks::read_json(&objpos_path)?;
     let set = ScanSet::new(data.connectivity_dir());
@@ -351,7 +394,8 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
     let mut los_names: Vec<String> = Vec::new();
     let mut obj_names: Vec<String> = Vec::new();
     let mut st = CacheStats::default();
-    let (mut los_sum, mut los_unc_sum, mut own_sum, mut obj_sum, mut cand_sum) = (0usize, 0usize, 0usize, 0usize, 0usize);
+    let (mut los_sum, mut los_unc_sum, mut own_sum, mut obj_sum, mut cand_sum) =
+        (0usize, 0usize, 0usize, 0usize, 0usize);
     arr.los_off.push(0);
     arr.cand_off.push(0);
     arr.obj_off.push(0);
@@ -362,8 +406,16 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
         for i in 0..scan.len() {
             let v = scan.viewpoint(i);
             viewpoints.push(v.id.clone());
-            arr.vp_pos.extend([v.pos.x as f32, v.pos.y as f32, v.pos.z as f32]);
-            let (los, total) = line_of_sight_objects(&scan, i, &annotated, pos, opts.los_cap, &mut st.missing_objpos);
+            arr.vp_pos
+                .extend([v.pos.x as f32, v.pos.y as f32, v.pos.z as f32]);
+            let (los, total) = line_of_sight_objects(
+                &scan,
+                i,
+                &annotated,
+                pos,
+                opts.los_cap,
+                &mut st.missing_objpos,
+            );
             los_unc_sum += total;
             st.los_max_uncapped = st.los_max_uncapped.max(total);
             if los.is_empty() {
@@ -376,7 +428,12 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
                 names.insert(o.name.clone());
                 los_names.push(o.name.clone());
                 arr.los_xyz.extend(o.xyz.map(|x| x as f32));
-                arr.los_geo.extend([o.heading as f32, o.elevation as f32, o.distance as f32, o.dz as f32]);
+                arr.los_geo.extend([
+                    o.heading as f32,
+                    o.elevation as f32,
+                    o.distance as f32,
+                    o.dz as f32,
+                ]);
                 arr.los_views.push(o.views);
             }
             los_sum += los.len();
@@ -385,7 +442,12 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
             for c in scan.candidates(i) {
                 let dz = scan.viewpoint(c.viewpoint).pos.z - v.pos.z;
                 arr.cand_view.push(c.view as u8);
-                arr.cand_geo.extend([c.heading as f32, c.elevation as f32, c.distance as f32, dz as f32]);
+                arr.cand_geo.extend([
+                    c.heading as f32,
+                    c.elevation as f32,
+                    c.distance as f32,
+                    dz as f32,
+                ]);
                 cand_sum += 1;
             }
             arr.cand_off.push(arr.cand_view.len() as u32);
@@ -395,7 +457,12 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
             for c in reverie_candidates(&v.pos, own, pos, opts.obj_cap) {
                 names.insert(c.name.clone());
                 obj_names.push(c.name);
-                arr.obj_geo.extend([c.heading as f32, c.elevation as f32, c.distance as f32, c.dz as f32]);
+                arr.obj_geo.extend([
+                    c.heading as f32,
+                    c.elevation as f32,
+                    c.distance as f32,
+                    c.dz as f32,
+                ]);
                 arr.obj_size.extend(c.size.map(|x| x as f32));
                 arr.obj_ids.push(c.obj_id);
                 obj_sum += 1;
@@ -405,7 +472,11 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
         index_scans.push((scan_id.clone(), scan.len()));
     }
     let names: Vec<String> = names.into_iter().collect();
-    let name_ix = |n: &str| names.binary_search_by(|x| x.as_str().cmp(n)).expect("every name was collected") as u32;
+    let name_ix = |n: &str| {
+        names
+            .binary_search_by(|x| x.as_str().cmp(n))
+            .expect("every name was collected") as u32
+    };
     arr.los_name = los_names.iter().map(|n| name_ix(n)).collect();
     arr.obj_name = obj_names.iter().map(|n| name_ix(n)).collect();
 
@@ -440,7 +511,10 @@ pub fn build_cache(data: &DataDir, text_encoder_dir: &Path, out: &Path, opts: &B
         obj_ids: std::mem::take(&mut arr.obj_ids),
         stats: st.clone(),
     };
-    let bytes = serialize(&arr, &emb_flat, &index).map_err(|msg| SemanticError::Malformed { path: out_path.clone(), msg })?;
+    let bytes = serialize(&arr, &emb_flat, &index).map_err(|msg| SemanticError::Malformed {
+        path: out_path.clone(),
+        msg,
+    })?;
     if let Some(dir) = out_path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| SemanticError::io(dir, e))?;
     }
@@ -464,21 +538,70 @@ fn serialize(a: &Arrays, emb: &[f32], index: &CacheIndex) -> Result<Vec<u8>, Str
         ("names.emb", Dtype::F32, vec![nn, MINILM_DIM], f32b(emb)),
         ("vp.pos", Dtype::F32, vec![nv, 3], f32b(&a.vp_pos)),
         ("los.off", Dtype::U32, vec![nv + 1], u32b(&a.los_off)),
-        ("los.name", Dtype::U32, vec![a.los_name.len()], u32b(&a.los_name)),
-        ("los.xyz", Dtype::F32, vec![a.los_name.len(), 3], f32b(&a.los_xyz)),
-        ("los.geo", Dtype::F32, vec![a.los_name.len(), 4], f32b(&a.los_geo)),
-        ("los.views", Dtype::U64, vec![a.los_views.len()], le_bytes(&a.los_views, u64::to_le_bytes)),
+        (
+            "los.name",
+            Dtype::U32,
+            vec![a.los_name.len()],
+            u32b(&a.los_name),
+        ),
+        (
+            "los.xyz",
+            Dtype::F32,
+            vec![a.los_name.len(), 3],
+            f32b(&a.los_xyz),
+        ),
+        (
+            "los.geo",
+            Dtype::F32,
+            vec![a.los_name.len(), 4],
+            f32b(&a.los_geo),
+        ),
+        (
+            "los.views",
+            Dtype::U64,
+            vec![a.los_views.len()],
+            le_bytes(&a.los_views, u64::to_le_bytes),
+        ),
         ("cand.off", Dtype::U32, vec![nv + 1], u32b(&a.cand_off)),
-        ("cand.view", Dtype::U8, vec![a.cand_view.len()], a.cand_view.clone()),
-        ("cand.geo", Dtype::F32, vec![a.cand_view.len(), 4], f32b(&a.cand_geo)),
+        (
+            "cand.view",
+            Dtype::U8,
+            vec![a.cand_view.len()],
+            a.cand_view.clone(),
+        ),
+        (
+            "cand.geo",
+            Dtype::F32,
+            vec![a.cand_view.len(), 4],
+            f32b(&a.cand_geo),
+        ),
         ("obj.off", Dtype::U32, vec![nv + 1], u32b(&a.obj_off)),
-        ("obj.name", Dtype::U32, vec![a.obj_name.len()], u32b(&a.obj_name)),
-        ("obj.geo", Dtype::F32, vec![a.obj_name.len(), 4], f32b(&a.obj_geo)),
-        ("obj.size", Dtype::F32, vec![a.obj_name.len(), 2], f32b(&a.obj_size)),
+        (
+            "obj.name",
+            Dtype::U32,
+            vec![a.obj_name.len()],
+            u32b(&a.obj_name),
+        ),
+        (
+            "obj.geo",
+            Dtype::F32,
+            vec![a.obj_name.len(), 4],
+            f32b(&a.obj_geo),
+        ),
+        (
+            "obj.size",
+            Dtype::F32,
+            vec![a.obj_name.len(), 2],
+            f32b(&a.obj_size),
+        ),
     ];
     let views = tensors
         .iter()
-        .map(|(n, dt, shape, data)| TensorView::new(*dt, shape.clone(), data).map(|v| (*n, v)).map_err(|e| format!("{n}: {e}")))
+        .map(|(n, dt, shape, data)| {
+            TensorView::new(*dt, shape.clone(), data)
+                .map(|v| (*n, v))
+                .map_err(|e| format!("{n}: {e}"))
+        })
         .collect::<Result<Vec<_>, String>>()?;
     let meta = serde_json::to_string(index).map_err(|e| e.to_string())?;
     let info = std::collections::HashMap::from([(INDEX_KEY.to_string(), meta)]);
@@ -504,11 +627,23 @@ mod tests {
                 serde_json::json!({"image_id": id, "pose": pose, "included": true, "visible": vis, "unobstructed": unob, "height": 1.5})
             })
             .collect();
-        Scan::from_json(&serde_json::to_string(&items).unwrap(), Path::new("synthetic.json"), "synthetic").unwrap()
+        Scan::from_json(
+            &serde_json::to_string(&items).unwrap(),
+            Path::new("synthetic.json"),
+            "synthetic",
+        )
+        .unwrap()
     }
 
     fn obj(name: &str, views: &[usize]) -> ObjectView {
-        ObjectView { name: name.into(), visible_pos: views.to_vec(), bbox2d: views.iter().map(|&v| vec![0.0, 0.0, 10.0 + v as f64, 20.0]).collect() }
+        ObjectView {
+            name: name.into(),
+            visible_pos: views.to_vec(),
+            bbox2d: views
+                .iter()
+                .map(|&v| vec![0.0, 0.0, 10.0 + v as f64, 20.0])
+                .collect(),
+        }
     }
 
     #[test]
@@ -519,9 +654,13 @@ mod tests {
         at_b.insert("8".to_string(), obj("rug", &[]));
         let ann: BTreeMap<&str, BTreeMap<String, ObjectView>> = BTreeMap::from([("b", at_b)]);
         // "7" due east of a at the camera height; "8" due north, 2 m ahead, 1.5 m lower (−36.9°).
-        let pos = BTreeMap::from([("7".to_string(), [2.0, 0.0, 1.5]), ("8".to_string(), [0.0, 2.0, 0.0])]);
+        let pos = BTreeMap::from([
+            ("7".to_string(), [2.0, 0.0, 1.5]),
+            ("8".to_string(), [0.0, 2.0, 0.0]),
+        ]);
         let mut missing = 0;
-        let (los, total) = line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 40, &mut missing);
+        let (los, total) =
+            line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 40, &mut missing);
         assert_eq!((total, missing), (2, 0));
         let east = los.iter().find(|o| o.obj_id == "7").unwrap();
         assert_eq!(east.views, 1 << 15, "east at the same height is view 15");
@@ -536,10 +675,26 @@ mod tests {
     #[test]
     fn line_of_sight_union_dedupes_and_respects_visibility() {
         // a sees b but not c.
-        let s = scan(&[("a", 0.0, 0.0, 1.5), ("b", 3.0, 0.0, 1.5), ("c", 0.0, 9.0, 1.5)], &[&[1], &[0, 2], &[1]]);
+        let s = scan(
+            &[
+                ("a", 0.0, 0.0, 1.5),
+                ("b", 3.0, 0.0, 1.5),
+                ("c", 0.0, 9.0, 1.5),
+            ],
+            &[&[1], &[0, 2], &[1]],
+        );
         let ann: BTreeMap<&str, BTreeMap<String, ObjectView>> = BTreeMap::from([
-            ("a", BTreeMap::from([("1".to_string(), obj("lamp", &[13, 25]))])),
-            ("b", BTreeMap::from([("1".to_string(), obj("lamp", &[20])), ("2".to_string(), obj("bath#cabinet", &[3]))])),
+            (
+                "a",
+                BTreeMap::from([("1".to_string(), obj("lamp", &[13, 25]))]),
+            ),
+            (
+                "b",
+                BTreeMap::from([
+                    ("1".to_string(), obj("lamp", &[20])),
+                    ("2".to_string(), obj("bath#cabinet", &[3])),
+                ]),
+            ),
             ("c", BTreeMap::from([("3".to_string(), obj("sofa", &[0]))])),
         ]);
         let pos = BTreeMap::from([
@@ -548,21 +703,28 @@ mod tests {
             ("3".to_string(), [0.0, 10.0, 1.0]),
         ]);
         let mut missing = 0;
-        let (los, total) = line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 40, &mut missing);
+        let (los, total) =
+            line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 40, &mut missing);
         assert_eq!(total, 2);
         let ids: Vec<&str> = los.iter().map(|o| o.obj_id.as_str()).collect();
-        assert_eq!(ids, vec!["1", "2"], "deduped, c's sofa is out of sight, sorted by distance");
+        assert_eq!(
+            ids,
+            vec!["1", "2"],
+            "deduped, c's sofa is out of sight, sorted by distance"
+        );
         // Own object: its annotated views plus its direction's view (heading 45°, up → 25 or 13).
         assert!(los[0].own);
         let dir_view = closest_view(los[0].heading, los[0].elevation);
         assert_eq!(los[0].views, (1 << 13) | (1 << 25) | (1 << dir_view));
         assert!(!los[1].own && los[1].views.count_ones() == 1);
         // The cap keeps the nearest; a missing position is counted and skipped.
-        let (capped, _) = line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 1, &mut missing);
+        let (capped, _) =
+            line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&pos), 1, &mut missing);
         assert_eq!(capped.len(), 1);
         assert_eq!(capped[0].obj_id, "1");
         let partial = BTreeMap::from([("2".to_string(), [4.0, 0.0, 1.0])]);
-        let (los, total) = line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&partial), 40, &mut missing);
+        let (los, total) =
+            line_of_sight_objects(&s, 0, &|v| ann.get(v), Some(&partial), 40, &mut missing);
         assert_eq!((los.len(), total, missing), (1, 1, 1));
         // c sees b: b's objects but not a's (c does not see a) — except "1", which b lists too.
         let (los, _) = line_of_sight_objects(&s, 2, &|v| ann.get(v), Some(&pos), 40, &mut 0);
@@ -573,8 +735,22 @@ mod tests {
     #[test]
     fn reverie_candidates_use_objpos_and_the_largest_box() {
         let own = BTreeMap::from([
-            ("5".to_string(), ObjectView { name: "tv".into(), visible_pos: vec![14, 15], bbox2d: vec![vec![0.0, 0.0, 10.0, 10.0], vec![5.0, 5.0, 30.0, 20.0]] }),
-            ("6".to_string(), ObjectView { name: "door".into(), visible_pos: vec![12], bbox2d: vec![vec![270.0, 190.0, 100.0, 100.0]] }),
+            (
+                "5".to_string(),
+                ObjectView {
+                    name: "tv".into(),
+                    visible_pos: vec![14, 15],
+                    bbox2d: vec![vec![0.0, 0.0, 10.0, 10.0], vec![5.0, 5.0, 30.0, 20.0]],
+                },
+            ),
+            (
+                "6".to_string(),
+                ObjectView {
+                    name: "door".into(),
+                    visible_pos: vec![12],
+                    bbox2d: vec![vec![270.0, 190.0, 100.0, 100.0]],
+                },
+            ),
         ]);
         let pos = BTreeMap::from([("5".to_string(), [1.0, 0.0, 1.5])]);
         let c = reverie_candidates(&Point3::new(0.0, 0.0, 1.5), Some(&own), Some(&pos), 20);
@@ -584,7 +760,10 @@ mod tests {
         assert!(c[0].heading.abs() < 1e-9 && c[0].elevation.abs() < 1e-9);
         assert_eq!(c[1].size, [30.0, 20.0]);
         assert!((c[1].heading - PI / 2.0).abs() < 1e-12 && (c[1].distance - 1.0).abs() < 1e-12);
-        assert_eq!(reverie_candidates(&Point3::origin(), Some(&own), Some(&pos), 1).len(), 1);
+        assert_eq!(
+            reverie_candidates(&Point3::origin(), Some(&own), Some(&pos), 1).len(),
+            1
+        );
     }
 
     #[test]

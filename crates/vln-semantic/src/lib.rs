@@ -108,6 +108,9 @@ pub enum SemanticError {
 
 impl SemanticError {
     pub(crate) fn io(path: &Path, e: std::io::Error) -> Self {
-        SemanticError::Io { path: path.to_path_buf(), msg: e.to_string() }
+        SemanticError::Io {
+            path: path.to_path_buf(),
+            msg: e.to_string(),
+        }
     }
 }

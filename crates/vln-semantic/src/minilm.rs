@@ -42,7 +42,10 @@ struct Linear {
 
 impl Linear {
     fn load(i: usize, o: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self { w: vb.get((o, i), "weight")?, b: vb.get(o, "bias")? })
+        Ok(Self {
+            w: vb.get((o, i), "weight")?,
+            b: vb.get(o, "bias")?,
+        })
     }
 }
 
@@ -51,7 +54,10 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let i = *dims.last().expect("rank >= 1");
         let lead: usize = dims[..dims.len() - 1].iter().product();
-        let y = x.reshape((lead, i))?.matmul(&self.w.t()?)?.broadcast_add(&self.b)?;
+        let y = x
+            .reshape((lead, i))?
+            .matmul(&self.w.t()?)?
+            .broadcast_add(&self.b)?;
         let mut out = dims;
         *out.last_mut().expect("rank >= 1") = self.w.dim(0)?;
         y.reshape(out)
@@ -67,7 +73,11 @@ struct LayerNorm {
 
 impl LayerNorm {
     fn load(n: usize, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self { w: vb.get(n, "weight")?, b: vb.get(n, "bias")?, eps })
+        Ok(Self {
+            w: vb.get(n, "weight")?,
+            b: vb.get(n, "bias")?,
+            eps,
+        })
     }
 }
 
@@ -76,7 +86,9 @@ impl Module for LayerNorm {
         let mean = x.mean_keepdim(D::Minus1)?;
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.broadcast_mul(&self.w)?.broadcast_add(&self.b)
+        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .broadcast_mul(&self.w)?
+            .broadcast_add(&self.b)
     }
 }
 
@@ -113,7 +125,11 @@ impl Layer {
     fn forward(&self, x: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
         let (b, l, h) = x.dims3()?;
         let d = h / self.heads;
-        let split = |t: Tensor| t.reshape((b, l, self.heads, d))?.transpose(1, 2)?.contiguous();
+        let split = |t: Tensor| {
+            t.reshape((b, l, self.heads, d))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
         let q = split(self.q.forward(x)?)?;
         let k = split(self.k.forward(x)?)?;
         let v = split(self.v.forward(x)?)?;
@@ -144,7 +160,10 @@ fn need(dir: &Path, name: &str) -> Result<PathBuf, SemanticError> {
     if p.is_file() {
         Ok(p)
     } else {
-        Err(SemanticError::Missing { what: format!("text encoder file {name}"), path: p })
+        Err(SemanticError::Missing {
+            what: format!("text encoder file {name}"),
+            path: p,
+        })
     }
 }
 
@@ -155,37 +174,73 @@ impl MiniLm {
         let model_path = need(dir, "model.safetensors")?;
         let tok_path = need(dir, "tokenizer.json")?;
         let cfg_text = std::fs::read(&cfg_path).map_err(|e| SemanticError::io(&cfg_path, e))?;
-        let c: BertConfig = serde_json::from_slice(&cfg_text)
-            .map_err(|e| SemanticError::Malformed { path: cfg_path.clone(), msg: e.to_string() })?;
+        let c: BertConfig =
+            serde_json::from_slice(&cfg_text).map_err(|e| SemanticError::Malformed {
+                path: cfg_path.clone(),
+                msg: e.to_string(),
+            })?;
         if let Some(act) = &c.hidden_act {
             if act != "gelu" {
-                return Err(SemanticError::Malformed { path: cfg_path, msg: format!("hidden_act {act:?} unsupported (expected gelu)") });
+                return Err(SemanticError::Malformed {
+                    path: cfg_path,
+                    msg: format!("hidden_act {act:?} unsupported (expected gelu)"),
+                });
             }
         }
-        if c.hidden_size != MINILM_DIM || c.num_attention_heads == 0 || !c.hidden_size.is_multiple_of(c.num_attention_heads) {
+        if c.hidden_size != MINILM_DIM
+            || c.num_attention_heads == 0
+            || !c.hidden_size.is_multiple_of(c.num_attention_heads)
+        {
             return Err(SemanticError::Malformed {
                 path: cfg_path,
-                msg: format!("hidden_size {} / heads {}: expected {MINILM_DIM}", c.hidden_size, c.num_attention_heads),
+                msg: format!(
+                    "hidden_size {} / heads {}: expected {MINILM_DIM}",
+                    c.hidden_size, c.num_attention_heads
+                ),
             });
         }
         let device = Device::Cpu;
-        let model_err = |e: candle_core::Error| SemanticError::Malformed { path: model_path.clone(), msg: e.to_string() };
+        let model_err = |e: candle_core::Error| SemanticError::Malformed {
+            path: model_path.clone(),
+            msg: e.to_string(),
+        };
         // SAFETY: the weights file is opened read-only and not modified while mapped.
-        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[&model_path], DType::F32, &device) }.map_err(model_err)?;
+        let vb =
+            unsafe { VarBuilder::from_mmaped_safetensors(&[&model_path], DType::F32, &device) }
+                .map_err(model_err)?;
         let e = vb.pp("embeddings");
         let h = c.hidden_size;
-        let word = e.get((c.vocab_size, h), "word_embeddings.weight").map_err(model_err)?;
-        let pos = e.get((c.max_position_embeddings, h), "position_embeddings.weight").map_err(model_err)?;
-        let tt = e.get((c.type_vocab_size, h), "token_type_embeddings.weight").map_err(model_err)?;
+        let word = e
+            .get((c.vocab_size, h), "word_embeddings.weight")
+            .map_err(model_err)?;
+        let pos = e
+            .get((c.max_position_embeddings, h), "position_embeddings.weight")
+            .map_err(model_err)?;
+        let tt = e
+            .get((c.type_vocab_size, h), "token_type_embeddings.weight")
+            .map_err(model_err)?;
         let tok_type0 = tt.get(0).map_err(model_err)?;
         let emb_ln = LayerNorm::load(h, c.layer_norm_eps, e.pp("LayerNorm")).map_err(model_err)?;
         let layers = (0..c.num_hidden_layers)
             .map(|i| Layer::load(&c, vb.pp("encoder").pp("layer").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(model_err)?;
-        let tokenizer = InstructionTokenizer::from_file(&tok_path)
-            .map_err(|e| SemanticError::Malformed { path: tok_path.clone(), msg: e.to_string() })?;
-        Ok(Self { word, pos, tok_type0, emb_ln, layers, max_pos: c.max_position_embeddings, tokenizer, device, dir: dir.to_path_buf() })
+        let tokenizer =
+            InstructionTokenizer::from_file(&tok_path).map_err(|e| SemanticError::Malformed {
+                path: tok_path.clone(),
+                msg: e.to_string(),
+            })?;
+        Ok(Self {
+            word,
+            pos,
+            tok_type0,
+            emb_ln,
+            layers,
+            max_pos: c.max_position_embeddings,
+            tokenizer,
+            device,
+            dir: dir.to_path_buf(),
+        })
     }
 
     /// The folder the encoder was loaded from.
@@ -199,13 +254,16 @@ impl MiniLm {
 
     /// `[CLS] … [SEP]` WordPiece ids of `text` (no padding, no truncation).
     pub fn tokenize(&self, text: &str) -> Result<Vec<u32>, SemanticError> {
-        self.tokenizer.encode(text, None).map_err(|e| SemanticError::Encoder(e.to_string()))
+        self.tokenizer
+            .encode(text, None)
+            .map_err(|e| SemanticError::Encoder(e.to_string()))
     }
 
     /// `BertModel` forward: `ids` `(B, L)` integer ids, `mask` `(B, L)` 0/1 → `last_hidden_state`
     /// `(B, L, 384)` f32.
     pub fn encode(&self, ids: &Tensor, mask: &Tensor) -> Result<Tensor, SemanticError> {
-        self.encode_inner(ids, mask).map_err(|e| SemanticError::Encoder(e.to_string()))
+        self.encode_inner(ids, mask)
+            .map_err(|e| SemanticError::Encoder(e.to_string()))
     }
 
     fn encode_inner(&self, ids: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
@@ -219,7 +277,9 @@ impl MiniLm {
         let flat = ids.flatten_all()?.to_dtype(DType::U32)?;
         let h = self.word.dim(1)?;
         let x = self.word.index_select(&flat, 0)?.reshape((b, l, h))?;
-        let x = x.broadcast_add(&self.pos.narrow(0, 0, l)?.unsqueeze(0)?)?.broadcast_add(&self.tok_type0)?;
+        let x = x
+            .broadcast_add(&self.pos.narrow(0, 0, l)?.unsqueeze(0)?)?
+            .broadcast_add(&self.tok_type0)?;
         let mut x = self.emb_ln.forward(&x)?;
         let m = mask.to_dtype(DType::F32)?;
         let add = ((1.0 - m)? * -10000.0)?.reshape((b, 1, 1, l))?;
@@ -256,7 +316,9 @@ impl MiniLm {
             let v = Self::mean_pool_normalize(&h, &mask)?;
             let row: Vec<f32> = v.squeeze(0).and_then(|r| r.to_vec1()).map_err(e)?;
             if row.iter().any(|x| !x.is_finite()) {
-                return Err(SemanticError::Encoder(format!("non-finite embedding for {t:?}")));
+                return Err(SemanticError::Encoder(format!(
+                    "non-finite embedding for {t:?}"
+                )));
             }
             out.push(row);
         }

@@ -36,7 +36,10 @@ pub struct SemanticFeatures {
 }
 
 fn bad(path: &Path, msg: impl Into<String>) -> SemanticError {
-    SemanticError::Malformed { path: path.to_path_buf(), msg: msg.into() }
+    SemanticError::Malformed {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
 }
 
 struct Reader<'a> {
@@ -45,10 +48,21 @@ struct Reader<'a> {
 }
 
 impl Reader<'_> {
-    fn raw(&self, name: &str, dt: Dtype, cols: Option<usize>) -> Result<(Vec<u8>, usize), SemanticError> {
-        let t = self.st.tensor(name).map_err(|_| bad(self.path, format!("missing tensor {name:?}")))?;
+    fn raw(
+        &self,
+        name: &str,
+        dt: Dtype,
+        cols: Option<usize>,
+    ) -> Result<(Vec<u8>, usize), SemanticError> {
+        let t = self
+            .st
+            .tensor(name)
+            .map_err(|_| bad(self.path, format!("missing tensor {name:?}")))?;
         if t.dtype() != dt {
-            return Err(bad(self.path, format!("tensor {name:?}: dtype {:?}, expected {dt:?}", t.dtype())));
+            return Err(bad(
+                self.path,
+                format!("tensor {name:?}: dtype {:?}, expected {dt:?}", t.dtype()),
+            ));
         }
         let shape = t.shape();
         let ok = match cols {
@@ -56,7 +70,13 @@ impl Reader<'_> {
             Some(c) => shape.len() == 2 && shape[1] == c,
         };
         if !ok {
-            return Err(bad(self.path, format!("tensor {name:?}: shape {shape:?}, expected [n{}]", cols.map_or(String::new(), |c| format!(", {c}")))));
+            return Err(bad(
+                self.path,
+                format!(
+                    "tensor {name:?}: shape {shape:?}, expected [n{}]",
+                    cols.map_or(String::new(), |c| format!(", {c}"))
+                ),
+            ));
         }
         Ok((t.data().to_vec(), shape[0]))
     }
@@ -64,23 +84,36 @@ impl Reader<'_> {
     fn f32(&self, name: &str, rows: usize, cols: usize) -> Result<Vec<f32>, SemanticError> {
         let (b, n) = self.raw(name, Dtype::F32, Some(cols))?;
         if n != rows {
-            return Err(bad(self.path, format!("tensor {name:?}: {n} rows, expected {rows}")));
+            return Err(bad(
+                self.path,
+                format!("tensor {name:?}: {n} rows, expected {rows}"),
+            ));
         }
-        let v: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect();
+        let v: Vec<f32> = b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect();
         if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-            return Err(bad(self.path, format!("tensor {name:?}: non-finite value at row {}", i / cols)));
+            return Err(bad(
+                self.path,
+                format!("tensor {name:?}: non-finite value at row {}", i / cols),
+            ));
         }
         Ok(v)
     }
 
     fn u32(&self, name: &str) -> Result<Vec<u32>, SemanticError> {
         let (b, _) = self.raw(name, Dtype::U32, None)?;
-        Ok(b.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes"))).collect())
+        Ok(b.chunks_exact(4)
+            .map(|c| u32::from_le_bytes(c.try_into().expect("4 bytes")))
+            .collect())
     }
 
     fn u64(&self, name: &str) -> Result<Vec<u64>, SemanticError> {
         let (b, _) = self.raw(name, Dtype::U64, None)?;
-        Ok(b.chunks_exact(8).map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
+        Ok(b.chunks_exact(8)
+            .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect())
     }
 
     fn u8(&self, name: &str) -> Result<Vec<u8>, SemanticError> {
@@ -91,7 +124,13 @@ impl Reader<'_> {
     fn offsets(&self, name: &str, nv: usize) -> Result<Vec<u32>, SemanticError> {
         let off = self.u32(name)?;
         if off.len() != nv + 1 || off[0] != 0 || off.windows(2).any(|w| w[1] < w[0]) {
-            return Err(bad(self.path, format!("tensor {name:?}: not {} non-decreasing offsets from 0", nv + 1)));
+            return Err(bad(
+                self.path,
+                format!(
+                    "tensor {name:?}: not {} non-decreasing offsets from 0",
+                    nv + 1
+                ),
+            ));
         }
         Ok(off)
     }
@@ -100,7 +139,11 @@ impl Reader<'_> {
 impl SemanticFeatures {
     /// Opens and validates a cache file (or a directory holding [`crate::CACHE_FILE`]).
     pub fn open(path: &Path) -> Result<Self, SemanticError> {
-        let path = if path.is_dir() { path.join(crate::CACHE_FILE) } else { path.to_path_buf() };
+        let path = if path.is_dir() {
+            path.join(crate::CACHE_FILE)
+        } else {
+            path.to_path_buf()
+        };
         if !path.is_file() {
             return Err(SemanticError::Missing {
                 what: "semantic feature cache (build it with `dart-vln features build`)".into(),
@@ -108,14 +151,22 @@ impl SemanticFeatures {
             });
         }
         let bytes = std::fs::read(&path).map_err(|e| SemanticError::io(&path, e))?;
-        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
+        let (_, meta) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
+        let st = SafeTensors::deserialize(&bytes)
+            .map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
         let text = meta
             .metadata()
             .as_ref()
             .and_then(|m| m.get(INDEX_KEY))
-            .ok_or_else(|| bad(&path, format!("no {INDEX_KEY:?} metadata: not a semantic feature cache")))?;
-        let index: CacheIndex = serde_json::from_str(text).map_err(|e| bad(&path, format!("index: {e}")))?;
+            .ok_or_else(|| {
+                bad(
+                    &path,
+                    format!("no {INDEX_KEY:?} metadata: not a semantic feature cache"),
+                )
+            })?;
+        let index: CacheIndex =
+            serde_json::from_str(text).map_err(|e| bad(&path, format!("index: {e}")))?;
         if index.version != CACHE_VERSION || index.minilm_dim != MINILM_DIM {
             return Err(bad(
                 &path,
@@ -124,9 +175,15 @@ impl SemanticFeatures {
         }
         let nv = index.viewpoints.len();
         if index.scans.iter().map(|s| s.1).sum::<usize>() != nv {
-            return Err(bad(&path, "index: scan viewpoint counts do not add up to the viewpoint list"));
+            return Err(bad(
+                &path,
+                "index: scan viewpoint counts do not add up to the viewpoint list",
+            ));
         }
-        let r = Reader { st: &st, path: &path };
+        let r = Reader {
+            st: &st,
+            path: &path,
+        };
         let nn = index.names.len();
         let emb = r.f32("names.emb", nn, MINILM_DIM)?;
         let vp_pos = r.f32("vp.pos", nv, 3)?;
@@ -145,13 +202,20 @@ impl SemanticFeatures {
         let obj_name = r.u32("obj.name")?;
         let obj_geo = r.f32("obj.geo", k, 4)?;
         let obj_size = r.f32("obj.size", k, 2)?;
-        if los_name.len() != m || los_views.len() != m || cand_view.len() != c || obj_name.len() != k || index.obj_ids.len() != k {
+        if los_name.len() != m
+            || los_views.len() != m
+            || cand_view.len() != c
+            || obj_name.len() != k
+            || index.obj_ids.len() != k
+        {
             return Err(bad(&path, "record arrays disagree with their offsets"));
         }
         if los_name.iter().chain(&obj_name).any(|&i| i as usize >= nn) {
             return Err(bad(&path, format!("name index out of range (names: {nn})")));
         }
-        if cand_view.iter().any(|&v| v as usize >= NUM_VIEWS) || los_views.iter().any(|&b| b >> NUM_VIEWS != 0) {
+        if cand_view.iter().any(|&v| v as usize >= NUM_VIEWS)
+            || los_views.iter().any(|&b| b >> NUM_VIEWS != 0)
+        {
             return Err(bad(&path, "view index out of range"));
         }
         let mut rows: HashMap<String, HashMap<String, usize>> = HashMap::new();
@@ -213,7 +277,11 @@ impl SemanticFeatures {
     /// Camera position (scan frame, metres) of a viewpoint.
     pub fn camera_position(&self, scan: &str, vp: &str) -> Result<[f32; 3], ObserveError> {
         let r = self.row(scan, vp)?;
-        Ok([self.vp_pos[3 * r], self.vp_pos[3 * r + 1], self.vp_pos[3 * r + 2]])
+        Ok([
+            self.vp_pos[3 * r],
+            self.vp_pos[3 * r + 1],
+            self.vp_pos[3 * r + 2],
+        ])
     }
 
     /// Statistics recorded at build time.
@@ -232,8 +300,14 @@ impl SemanticFeatures {
     }
 
     fn row(&self, scan: &str, vp: &str) -> Result<usize, ObserveError> {
-        let m = self.rows.get(scan).ok_or_else(|| ScanError::UnknownScan { scan: scan.to_string(), path: self.path.clone() })?;
-        Ok(*m.get(vp).ok_or_else(|| ScanError::UnknownViewpoint { scan: scan.to_string(), viewpoint: vp.to_string() })?)
+        let m = self.rows.get(scan).ok_or_else(|| ScanError::UnknownScan {
+            scan: scan.to_string(),
+            path: self.path.clone(),
+        })?;
+        Ok(*m.get(vp).ok_or_else(|| ScanError::UnknownViewpoint {
+            scan: scan.to_string(),
+            viewpoint: vp.to_string(),
+        })?)
     }
 
     fn assemble(&self, r: usize) -> Observation {
@@ -241,7 +315,12 @@ impl SemanticFeatures {
         let mut views = vec![0f32; NUM_VIEWS * VIEW_DIM];
         let mut nearest = [f32::INFINITY; NUM_VIEWS];
         let (l0, l1) = (self.los_off[r] as usize, self.los_off[r + 1] as usize);
-        let mut patches = Patches { feats: Vec::with_capacity((l1 - l0) * GRID_DIM), dim: GRID_DIM, xy: Vec::new(), valid: Vec::new() };
+        let mut patches = Patches {
+            feats: Vec::with_capacity((l1 - l0) * GRID_DIM),
+            dim: GRID_DIM,
+            xy: Vec::new(),
+            valid: Vec::new(),
+        };
         for j in l0..l1 {
             let e = self.name_embedding(self.los_name[j] as usize);
             let g = &self.los_geo[4 * j..4 * j + 4];
@@ -267,7 +346,9 @@ impl SemanticFeatures {
             }
             patches.feats.extend_from_slice(e);
             patches.feats.extend([dz, dist]);
-            patches.xy.push([self.los_xyz[3 * j], self.los_xyz[3 * j + 1]]);
+            patches
+                .xy
+                .push([self.los_xyz[3 * j], self.los_xyz[3 * j + 1]]);
             patches.valid.push(true);
         }
         for ix in 0..NUM_VIEWS {
@@ -286,16 +367,29 @@ impl SemanticFeatures {
             row[6] += 1.0;
         }
         let (o0, o1) = (self.obj_off[r] as usize, self.obj_off[r + 1] as usize);
-        let mut objects = Objects { feats: Vec::with_capacity((o1 - o0) * OBJ_DIM), dim: OBJ_DIM, ..Default::default() };
+        let mut objects = Objects {
+            feats: Vec::with_capacity((o1 - o0) * OBJ_DIM),
+            dim: OBJ_DIM,
+            ..Default::default()
+        };
         for j in o0..o1 {
             let g = &self.obj_geo[4 * j..4 * j + 4];
-            objects.feats.extend_from_slice(self.name_embedding(self.obj_name[j] as usize));
+            objects
+                .feats
+                .extend_from_slice(self.name_embedding(self.obj_name[j] as usize));
             objects.feats.extend([g[2], g[3]]);
             objects.directions.push([g[0], g[1]]);
-            objects.sizes.push([self.obj_size[2 * j], self.obj_size[2 * j + 1]]);
+            objects
+                .sizes
+                .push([self.obj_size[2 * j], self.obj_size[2 * j + 1]]);
             objects.ids.push(self.index.obj_ids[j].clone());
         }
-        Observation { views, view_dim: VIEW_DIM, patches, objects: Some(objects) }
+        Observation {
+            views,
+            view_dim: VIEW_DIM,
+            patches,
+            objects: Some(objects),
+        }
     }
 }
 

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use vln_data::DataDir;
 use vln_observe::ObservationSource;
-use vln_semantic::{build_cache, BuildOptions, MiniLm, SemanticFeatures, GRID_DIM, OBJ_DIM, VIEW_DIM};
+use vln_semantic::{
+    build_cache, BuildOptions, MiniLm, SemanticFeatures, GRID_DIM, OBJ_DIM, VIEW_DIM,
+};
 
 const SCAN: &str = "17DRP5sb8fy";
 
@@ -14,11 +16,15 @@ fn data() -> DataDir {
 }
 
 fn encoder_dir() -> PathBuf {
-    vln_data::locate_text_encoder(None).expect("text encoder (../shared/models/minilm-l6) is required for this test")
+    vln_data::locate_text_encoder(None)
+        .expect("text encoder (../shared/models/minilm-l6) is required for this test")
 }
 
 fn opts() -> BuildOptions {
-    BuildOptions { scans: Some(vec![SCAN.into()]), ..Default::default() }
+    BuildOptions {
+        scans: Some(vec![SCAN.into()]),
+        ..Default::default()
+    }
 }
 
 /// One cache of the test scan, built once per test binary.
@@ -35,21 +41,32 @@ fn cache() -> &'static (tempfile::TempDir, PathBuf) {
 
 fn read_f32(t: &safetensors::tensor::TensorView) -> Vec<f32> {
     assert_eq!(t.dtype(), safetensors::Dtype::F32);
-    t.data().chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+    t.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 fn read_i64(t: &safetensors::tensor::TensorView) -> Vec<i64> {
-    t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()
+    t.data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 #[test]
 fn minilm_matches_the_pytorch_reference() {
     let shared = vln_data::shared_dir().expect("../shared is required for this test");
     let refdir = shared.join("fixtures/minilm-reference");
-    let bytes = std::fs::read(refdir.join("reference.safetensors")).expect("minilm-reference fixture is required");
-    let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(refdir.join("meta.json")).unwrap()).unwrap();
+    let bytes = std::fs::read(refdir.join("reference.safetensors"))
+        .expect("minilm-reference fixture is required");
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(refdir.join("meta.json")).unwrap()).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let (ids_t, mask_t) = (st.tensor("input_ids").unwrap(), st.tensor("attention_mask").unwrap());
+    let (ids_t, mask_t) = (
+        st.tensor("input_ids").unwrap(),
+        st.tensor("attention_mask").unwrap(),
+    );
     let (b, l) = (ids_t.shape()[0], ids_t.shape()[1]);
     let ids: Vec<u32> = read_i64(&ids_t).into_iter().map(|x| x as u32).collect();
     let mask: Vec<f32> = read_i64(&mask_t).into_iter().map(|x| x as f32).collect();
@@ -73,11 +90,25 @@ fn minilm_matches_the_pytorch_reference() {
     }
     let pooled = MiniLm::mean_pool_normalize(&h, &mt).unwrap();
     let got_p: Vec<f32> = pooled.flatten_all().unwrap().to_vec1().unwrap();
-    let max_p = got_p.iter().zip(&want_p).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let max_p = got_p
+        .iter()
+        .zip(&want_p)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
     // One sentence at a time (no padding), as the cache embeds names.
-    let sents: Vec<&str> = meta["sentences"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    let sents: Vec<&str> = meta["sentences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
     let single = m.sentence_embeddings(&sents).unwrap();
-    let max_s = single.iter().flatten().zip(&want_p).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let max_s = single
+        .iter()
+        .flatten()
+        .zip(&want_p)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
     eprintln!("max |Δ| last_hidden_state {max_h:.2e}, pooled (batched) {max_p:.2e}, pooled (one by one) {max_s:.2e}");
     assert!(max_h <= 1e-4, "last_hidden_state max |Δ| {max_h}");
     assert!(max_p <= 1e-4, "mean_pooled_normalized max |Δ| {max_p}");
@@ -86,7 +117,10 @@ fn minilm_matches_the_pytorch_reference() {
 
 #[test]
 fn missing_encoder_files_are_named() {
-    let err = MiniLm::load(Path::new("/nonexistent/minilm")).err().unwrap().to_string();
+    let err = MiniLm::load(Path::new("/nonexistent/minilm"))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("/nonexistent/minilm/config.json"), "{err}");
 }
 
@@ -94,9 +128,23 @@ fn missing_encoder_files_are_named() {
 fn build_is_deterministic() {
     let (_, first) = cache();
     let dir = tempfile::tempdir().unwrap();
-    let again = build_cache(&data(), &encoder_dir(), &dir.path().join("again.safetensors"), &opts()).unwrap();
-    let (a, b) = (std::fs::read(first).unwrap(), std::fs::read(&again.path).unwrap());
-    assert!(a == b, "two builds differ ({} vs {} bytes)", a.len(), b.len());
+    let again = build_cache(
+        &data(),
+        &encoder_dir(),
+        &dir.path().join("again.safetensors"),
+        &opts(),
+    )
+    .unwrap();
+    let (a, b) = (
+        std::fs::read(first).unwrap(),
+        std::fs::read(&again.path).unwrap(),
+    );
+    assert!(
+        a == b,
+        "two builds differ ({} vs {} bytes)",
+        a.len(),
+        b.len()
+    );
 }
 
 #[test]
@@ -104,7 +152,10 @@ fn observe_real_scan() {
     let (_, path) = cache();
     let f = SemanticFeatures::open(path).unwrap();
     assert!(f.setting().contains("semantic perception"));
-    assert_eq!((f.view_dim(), f.grid_dim(), f.obj_dim()), (VIEW_DIM, GRID_DIM, Some(OBJ_DIM)));
+    assert_eq!(
+        (f.view_dim(), f.grid_dim(), f.obj_dim()),
+        (VIEW_DIM, GRID_DIM, Some(OBJ_DIM))
+    );
     let vps = f.viewpoints(SCAN).unwrap().to_vec();
     let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
     assert_eq!(vps.len(), scan.len());
@@ -117,7 +168,11 @@ fn observe_real_scan() {
     let per_call = t.elapsed().as_secs_f64() * 1e6 / vps.len() as f64;
     for (i, (vp, o)) in vps.iter().zip(&obs).enumerate() {
         assert_eq!(o.views.len(), 36 * VIEW_DIM);
-        assert!(o.views.iter().chain(&o.patches.feats).all(|x| x.is_finite()));
+        assert!(o
+            .views
+            .iter()
+            .chain(&o.patches.feats)
+            .all(|x| x.is_finite()));
         assert_eq!(o.patches.feats.len(), o.patches.len() * GRID_DIM);
         assert!(o.patches.valid.iter().all(|&v| v));
         let ob = o.objects.as_ref().unwrap();
@@ -142,7 +197,10 @@ fn observe_real_scan() {
         slots as f64 / n as f64,
         objs as f64 / n as f64
     );
-    assert!(with_slots * 10 >= n * 9, "only {with_slots}/{n} viewpoints have a slot");
+    assert!(
+        with_slots * 10 >= n * 9,
+        "only {with_slots}/{n} viewpoints have a slot"
+    );
     assert_eq!(with_nav_view, n);
     // Grid slot of a known object sits at its objpos xy; the pooled view holds its embedding.
     let o = &obs[0];
@@ -152,7 +210,10 @@ fn observe_real_scan() {
     let d = o.patches.feats[GRID_DIM - 1];
     let xy = o.patches.xy[0];
     let horiz = ((xy[0] - cam[0]).powi(2) + (xy[1] - cam[1]).powi(2)).sqrt();
-    assert!(horiz <= d + 1e-4, "slot xy is within its distance of the camera");
+    assert!(
+        horiz <= d + 1e-4,
+        "slot xy is within its distance of the camera"
+    );
     // Reading twice gives the same observation.
     assert_eq!(f.observe(SCAN, &vps[3]).unwrap(), obs[3]);
 }
@@ -166,7 +227,10 @@ fn errors_name_the_item() {
     let e = f.observe(SCAN, "deadbeef").unwrap_err().to_string();
     assert!(e.contains("deadbeef") && e.contains(SCAN), "{e}");
 
-    let e = SemanticFeatures::open(Path::new("/nonexistent/cache.safetensors")).err().unwrap().to_string();
+    let e = SemanticFeatures::open(Path::new("/nonexistent/cache.safetensors"))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("/nonexistent/cache.safetensors"), "{e}");
 
     let dir = tempfile::tempdir().unwrap();
@@ -181,7 +245,10 @@ fn errors_name_the_item() {
     let v = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], &x).unwrap();
     std::fs::write(&other, safetensors::serialize([("x", v)], None).unwrap()).unwrap();
     let e = SemanticFeatures::open(&other).err().unwrap().to_string();
-    assert!(e.contains("other.safetensors") && e.contains("dart_vln.semantic"), "{e}");
+    assert!(
+        e.contains("other.safetensors") && e.contains("dart_vln.semantic"),
+        "{e}"
+    );
 
     // A NaN in the name embeddings.
     let mut bytes = std::fs::read(path).unwrap();
@@ -199,6 +266,16 @@ fn errors_name_the_item() {
     assert!(SemanticFeatures::open(&cut).is_err());
 
     // Detections are refused with a reason.
-    let e = build_cache(&data(), &encoder_dir(), dir.path(), &BuildOptions { detections: true, ..opts() }).unwrap_err().to_string();
+    let e = build_cache(
+        &data(),
+        &encoder_dir(),
+        dir.path(),
+        &BuildOptions {
+            detections: true,
+            ..opts()
+        },
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("detections"), "{e}");
 }

@@ -18,20 +18,39 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json { path: PathBuf, line: usize, column: usize, msg: String },
+    Json {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        msg: String,
+    },
     #[error("{path}: item {index}: {msg}")]
-    Malformed { path: PathBuf, index: usize, msg: String },
+    Malformed {
+        path: PathBuf,
+        index: usize,
+        msg: String,
+    },
     #[error("no episode file for {task} split {split:?}: expected {path}")]
-    UnknownSplit { task: Task, split: String, path: PathBuf },
+    UnknownSplit {
+        task: Task,
+        split: String,
+        path: PathBuf,
+    },
     #[error("{0}")]
     Tokenizer(String),
 }
 
 /// Reads and parses a JSON file, reporting line and column on malformed input.
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TaskError> {
-    let bytes = std::fs::read(path).map_err(|source| TaskError::Io { path: path.to_path_buf(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| TaskError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     serde_json::from_slice(&bytes).map_err(|e| TaskError::Json {
         path: path.to_path_buf(),
         line: e.line(),
@@ -92,7 +111,11 @@ fn id_string(v: &serde_json::Value) -> String {
 pub fn load_split(data: &DataDir, task: Task, split: &str) -> Result<Vec<Episode>, TaskError> {
     let path = data.split_file(task, split);
     if !path.is_file() {
-        return Err(TaskError::UnknownSplit { task, split: split.to_string(), path });
+        return Err(TaskError::UnknownSplit {
+            task,
+            split: split.to_string(),
+            path,
+        });
     }
     match task {
         Task::R2r => parse_items(&path, None),
@@ -104,20 +127,35 @@ pub fn load_split(data: &DataDir, task: Task, split: &str) -> Result<Vec<Episode
 }
 
 /// Parses an R2R (`objects == None`) or REVERIE episode file.
-pub fn parse_items(path: &Path, objects: Option<&ObjectAnnotations>) -> Result<Vec<Episode>, TaskError> {
+pub fn parse_items(
+    path: &Path,
+    objects: Option<&ObjectAnnotations>,
+) -> Result<Vec<Episode>, TaskError> {
     let items: Vec<RawItem> = read_json(path)?;
     let mut out = Vec::new();
     let mut seen = HashSet::new();
     for (index, it) in items.into_iter().enumerate() {
-        let bad = |msg: String| TaskError::Malformed { path: path.to_path_buf(), index, msg };
+        let bad = |msg: String| TaskError::Malformed {
+            path: path.to_path_buf(),
+            index,
+            msg,
+        };
         if it.path.is_empty() {
             return Err(bad("empty path".into()));
         }
         let path_id = id_string(&it.path_id);
         let (prefix, obj_id, goals) = match objects {
-            None => (path_id.clone(), None, vec![it.path.last().cloned().unwrap_or_default()]),
+            None => (
+                path_id.clone(),
+                None,
+                vec![it.path.last().cloned().unwrap_or_default()],
+            ),
             Some(objs) => {
-                let obj = it.obj_id.as_ref().map(id_string).ok_or_else(|| bad("REVERIE item without objId".into()))?;
+                let obj = it
+                    .obj_id
+                    .as_ref()
+                    .map(id_string)
+                    .ok_or_else(|| bad("REVERIE item without objId".into()))?;
                 let prefix = it.id.clone().unwrap_or_else(|| format!("{path_id}_{obj}"));
                 let goals = objs.viewpoints_of(&it.scan, &obj);
                 (prefix, Some(obj), goals)
@@ -162,7 +200,11 @@ mod tests {
     #[test]
     fn r2r_instr_ids_are_path_id_and_index() {
         let d = tmpdir("r2r");
-        let p = write(&d, "r.json", r#"[{"scan":"s","path_id":7,"path":["a","b"],"heading":1.5,"instructions":["go","walk"],"distance":3.0}]"#);
+        let p = write(
+            &d,
+            "r.json",
+            r#"[{"scan":"s","path_id":7,"path":["a","b"],"heading":1.5,"instructions":["go","walk"],"distance":3.0}]"#,
+        );
         let e = parse_items(&p, None).unwrap();
         assert_eq!(e.len(), 2);
         assert_eq!(e[1].instr_id, "7_1");
@@ -180,7 +222,11 @@ mod tests {
             r#"{"s_a":{"5":{"name":"lamp","visible_pos":[1],"bbox2d":[[0,0,1,1]]}},"s_c":{"5":{"name":"lamp","visible_pos":[2],"bbox2d":[[0,0,1,1]]},"6":{"name":"rug","visible_pos":[3],"bbox2d":[[0,0,1,1]]}},"t_c":{"5":{"name":"x","visible_pos":[],"bbox2d":[]}}}"#,
         );
         let objs = ObjectAnnotations::load(&bb).unwrap();
-        let p = write(&d, "v.json", r#"[{"scan":"s","path_id":9,"id":"9_5","objId":5,"path":["b","c"],"heading":0.0,"instructions":["find the lamp"]}]"#);
+        let p = write(
+            &d,
+            "v.json",
+            r#"[{"scan":"s","path_id":9,"id":"9_5","objId":5,"path":["b","c"],"heading":0.0,"instructions":["find the lamp"]}]"#,
+        );
         let e = parse_items(&p, Some(&objs)).unwrap();
         assert_eq!(e[0].instr_id, "9_5_0");
         assert_eq!(e[0].obj_id.as_deref(), Some("5"));
@@ -192,9 +238,15 @@ mod tests {
         let d = tmpdir("bad");
         let p = write(&d, "bad.json", "[\n{\"scan\": \"s\",\n \"path_id\": 1, \"path\": [], \"heading\": 0, \"instructions\": []}]");
         let err = parse_items(&p, None).unwrap_err().to_string();
-        assert!(err.contains("item 0") && err.contains("empty path"), "{err}");
+        assert!(
+            err.contains("item 0") && err.contains("empty path"),
+            "{err}"
+        );
         let p = write(&d, "trunc.json", "[\n{\"scan\": ");
         let err = parse_items(&p, None).unwrap_err().to_string();
-        assert!(err.contains("trunc.json") && err.contains("line 2"), "{err}");
+        assert!(
+            err.contains("trunc.json") && err.contains("line 2"),
+            "{err}"
+        );
     }
 }

@@ -33,12 +33,24 @@ impl ObjectAnnotations {
         for (key, objs) in raw {
             // Scan ids contain no '_' but viewpoint hashes never do either; split at the first.
             let Some((scan, vp)) = key.split_once('_') else {
-                return Err(TaskError::Malformed { path: path.to_path_buf(), index: 0, msg: format!("key {key:?} is not <scan>_<viewpoint>") });
+                return Err(TaskError::Malformed {
+                    path: path.to_path_buf(),
+                    index: 0,
+                    msg: format!("key {key:?} is not <scan>_<viewpoint>"),
+                });
             };
             for obj in objs.keys() {
-                out.obj_vps.entry(scan.to_string()).or_default().entry(obj.clone()).or_default().push(vp.to_string());
+                out.obj_vps
+                    .entry(scan.to_string())
+                    .or_default()
+                    .entry(obj.clone())
+                    .or_default()
+                    .push(vp.to_string());
             }
-            out.by_vp.entry(scan.to_string()).or_default().insert(vp.to_string(), objs);
+            out.by_vp
+                .entry(scan.to_string())
+                .or_default()
+                .insert(vp.to_string(), objs);
         }
         for objs in out.obj_vps.values_mut() {
             for vps in objs.values_mut() {
@@ -50,7 +62,11 @@ impl ObjectAnnotations {
 
     /// Viewpoints of `scan` whose annotation lists `obj` (REVERIE goal viewpoints).
     pub fn viewpoints_of(&self, scan: &str, obj: &str) -> Vec<String> {
-        self.obj_vps.get(scan).and_then(|m| m.get(obj)).cloned().unwrap_or_default()
+        self.obj_vps
+            .get(scan)
+            .and_then(|m| m.get(obj))
+            .cloned()
+            .unwrap_or_default()
     }
 
     /// Objects annotated at a viewpoint, by objId.

@@ -14,12 +14,16 @@ pub struct InstructionTokenizer {
 
 impl InstructionTokenizer {
     pub fn from_file(path: &Path) -> Result<Self, TaskError> {
-        let mut inner = tokenizers::Tokenizer::from_file(path)
-            .map_err(|e| TaskError::Tokenizer(format!("cannot load tokenizer {}: {e}", path.display())))?;
+        let mut inner = tokenizers::Tokenizer::from_file(path).map_err(|e| {
+            TaskError::Tokenizer(format!("cannot load tokenizer {}: {e}", path.display()))
+        })?;
         inner.with_padding(None);
-        inner
-            .with_truncation(None)
-            .map_err(|e| TaskError::Tokenizer(format!("{}: cannot disable truncation: {e}", path.display())))?;
+        inner.with_truncation(None).map_err(|e| {
+            TaskError::Tokenizer(format!(
+                "{}: cannot disable truncation: {e}",
+                path.display()
+            ))
+        })?;
         Ok(InstructionTokenizer { inner })
     }
 
@@ -46,7 +50,8 @@ mod tests {
     use super::*;
 
     fn minilm() -> std::path::PathBuf {
-        vln_data::locate_text_encoder(None).expect("text encoder (../shared/models/minilm-l6) is required for this test")
+        vln_data::locate_text_encoder(None)
+            .expect("text encoder (../shared/models/minilm-l6) is required for this test")
     }
 
     #[test]
@@ -55,17 +60,25 @@ mod tests {
         let tok = InstructionTokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
         let shared = vln_data::shared_dir().expect("../shared is required for this test");
         let refdir = shared.join("fixtures/minilm-reference");
-        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(refdir.join("meta.json")).unwrap()).unwrap();
+        let meta: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(refdir.join("meta.json")).unwrap()).unwrap();
         let bytes = std::fs::read(refdir.join("reference.safetensors")).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         let ids = st.tensor("input_ids").unwrap();
         let mask = st.tensor("attention_mask").unwrap();
         let cols = ids.shape()[1];
-        let as_i64 = |b: &[u8]| b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect::<Vec<_>>();
+        let as_i64 = |b: &[u8]| {
+            b.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect::<Vec<_>>()
+        };
         let (ids, mask) = (as_i64(ids.data()), as_i64(mask.data()));
         for (row, s) in meta["sentences"].as_array().unwrap().iter().enumerate() {
             let got = tok.encode(s.as_str().unwrap(), None).unwrap();
-            let want: Vec<u32> = (0..cols).filter(|&c| mask[row * cols + c] == 1).map(|c| ids[row * cols + c] as u32).collect();
+            let want: Vec<u32> = (0..cols)
+                .filter(|&c| mask[row * cols + c] == 1)
+                .map(|c| ids[row * cols + c] as u32)
+                .collect();
             assert_eq!(got, want, "sentence {row}");
         }
         // A long text must not be cut or padded to the baked-in 128.
@@ -78,7 +91,10 @@ mod tests {
 
     #[test]
     fn missing_tokenizer_is_named() {
-        let err = InstructionTokenizer::from_file(Path::new("/nonexistent/tokenizer.json")).err().unwrap().to_string();
+        let err = InstructionTokenizer::from_file(Path::new("/nonexistent/tokenizer.json"))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(err.contains("/nonexistent/tokenizer.json"), "{err}");
     }
 }

@@ -6,11 +6,20 @@ use vln_train::{train, TrainOptions};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let get = |k: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).cloned();
+    let get = |k: &str| {
+        args.iter()
+            .position(|a| a == k)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
     let has = |k: &str| args.iter().any(|a| a == k);
-    let task = get("--task").unwrap_or_else(|| "r2r".into()).parse().expect("--task r2r|reverie");
+    let task = get("--task")
+        .unwrap_or_else(|| "r2r".into())
+        .parse()
+        .expect("--task r2r|reverie");
     let out = PathBuf::from(get("--out").expect("--out DIR"));
-    let features = PathBuf::from(get("--features").unwrap_or_else(|| "/tmp/sem-cache.safetensors".into()));
+    let features =
+        PathBuf::from(get("--features").unwrap_or_else(|| "/tmp/sem-cache.safetensors".into()));
     let mut o = TrainOptions::new(task, out, features);
     macro_rules! opt {
         ($k:literal, $f:ident) => {
@@ -51,7 +60,9 @@ fn main() {
     o.precompute_text = !has("--lazy-text");
     o.progress_bar = !has("--no-progress");
     let t0 = std::time::Instant::now();
-    match train(&o, &mut |s: &str| eprintln!("[{:>7.1}s] {s}", t0.elapsed().as_secs_f64())) {
+    match train(&o, &mut |s: &str| {
+        eprintln!("[{:>7.1}s] {s}", t0.elapsed().as_secs_f64())
+    }) {
         Ok(r) => println!("{}", serde_json::to_string_pretty(&r).unwrap()),
         Err(e) => {
             eprintln!("error: {e}");

@@ -7,17 +7,32 @@ use vln_data::{DataDir, Task};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let get = |k: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).cloned();
+    let get = |k: &str| {
+        args.iter()
+            .position(|a| a == k)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
     let dir = PathBuf::from(get("--model").expect("--model DIR"));
-    let task: Task = get("--task").unwrap_or_else(|| "r2r".into()).parse().expect("task");
+    let task: Task = get("--task")
+        .unwrap_or_else(|| "r2r".into())
+        .parse()
+        .expect("task");
     let split = get("--split").unwrap_or_else(|| "val_unseen".into());
-    let features = PathBuf::from(get("--features").unwrap_or_else(|| "/tmp/sem-cache.safetensors".into()));
+    let features =
+        PathBuf::from(get("--features").unwrap_or_else(|| "/tmp/sem-cache.safetensors".into()));
     let threads: usize = get("--threads").map(|v| v.parse().unwrap()).unwrap_or(2);
-    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     let mc = gridmm::GridMMConfig::from_json_value(&cfg["model"]).unwrap();
     let max_action_len = cfg["max_action_len"].as_u64().unwrap_or(15) as usize;
     let max_instr_len = cfg["max_instr_len"].as_u64().unwrap_or(200) as usize;
-    let model = gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let model = gridmm::GridMM::load(
+        &mc,
+        &dir.join("model.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
     let data = DataDir::locate(None).unwrap();
     let mut eps = vln_tasks::load_split(&data, task, &split).unwrap();
     if let Some(n) = get("--limit") {
@@ -27,7 +42,27 @@ fn main() {
     let obs = vln_semantic::SemanticFeatures::open(&features).unwrap();
     let tok = vln_train::zero_id_tokenizer().unwrap();
     let text = vln_train::MiniLmText::load(&vln_data::locate_text_encoder(None).unwrap()).unwrap();
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-    let v = pool.install(|| vln_train::validate(&model, &scans, &obs, &tok, &text, task, &eps, max_action_len, max_instr_len)).unwrap();
-    println!("{}", serde_json::json!({"model": dir, "task": task.name(), "split": split, "variant": "baseline", "scores": v}));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    let v = pool
+        .install(|| {
+            vln_train::validate(
+                &model,
+                &scans,
+                &obs,
+                &tok,
+                &text,
+                task,
+                &eps,
+                max_action_len,
+                max_instr_len,
+            )
+        })
+        .unwrap();
+    println!(
+        "{}",
+        serde_json::json!({"model": dir, "task": task.name(), "split": split, "variant": "baseline", "scores": v})
+    );
 }

@@ -24,7 +24,15 @@ impl AdamW {
             vars.push((n, v, z.clone(), z));
         }
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(AdamW { vars, step_t: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay })
+        Ok(AdamW {
+            vars,
+            step_t: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+        })
     }
 
     pub fn vars(&self) -> impl Iterator<Item = (&str, &Var)> {
@@ -51,7 +59,8 @@ impl AdamW {
             let nm = ((&*m * b1)? + (g * (1.0 - b1))?)?;
             let nv = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let upd = ((&nm * scale_m)? / ((&nv * scale_v)?.sqrt()? + self.eps)?)?;
-            let theta = ((var.as_tensor() * (1.0 - self.lr * self.weight_decay))? - (upd * self.lr)?)?;
+            let theta =
+                ((var.as_tensor() * (1.0 - self.lr * self.weight_decay))? - (upd * self.lr)?)?;
             var.set(&theta)?;
             *m = nm;
             *v = nv;

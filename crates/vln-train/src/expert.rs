@@ -5,7 +5,11 @@ use vln_scans::Scan;
 /// Goal viewpoint indices of an episode: the path end (R2R) or the object's viewpoints
 /// (REVERIE, `Episode::goals`), falling back to the path end.
 pub fn goal_indices(scan: &Scan, ep: &vln_tasks::Episode) -> Vec<usize> {
-    let mut g: Vec<usize> = ep.goals.iter().filter_map(|v| scan.index_of(v).ok()).collect();
+    let mut g: Vec<usize> = ep
+        .goals
+        .iter()
+        .filter_map(|v| scan.index_of(v).ok())
+        .collect();
     if g.is_empty() {
         if let Some(end) = ep.path.last().and_then(|v| scan.index_of(v).ok()) {
             g.push(end);
@@ -17,11 +21,22 @@ pub fn goal_indices(scan: &Scan, ep: &vln_tasks::Episode) -> Vec<usize> {
 /// The expert's score index at `cur`: 0 (STOP) at a goal; otherwise `j + 1` for the
 /// non-visited node `nodes[j]` minimising `d(cur, v) + min_g d(v, g)` on the full scan graph
 /// (first minimum wins); `None` when no non-visited node is reachable.
-pub fn expert_action(scan: &Scan, cur: usize, nodes: &[usize], visited: &[usize], goals: &[usize]) -> Option<usize> {
+pub fn expert_action(
+    scan: &Scan,
+    cur: usize,
+    nodes: &[usize],
+    visited: &[usize],
+    goals: &[usize],
+) -> Option<usize> {
     if goals.contains(&cur) {
         return Some(0);
     }
-    let to_goal = |v: usize| goals.iter().map(|&g| scan.distance(v, g)).fold(f64::INFINITY, f64::min);
+    let to_goal = |v: usize| {
+        goals
+            .iter()
+            .map(|&g| scan.distance(v, g))
+            .fold(f64::INFINITY, f64::min)
+    };
     let mut best: Option<(usize, f64)> = None;
     for (j, &v) in nodes.iter().enumerate() {
         if visited.contains(&v) {

@@ -66,7 +66,10 @@ pub enum TrainError {
 pub type Result<T> = std::result::Result<T, TrainError>;
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
-    TrainError::Io { path: path.to_path_buf(), msg: e.to_string() }
+    TrainError::Io {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    }
 }
 
 /// The shipped small config: semantic observations (views 776, grid slots 386), MiniLM text
@@ -81,7 +84,11 @@ pub fn small_config(task: Task) -> GridMMConfig {
         grid_feat_size: vln_semantic::GRID_DIM,
         max_action_steps: 20,
         image_feat_size: vln_semantic::VIEW_DIM,
-        obj_feat_size: if task == Task::Reverie { vln_semantic::OBJ_DIM } else { 0 },
+        obj_feat_size: if task == Task::Reverie {
+            vln_semantic::OBJ_DIM
+        } else {
+            0
+        },
         // Object names are MiniLM embeddings, as is the instruction: let the head use the match.
         og_text_match: task == Task::Reverie,
         num_l_layers: 1,
@@ -103,9 +110,18 @@ pub struct Hyper {
     pub teacher_ratio: f64,
     /// Weight of the REVERIE grounding CE.
     pub grounding_weight: f64,
+    /// Weight of the navigation CE at steps whose expert action is STOP (1 = plain CE). STOP is
+    /// one decision per episode against several moves, and a navigator that never stops loses
+    /// most of its SPL.
+    #[serde(default = "one")]
+    pub stop_weight: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
     pub seed: u64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// Per-episode accumulation of the imitation loss while the navigator runs.
@@ -115,6 +131,7 @@ pub struct TrainPolicy<'g> {
     pub goals: &'g [usize],
     pub obj_id: Option<&'g str>,
     pub grounding_weight: f64,
+    pub stop_weight: f64,
     pub nav_losses: Vec<Tensor>,
     pub ground_losses: Vec<Tensor>,
     /// Steps where the expert agreed with the model's argmax.
@@ -128,20 +145,44 @@ fn ce_at(logits: &Tensor, target: usize) -> candle_core::Result<Tensor> {
 
 impl Policy for TrainPolicy<'_> {
     fn choose(&mut self, s: &StepView<'_>) -> std::result::Result<usize, NavError> {
-        let terr = |source| NavError::Tensor { instr_id: s.episode.instr_id.clone(), source };
+        let terr = |source| NavError::Tensor {
+            instr_id: s.episode.instr_id.clone(),
+            source,
+        };
         let expert = expert::expert_action(s.scan, s.cur, s.nodes, s.visited, self.goals);
-        let logits: Vec<f32> = s.fused_logits.i(0).and_then(|x| x.to_vec1()).map_err(terr)?;
+        let logits: Vec<f32> = s
+            .fused_logits
+            .i(0)
+            .and_then(|x| x.to_vec1())
+            .map_err(terr)?;
         let selectable = |a: usize| a < logits.len() && logits[a].is_finite();
-        let argmax = (0..logits.len()).filter(|&a| selectable(a)).fold(0, |b, a| if logits[a] > logits[b] || !selectable(b) { a } else { b });
+        let argmax = (0..logits.len())
+            .filter(|&a| selectable(a))
+            .fold(0, |b, a| {
+                if logits[a] > logits[b] || !selectable(b) {
+                    a
+                } else {
+                    b
+                }
+            });
         if let Some(e) = expert.filter(|&e| selectable(e)) {
-            self.nav_losses.push(ce_at(s.fused_logits, e).map_err(terr)?);
+            let ce = ce_at(s.fused_logits, e).map_err(terr)?;
+            // A weight of exactly 1 leaves the graph (and the shipped runs) bit for bit as before.
+            let ce = if e == 0 && self.stop_weight != 1.0 {
+                (ce * self.stop_weight).map_err(terr)?
+            } else {
+                ce
+            };
+            self.nav_losses.push(ce);
             self.agree += (e == argmax) as usize;
         }
         // REVERIE grounding: at a goal viewpoint where the target object is a candidate.
         if let (Some(ol), Some(obj)) = (s.obj_logits, self.obj_id) {
             if self.goals.contains(&s.cur) {
                 if let Some(k) = s.obj_ids.iter().position(|o| o == obj) {
-                    let l = ce_at(ol, s.obj_token_start + k).and_then(|x| x * self.grounding_weight).map_err(terr)?;
+                    let l = ce_at(ol, s.obj_token_start + k)
+                        .and_then(|x| x * self.grounding_weight)
+                        .map_err(terr)?;
                     self.ground_losses.push(l);
                 }
             }
@@ -149,8 +190,20 @@ impl Policy for TrainPolicy<'_> {
         if self.teacher {
             return Ok(expert.filter(|&e| selectable(e)).unwrap_or(argmax));
         }
-        let m = logits.iter().filter(|x| x.is_finite()).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-        let w: Vec<f64> = logits.iter().map(|&x| if x.is_finite() { ((x - m) as f64).exp() } else { 0.0 }).collect();
+        let m = logits
+            .iter()
+            .filter(|x| x.is_finite())
+            .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let w: Vec<f64> = logits
+            .iter()
+            .map(|&x| {
+                if x.is_finite() {
+                    ((x - m) as f64).exp()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         Ok(self.rng.categorical(&w).unwrap_or(argmax))
     }
 }
@@ -211,19 +264,32 @@ impl Trainer {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         let model = GridMM::new(cfg, vb)?;
-        let mut named: Vec<(String, Var)> = varmap.data().lock().expect("varmap lock").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+        let mut named: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .expect("varmap lock")
+            .iter()
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
         named.sort_by(|a, b| a.0.cmp(&b.0));
         let mut rng = Rng::new(seed);
         for (_, v) in &named {
             let flat: Vec<f32> = v.as_tensor().flatten_all()?.to_vec1()?;
             let constant = flat.iter().all(|&x| x == flat[0]);
             if !constant {
-                let data: Vec<f32> = (0..flat.len()).map(|_| (rng.normal() * 0.02) as f32).collect();
+                let data: Vec<f32> = (0..flat.len())
+                    .map(|_| (rng.normal() * 0.02) as f32)
+                    .collect();
                 v.set(&Tensor::from_vec(data, v.shape(), &Device::Cpu)?)?;
             }
         }
         let opt = adamw::AdamW::new(named, lr, weight_decay)?;
-        Ok(Trainer { cfg: cfg.clone(), varmap, model, opt })
+        Ok(Trainer {
+            cfg: cfg.clone(),
+            varmap,
+            model,
+            opt,
+        })
     }
 
     pub fn num_params(&self) -> usize {
@@ -231,12 +297,24 @@ impl Trainer {
     }
 
     pub fn navigator<'a>(&'a self, ctx: &TrainCtx<'a>) -> Navigator<'a> {
-        Navigator { model: &self.model, scans: ctx.scans, observations: ctx.observations, tokenizer: ctx.tokenizer, text_features: Some(ctx.text), cfg: ctx.nav.clone() }
+        Navigator {
+            model: &self.model,
+            scans: ctx.scans,
+            observations: ctx.observations,
+            tokenizer: ctx.tokenizer,
+            text_features: Some(ctx.text),
+            cfg: ctx.nav.clone(),
+        }
     }
 
     /// Loss and per-parameter gradients of one episode. `key` (the episode's position in the
     /// training stream) seeds its teacher/sample draw and sampling.
-    fn episode_grads(&self, ctx: &TrainCtx<'_>, ep: &Episode, key: u64) -> Result<(Vec<Option<Tensor>>, BatchStats)> {
+    fn episode_grads(
+        &self,
+        ctx: &TrainCtx<'_>,
+        ep: &Episode,
+        key: u64,
+    ) -> Result<(Vec<Option<Tensor>>, BatchStats)> {
         let nav = self.navigator(ctx);
         let scan = ctx.scans.get(&ep.scan)?;
         let goals = expert::goal_indices(&scan, ep);
@@ -246,8 +324,13 @@ impl Trainer {
             teacher,
             rng: Rng::derive(ctx.hyper.seed, key, 2),
             goals: &goals,
-            obj_id: if ctx.hyper.task_is_reverie { ep.obj_id.as_deref() } else { None },
+            obj_id: if ctx.hyper.task_is_reverie {
+                ep.obj_id.as_deref()
+            } else {
+                None
+            },
             grounding_weight: ctx.hyper.grounding_weight,
+            stop_weight: ctx.hyper.stop_weight,
             nav_losses: Vec::new(),
             ground_losses: Vec::new(),
             agree: 0,
@@ -256,28 +339,57 @@ impl Trainer {
         let text = nav.encode_text(ep)?;
         nav.run_with(ep, &text, Some(&mut pol))?;
         let fwd_secs = t0.elapsed().as_secs_f64();
-        let mut st = BatchStats { episodes: 1, steps: pol.nav_losses.len(), ground_steps: pol.ground_losses.len(), agree: pol.agree, fwd_secs, ..Default::default() };
-        let all: Vec<Tensor> = pol.nav_losses.iter().chain(pol.ground_losses.iter()).cloned().collect();
+        let mut st = BatchStats {
+            episodes: 1,
+            steps: pol.nav_losses.len(),
+            ground_steps: pol.ground_losses.len(),
+            agree: pol.agree,
+            fwd_secs,
+            ..Default::default()
+        };
+        let all: Vec<Tensor> = pol
+            .nav_losses
+            .iter()
+            .chain(pol.ground_losses.iter())
+            .cloned()
+            .collect();
         if all.is_empty() {
             return Ok((vec![None; self.opt.len()], st));
         }
         if !pol.nav_losses.is_empty() {
-            st.nav_loss_sum = Tensor::stack(&pol.nav_losses, 0)?.sum_all()?.to_scalar::<f32>()? as f64;
+            st.nav_loss_sum = Tensor::stack(&pol.nav_losses, 0)?
+                .sum_all()?
+                .to_scalar::<f32>()? as f64;
         }
         if !pol.ground_losses.is_empty() {
-            st.ground_loss_sum = Tensor::stack(&pol.ground_losses, 0)?.sum_all()?.to_scalar::<f32>()? as f64;
+            st.ground_loss_sum = Tensor::stack(&pol.ground_losses, 0)?
+                .sum_all()?
+                .to_scalar::<f32>()? as f64;
         }
         let total = Tensor::stack(&all, 0)?.sum_all()?;
         let t1 = Instant::now();
         let grads = total.backward()?;
         st.bwd_secs = t1.elapsed().as_secs_f64();
-        Ok((self.opt.vars().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect(), st))
+        Ok((
+            self.opt
+                .vars()
+                .map(|(_, v)| grads.get(v.as_tensor()).cloned())
+                .collect(),
+            st,
+        ))
     }
 
     /// One mini-batch: every episode's summed loss, averaged over the batch, one AdamW step.
     /// `batch` pairs each episode with its key (see [`Self::episode_grads`]).
-    pub fn batch_step(&mut self, ctx: &TrainCtx<'_>, batch: &[(u64, &Episode)]) -> Result<BatchStats> {
-        let per: Vec<Result<(Vec<Option<Tensor>>, BatchStats)>> = batch.par_iter().map(|(k, ep)| self.episode_grads(ctx, ep, *k)).collect();
+    pub fn batch_step(
+        &mut self,
+        ctx: &TrainCtx<'_>,
+        batch: &[(u64, &Episode)],
+    ) -> Result<BatchStats> {
+        let per: Vec<Result<(Vec<Option<Tensor>>, BatchStats)>> = batch
+            .par_iter()
+            .map(|(k, ep)| self.episode_grads(ctx, ep, *k))
+            .collect();
         let b = batch.len().max(1) as f64;
         let mut sum: Vec<Option<Tensor>> = vec![None; self.opt.len()];
         let mut st = BatchStats::default();
@@ -321,7 +433,10 @@ impl Trainer {
             "max_instr_len": package.max_instr_len,
             "features": package.features,
         });
-        write_atomic(&dir.join("config.json"), serde_json::to_string_pretty(&cfg).expect("json").as_bytes())?;
+        write_atomic(
+            &dir.join("config.json"),
+            serde_json::to_string_pretty(&cfg).expect("json").as_bytes(),
+        )?;
         let w = dir.join("model.safetensors");
         let tmp = dir.join("model.safetensors.tmp");
         self.varmap.save(&tmp)?;
@@ -330,7 +445,12 @@ impl Trainer {
         let tmp = dir.join("optimizer.safetensors.tmp");
         self.opt.save(&tmp)?;
         std::fs::rename(&tmp, &o).map_err(|e| io_err(&o, e))?;
-        write_atomic(&dir.join("train_state.json"), serde_json::to_string_pretty(state).expect("json").as_bytes())?;
+        write_atomic(
+            &dir.join("train_state.json"),
+            serde_json::to_string_pretty(state)
+                .expect("json")
+                .as_bytes(),
+        )?;
         Ok(())
     }
 
@@ -411,6 +531,8 @@ pub struct TrainOptions {
     pub max_instr_len: usize,
     pub threads: usize,
     pub grounding_weight: f64,
+    /// See [`Hyper::stop_weight`].
+    pub stop_weight: f64,
     pub clip_norm: f64,
     /// Model config (default: [`small_config`]).
     pub model: Option<GridMMConfig>,
@@ -445,6 +567,7 @@ impl TrainOptions {
             max_instr_len: 80,
             threads: 2,
             grounding_weight: 1.0,
+            stop_weight: 1.0,
             clip_norm: 10.0,
             model: None,
             precompute_text: true,
@@ -462,7 +585,9 @@ pub enum LrSchedule {
     /// Linear warm-up over the first `warmup` steps, then linear decay to 10 % of the peak at
     /// the last step (from-scratch transformers are unstable at full rate on the first steps,
     /// and a decaying rate settles the final weights).
-    WarmupLinear { warmup: usize },
+    WarmupLinear {
+        warmup: usize,
+    },
 }
 
 impl LrSchedule {
@@ -471,7 +596,11 @@ impl LrSchedule {
         match *self {
             LrSchedule::Constant => 1.0,
             LrSchedule::WarmupLinear { warmup } => {
-                let up = if warmup == 0 { 1.0 } else { ((t + 1) as f64 / warmup as f64).min(1.0) };
+                let up = if warmup == 0 {
+                    1.0
+                } else {
+                    ((t + 1) as f64 / warmup as f64).min(1.0)
+                };
                 let span = total.saturating_sub(warmup).max(1) as f64;
                 let down = 1.0 - 0.9 * (t.saturating_sub(warmup) as f64 / span).min(1.0);
                 up * down
@@ -532,7 +661,10 @@ pub fn zero_id_tokenizer() -> Result<InstructionTokenizer> {
     // A file per call: concurrent callers must not read a file another one is removing.
     static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-    let p = std::env::temp_dir().join(format!("vln-train-zero-tokenizer-{}-{n}.json", std::process::id()));
+    let p = std::env::temp_dir().join(format!(
+        "vln-train-zero-tokenizer-{}-{n}.json",
+        std::process::id()
+    ));
     std::fs::write(&p, json).map_err(|e| io_err(&p, e))?;
     let t = InstructionTokenizer::from_file(&p);
     let _ = std::fs::remove_file(&p);
@@ -548,7 +680,17 @@ pub fn fixed_subset(eps: &[Episode], n: usize) -> Vec<Episode> {
 }
 
 /// Argmax (DART baseline) navigation of `eps`, scored with `vln_metrics::score`.
-pub fn validate(model: &GridMM, scans: &ScanSet, obs: &dyn ObservationSource, tok: &InstructionTokenizer, text: &dyn TextFeatures, task: Task, eps: &[Episode], max_action_len: usize, max_instr_len: usize) -> Result<ValScores> {
+pub fn validate(
+    model: &GridMM,
+    scans: &ScanSet,
+    obs: &dyn ObservationSource,
+    tok: &InstructionTokenizer,
+    text: &dyn TextFeatures,
+    task: Task,
+    eps: &[Episode],
+    max_action_len: usize,
+    max_instr_len: usize,
+) -> Result<ValScores> {
     let t0 = Instant::now();
     let nav = Navigator {
         model,
@@ -556,7 +698,11 @@ pub fn validate(model: &GridMM, scans: &ScanSet, obs: &dyn ObservationSource, to
         observations: obs,
         tokenizer: tok,
         text_features: Some(text),
-        cfg: NavConfig { max_action_len, max_instr_len, dart: DartConfig::for_variant(Variant::Baseline) },
+        cfg: NavConfig {
+            max_action_len,
+            max_instr_len,
+            dart: DartConfig::for_variant(Variant::Baseline),
+        },
     };
     let res: std::result::Result<Vec<_>, NavError> = eps
         .par_iter()
@@ -567,11 +713,31 @@ pub fn validate(model: &GridMM, scans: &ScanSet, obs: &dyn ObservationSource, to
         .collect();
     let trajs: Vec<vln_metrics::trajectory::Trajectory> = res?
         .into_iter()
-        .map(|r| vln_metrics::trajectory::Trajectory { instr_id: r.instr_id, path: r.path, pred_obj_id: r.pred_obj_id })
+        .map(|r| vln_metrics::trajectory::Trajectory {
+            instr_id: r.instr_id,
+            path: r.path,
+            pred_obj_id: r.pred_obj_id,
+        })
         .collect();
-    let ev = vln_metrics::score(task, eps, &trajs, scans, "validation", &vln_metrics::ScoreOptions::default())?;
+    let ev = vln_metrics::score(
+        task,
+        eps,
+        &trajs,
+        scans,
+        "validation",
+        &vln_metrics::ScoreOptions::default(),
+    )?;
     let s = ev.summary;
-    Ok(ValScores { episodes: s.episodes, sr: s.sr, spl: s.spl, ne: s.ne, osr: s.osr, rgs: s.rgs, rgspl: s.rgspl, secs: t0.elapsed().as_secs_f64() })
+    Ok(ValScores {
+        episodes: s.episodes,
+        sr: s.sr,
+        spl: s.spl,
+        ne: s.ne,
+        osr: s.osr,
+        rgs: s.rgs,
+        rgspl: s.rgspl,
+        secs: t0.elapsed().as_secs_f64(),
+    })
 }
 
 /// The training stream: pass `p` is a shuffle of all episodes with `Rng::derive(seed, p, 7)`.
@@ -594,7 +760,10 @@ pub fn train(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Result<
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(opts.threads.max(1)).build().map_err(|e| TrainError::Other(e.to_string()))?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads.max(1))
+        .build()
+        .map_err(|e| TrainError::Other(e.to_string()))?;
     pool.install(|| train_inner(opts, log))
 }
 
@@ -611,16 +780,32 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
     let tok = zero_id_tokenizer()?;
     let enc_dir = vln_data::locate_text_encoder(opts.text_encoder.as_deref())?;
     let text = MiniLmText::load(&enc_dir).map_err(TrainError::Other)?;
-    let cfg = opts.model.clone().unwrap_or_else(|| small_config(opts.task));
+    let cfg = opts
+        .model
+        .clone()
+        .unwrap_or_else(|| small_config(opts.task));
     let max_len = opts.max_instr_len.min(cfg.max_position_embeddings);
 
     // Instruction features: once, frozen, cached (disk cache optional).
     let t_text = Instant::now();
-    let all_texts: Vec<&str> = train_eps.iter().chain(val_eps.iter()).map(|e| e.instruction.as_str()).collect();
-    let texts: Vec<&str> = if opts.precompute_text { all_texts.clone() } else { val_eps.iter().map(|e| e.instruction.as_str()).collect() };
+    let all_texts: Vec<&str> = train_eps
+        .iter()
+        .chain(val_eps.iter())
+        .map(|e| e.instruction.as_str())
+        .collect();
+    let texts: Vec<&str> = if opts.precompute_text {
+        all_texts.clone()
+    } else {
+        val_eps.iter().map(|e| e.instruction.as_str()).collect()
+    };
     if let Some(p) = &opts.text_cache {
-        let n = text.load_disk(p, &all_texts, max_len).map_err(TrainError::Other)?;
-        log(&format!("text cache {}: {n} instructions loaded", p.display()));
+        let n = text
+            .load_disk(p, &all_texts, max_len)
+            .map_err(TrainError::Other)?;
+        log(&format!(
+            "text cache {}: {n} instructions loaded",
+            p.display()
+        ));
     }
     let total = texts.len();
     let computed = text
@@ -636,23 +821,68 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
         }
     }
     let text_secs = t_text.elapsed().as_secs_f64();
-    log(&format!("text features: {} instructions ({computed} encoded) in {text_secs:.1} s", total));
+    log(&format!(
+        "text features: {} instructions ({computed} encoded) in {text_secs:.1} s",
+        total
+    ));
 
-    let hyper = Hyper { task_is_reverie: opts.task == Task::Reverie, teacher_ratio: opts.teacher_ratio, grounding_weight: opts.grounding_weight, clip_norm: opts.clip_norm, seed: opts.seed };
+    let hyper = Hyper {
+        task_is_reverie: opts.task == Task::Reverie,
+        teacher_ratio: opts.teacher_ratio,
+        grounding_weight: opts.grounding_weight,
+        stop_weight: opts.stop_weight,
+        clip_norm: opts.clip_norm,
+        seed: opts.seed,
+    };
     let mut trainer = Trainer::new(&cfg, opts.seed, opts.lr, opts.weight_decay)?;
-    let meta = PackageMeta { max_action_len: opts.max_action_len, max_instr_len: opts.max_instr_len, features: "semantic".into() };
-    let mut state = TrainState { epoch: 0, seed: opts.seed, optimizer_steps: 0, stream_pos: 0, train_secs: 0.0, options: serde_json::to_value(opts).expect("json") };
+    let meta = PackageMeta {
+        max_action_len: opts.max_action_len,
+        max_instr_len: opts.max_instr_len,
+        features: "semantic".into(),
+    };
+    let mut state = TrainState {
+        epoch: 0,
+        seed: opts.seed,
+        optimizer_steps: 0,
+        stream_pos: 0,
+        train_secs: 0.0,
+        options: serde_json::to_value(opts).expect("json"),
+    };
     let log_path = opts.out_dir.join("train-log.jsonl");
     std::fs::create_dir_all(&opts.out_dir).map_err(|e| io_err(&opts.out_dir, e))?;
     if opts.resume && opts.out_dir.join("train_state.json").is_file() {
         let s = trainer.load(&opts.out_dir)?;
-        log(&format!("resumed from {} after epoch {} ({} optimizer steps; AdamW moments restored)", opts.out_dir.display(), s.epoch, s.optimizer_steps));
-        state = TrainState { options: state.options, ..s };
+        log(&format!(
+            "resumed from {} after epoch {} ({} optimizer steps; AdamW moments restored)",
+            opts.out_dir.display(),
+            s.epoch,
+            s.optimizer_steps
+        ));
+        state = TrainState {
+            options: state.options,
+            ..s
+        };
     } else if !opts.resume {
         let _ = std::fs::remove_file(&log_path);
     }
-    log(&format!("model: {} parameters; {} training episodes, {} validation episodes", trainer.num_params(), train_eps.len(), val_eps.len()));
-    let ctx = TrainCtx { scans: &scans, observations: &obs, tokenizer: &tok, text: &text, nav: NavConfig { max_action_len: opts.max_action_len, max_instr_len: opts.max_instr_len, dart: DartConfig::for_variant(Variant::Baseline) }, hyper };
+    log(&format!(
+        "model: {} parameters; {} training episodes, {} validation episodes",
+        trainer.num_params(),
+        train_eps.len(),
+        val_eps.len()
+    ));
+    let ctx = TrainCtx {
+        scans: &scans,
+        observations: &obs,
+        tokenizer: &tok,
+        text: &text,
+        nav: NavConfig {
+            max_action_len: opts.max_action_len,
+            max_instr_len: opts.max_instr_len,
+            dart: DartConfig::for_variant(Variant::Baseline),
+        },
+        hyper,
+    };
     let epoch_size = opts.epoch_size.unwrap_or(train_eps.len()).max(1);
     let mut logs = Vec::new();
     let mut order_cache = None;
@@ -660,8 +890,18 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
     while state.epoch < opts.epochs {
         let epoch = state.epoch + 1;
         let t0 = Instant::now();
-        let bar = if opts.progress_bar { ProgressBar::new(epoch_size as u64) } else { ProgressBar::hidden() };
-        bar.set_style(ProgressStyle::with_template("epoch {msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}").expect("template").progress_chars("=> "));
+        let bar = if opts.progress_bar {
+            ProgressBar::new(epoch_size as u64)
+        } else {
+            ProgressBar::hidden()
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "epoch {msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+            )
+            .expect("template")
+            .progress_chars("=> "),
+        );
         bar.set_message(epoch.to_string());
         let mut agg = BatchStats::default();
         let mut done = 0usize;
@@ -671,7 +911,10 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
             let batch: Vec<(u64, &Episode)> = (0..b)
                 .map(|i| {
                     let pos = state.stream_pos + i as u64;
-                    (pos, &train_eps[stream_index(train_eps.len(), opts.seed, pos, &mut order_cache)])
+                    (
+                        pos,
+                        &train_eps[stream_index(train_eps.len(), opts.seed, pos, &mut order_cache)],
+                    )
                 })
                 .collect();
             trainer.opt.lr = opts.lr * opts.lr_schedule.factor(trainer.opt.step_t, total_steps);
@@ -700,7 +943,21 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
         let secs = t0.elapsed().as_secs_f64();
         state.train_secs += secs;
         state.epoch = epoch;
-        let val = if val_eps.is_empty() { None } else { Some(validate(&trainer.model, &scans, &obs, &tok, &text, opts.task, &val_eps, opts.max_action_len, opts.max_instr_len)?) };
+        let val = if val_eps.is_empty() {
+            None
+        } else {
+            Some(validate(
+                &trainer.model,
+                &scans,
+                &obs,
+                &tok,
+                &text,
+                opts.task,
+                &val_eps,
+                opts.max_action_len,
+                opts.max_instr_len,
+            )?)
+        };
         trainer.save(&opts.out_dir, &meta, &state)?;
         if let (Some(p), false) = (&opts.text_cache, opts.precompute_text) {
             text.save_disk(p, max_len).map_err(TrainError::Other)?;
@@ -719,12 +976,22 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
         };
         let line = serde_json::to_string(&l).expect("json");
         use std::io::Write;
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).map_err(|e| io_err(&log_path, e))?;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .map_err(|e| io_err(&log_path, e))?;
         writeln!(f, "{line}").map_err(|e| io_err(&log_path, e))?;
         log(&format!("epoch {epoch} done: {line}"));
         logs.push(l);
     }
-    Ok(TrainReport { epochs_done: state.epoch, logs, params: trainer.num_params(), out_dir: opts.out_dir.clone(), text_secs })
+    Ok(TrainReport {
+        epochs_done: state.epoch,
+        logs,
+        params: trainer.num_params(),
+        out_dir: opts.out_dir.clone(),
+        text_secs,
+    })
 }
 
 #[cfg(test)]

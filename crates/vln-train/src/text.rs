@@ -28,7 +28,10 @@ fn disk_key(max_len: usize, text: &str) -> String {
 
 impl MiniLmText {
     pub fn new(encoder: MiniLm) -> Self {
-        MiniLmText { encoder, cache: RwLock::new(HashMap::new()) }
+        MiniLmText {
+            encoder,
+            cache: RwLock::new(HashMap::new()),
+        }
     }
 
     /// Loads MiniLM from `dir` (config.json, model.safetensors, tokenizer.json).
@@ -48,16 +51,28 @@ impl MiniLmText {
         let e = |e: candle_core::Error| format!("{text:?}: {e}");
         let idt = Tensor::from_vec(ids, (1, n), &dev).map_err(e)?;
         let mask = Tensor::ones((1, n), DType::F32, &dev).map_err(e)?;
-        let h = self.encoder.encode(&idt, &mask).map_err(|e| e.to_string())?;
+        let h = self
+            .encoder
+            .encode(&idt, &mask)
+            .map_err(|e| e.to_string())?;
         h.to_dtype(DType::F16).map_err(e)
     }
 
     /// Encodes every text not cached yet (in parallel on the current rayon pool); returns how
     /// many were computed.
-    pub fn precompute(&self, texts: &[&str], max_len: usize, progress: &(dyn Fn(usize) + Sync)) -> Result<usize, String> {
+    pub fn precompute(
+        &self,
+        texts: &[&str],
+        max_len: usize,
+        progress: &(dyn Fn(usize) + Sync),
+    ) -> Result<usize, String> {
         let mut todo: Vec<&str> = {
             let c = self.cache.read().expect("text cache lock");
-            texts.iter().copied().filter(|t| !c.contains_key(&(max_len, t.to_string()))).collect()
+            texts
+                .iter()
+                .copied()
+                .filter(|t| !c.contains_key(&(max_len, t.to_string())))
+                .collect()
         };
         todo.sort_unstable();
         todo.dedup();
@@ -85,7 +100,8 @@ impl MiniLmText {
         if !path.is_file() {
             return Ok(0);
         }
-        let m = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| format!("{}: {e}", path.display()))?;
+        let m = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         let mut c = self.cache.write().expect("text cache lock");
         let mut n = 0;
         for t in texts {
@@ -100,7 +116,11 @@ impl MiniLmText {
     /// Writes every cached entry with `max_len` to `path` (atomically).
     pub fn save_disk(&self, path: &Path, max_len: usize) -> Result<(), String> {
         let c = self.cache.read().expect("text cache lock");
-        let m: HashMap<String, Tensor> = c.iter().filter(|((l, _), _)| *l == max_len).map(|((l, t), x)| (disk_key(*l, t), x.clone())).collect();
+        let m: HashMap<String, Tensor> = c
+            .iter()
+            .filter(|((l, _), _)| *l == max_len)
+            .map(|((l, t), x)| (disk_key(*l, t), x.clone()))
+            .collect();
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
         }

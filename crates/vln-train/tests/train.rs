@@ -9,7 +9,9 @@ use vln_nav::{NavConfig, TextFeatures};
 use vln_observe::synthetic::SyntheticObservations;
 use vln_scans::ScanSet;
 use vln_tasks::Episode;
-use vln_train::{expert, rng::Rng, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer};
+use vln_train::{
+    expert, rng::Rng, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer,
+};
 
 const TF: usize = 16;
 
@@ -17,10 +19,18 @@ const TF: usize = 16;
 struct FakeText;
 impl TextFeatures for FakeText {
     fn features(&self, text: &str, max_len: usize) -> Result<Tensor, String> {
-        let words: Vec<&str> = text.split_whitespace().take(max_len.saturating_sub(2)).collect();
+        let words: Vec<&str> = text
+            .split_whitespace()
+            .take(max_len.saturating_sub(2))
+            .collect();
         let mut v = Vec::new();
-        for w in std::iter::once("[CLS]").chain(words.iter().copied()).chain(std::iter::once("[SEP]")) {
-            let h = w.bytes().fold(1469598103934665603u64, |h, b| (h ^ b as u64).wrapping_mul(1099511628211));
+        for w in std::iter::once("[CLS]")
+            .chain(words.iter().copied())
+            .chain(std::iter::once("[SEP]"))
+        {
+            let h = w.bytes().fold(1469598103934665603u64, |h, b| {
+                (h ^ b as u64).wrapping_mul(1099511628211)
+            });
             let mut r = Rng::new(h);
             v.extend((0..TF).map(|_| r.normal() as f32));
         }
@@ -30,7 +40,12 @@ impl TextFeatures for FakeText {
 }
 
 fn tiny() -> GridMMConfig {
-    GridMMConfig { vocab_size: 1, text_feature_size: TF, max_action_steps: 20, ..GridMMConfig::tiny() }
+    GridMMConfig {
+        vocab_size: 1,
+        text_feature_size: TF,
+        max_action_steps: 20,
+        ..GridMMConfig::tiny()
+    }
 }
 
 fn data() -> (DataDir, Arc<ScanSet>, Vec<Episode>) {
@@ -48,18 +63,27 @@ fn expert_stops_at_goal_and_follows_shortest_paths() {
         let scan = scans.get(&ep.scan).unwrap();
         let goals = expert::goal_indices(&scan, ep);
         let goal = goals[0];
-        assert_eq!(expert::expert_action(&scan, goal, &[], &[], &goals), Some(0));
+        assert_eq!(
+            expert::expert_action(&scan, goal, &[], &[], &goals),
+            Some(0)
+        );
         // At the start, with its neighbours as the (unvisited) graph nodes.
         let start = scan.index_of(ep.start()).unwrap();
         if start == goal {
             continue;
         }
-        let nodes: Vec<usize> = std::iter::once(start).chain(scan.neighbours(start)).collect();
+        let nodes: Vec<usize> = std::iter::once(start)
+            .chain(scan.neighbours(start))
+            .collect();
         let a = expert::expert_action(&scan, start, &nodes, &[start], &goals).expect("a node");
         assert!(a > 1, "never STOP or the visited start");
         let v = nodes[a - 1];
         let d = scan.distance(start, v) + scan.distance(v, goal);
-        assert!((d - scan.distance(start, goal)).abs() < 1e-6, "{} lies on a shortest path", ep.instr_id);
+        assert!(
+            (d - scan.distance(start, goal)).abs() < 1e-6,
+            "{} lies on a shortest path",
+            ep.instr_id
+        );
         checked += 1;
     }
     assert!(checked > 10);
@@ -75,8 +99,19 @@ struct Env {
 fn env() -> Env {
     let (_, scans, eps) = data();
     let cfg = tiny();
-    let obs = SyntheticObservations { scans: scans.clone(), view_dim: cfg.image_feat_size, grid_dim: cfg.grid_feat_size, obj_dim: None, seed: 1 };
-    Env { scans, obs, tok: zero_id_tokenizer().unwrap(), eps: eps.into_iter().take(4).collect() }
+    let obs = SyntheticObservations {
+        scans: scans.clone(),
+        view_dim: cfg.image_feat_size,
+        grid_dim: cfg.grid_feat_size,
+        obj_dim: None,
+        seed: 1,
+    };
+    Env {
+        scans,
+        obs,
+        tok: zero_id_tokenizer().unwrap(),
+        eps: eps.into_iter().take(4).collect(),
+    }
 }
 
 fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
@@ -85,8 +120,19 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
         observations: &e.obs,
         tokenizer: &e.tok,
         text,
-        nav: NavConfig { max_action_len: 8, max_instr_len: 40, dart: Default::default() },
-        hyper: Hyper { task_is_reverie: false, teacher_ratio, grounding_weight: 1.0, clip_norm: 10.0, seed: 5 },
+        nav: NavConfig {
+            max_action_len: 8,
+            max_instr_len: 40,
+            dart: Default::default(),
+        },
+        hyper: Hyper {
+            task_is_reverie: false,
+            teacher_ratio,
+            grounding_weight: 1.0,
+            stop_weight: 1.0,
+            clip_norm: 10.0,
+            seed: 5,
+        },
     }
 }
 
@@ -94,7 +140,12 @@ fn losses(e: &Env, steps: usize, teacher_ratio: f64) -> (Trainer, Vec<f64>) {
     let text = FakeText;
     let c = ctx(e, &text, teacher_ratio);
     let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    let batch: Vec<(u64, &Episode)> = e.eps.iter().enumerate().map(|(i, ep)| (i as u64, ep)).collect();
+    let batch: Vec<(u64, &Episode)> = e
+        .eps
+        .iter()
+        .enumerate()
+        .map(|(i, ep)| (i as u64, ep))
+        .collect();
     let mut out = Vec::new();
     for _ in 0..steps {
         let s = t.batch_step(&c, &batch).unwrap();
@@ -108,7 +159,10 @@ fn training_steps_decrease_the_loss() {
     let e = env();
     let (_, l) = losses(&e, 12, 1.0);
     assert!(l.iter().all(|x| x.is_finite()), "{l:?}");
-    assert!(l[l.len() - 1] < 0.7 * l[0], "loss should fall on a handful of episodes: {l:?}");
+    assert!(
+        l[l.len() - 1] < 0.7 * l[0],
+        "loss should fall on a handful of episodes: {l:?}"
+    );
 }
 
 #[test]
@@ -124,7 +178,12 @@ fn checkpoint_resume_round_trip() {
     let e = env();
     let text = FakeText;
     let c = ctx(&e, &text, 0.5);
-    let batch: Vec<(u64, &Episode)> = e.eps.iter().enumerate().map(|(i, ep)| (i as u64, ep)).collect();
+    let batch: Vec<(u64, &Episode)> = e
+        .eps
+        .iter()
+        .enumerate()
+        .map(|(i, ep)| (i as u64, ep))
+        .collect();
     // Reference: 3 uninterrupted steps.
     let (_, reference) = losses(&e, 3, 0.5);
     // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
@@ -133,18 +192,71 @@ fn checkpoint_resume_round_trip() {
         t.batch_step(&c, &batch).unwrap();
     }
     let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
-    let meta = PackageMeta { max_action_len: 8, max_instr_len: 40, features: "synthetic:1".into() };
-    let st = TrainState { epoch: 2, seed: 11, optimizer_steps: t.opt.step_t, stream_pos: 8, train_secs: 0.0, options: serde_json::Value::Null };
+    let meta = PackageMeta {
+        max_action_len: 8,
+        max_instr_len: 40,
+        features: "synthetic:1".into(),
+    };
+    let st = TrainState {
+        epoch: 2,
+        seed: 11,
+        optimizer_steps: t.opt.step_t,
+        stream_pos: 8,
+        train_secs: 0.0,
+        options: serde_json::Value::Null,
+    };
     t.save(&dir, &meta, &st).unwrap();
     let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
     let back = r.load(&dir).unwrap();
-    assert_eq!((back.epoch, back.optimizer_steps, back.stream_pos), (2, 2, 8));
+    assert_eq!(
+        (back.epoch, back.optimizer_steps, back.stream_pos),
+        (2, 2, 8)
+    );
     let s = r.batch_step(&c, &batch).unwrap();
     let third = s.nav_loss_sum / s.steps.max(1) as f64;
-    assert!((third - reference[2]).abs() < 1e-5, "resumed {third} vs uninterrupted {}", reference[2]);
+    assert!(
+        (third - reference[2]).abs() < 1e-5,
+        "resumed {third} vs uninterrupted {}",
+        reference[2]
+    );
     // The checkpoint is a loadable model package.
-    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
     let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
     gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn stop_weight_scales_only_the_stop_step_loss() {
+    let e = env();
+    let text = FakeText;
+    let batch: Vec<(u64, &Episode)> = e
+        .eps
+        .iter()
+        .enumerate()
+        .map(|(i, ep)| (i as u64, ep))
+        .collect();
+    // Teacher-forced, so the decisions (and the one STOP step per episode) do not depend on the weight.
+    let loss = |w: f64| {
+        let mut c = ctx(&e, &text, 1.0);
+        c.hyper.stop_weight = w;
+        let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+        let s = t.batch_step(&c, &batch).unwrap();
+        (s.nav_loss_sum, s.steps)
+    };
+    let (l1, n1) = loss(1.0);
+    let (l2, n2) = loss(2.0);
+    let (l3, n3) = loss(3.0);
+    assert_eq!((n1, n2), (n2, n3), "same supervised steps");
+    let stop_ce = l2 - l1;
+    assert!(
+        stop_ce > 1e-3,
+        "the STOP steps' CE must grow with the weight: {l1} {l2}"
+    );
+    assert!(
+        ((l3 - l1) - 2.0 * stop_ce).abs() < 1e-3 * l3.abs().max(1.0),
+        "linear in the weight: {l1} {l2} {l3}"
+    );
+    assert!(stop_ce < l1, "the move steps stay unweighted");
 }

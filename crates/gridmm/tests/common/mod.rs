@@ -32,6 +32,7 @@ pub fn scratch(name: &str) -> PathBuf {
 
 pub fn fixture_config() -> gridmm::GridMMConfig {
     let meta: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("meta.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(fixture_dir().join("meta.json")).unwrap())
+            .unwrap();
     gridmm::GridMMConfig::from_json_value(&meta["config"]).unwrap()
 }

@@ -6,7 +6,10 @@
 //! byte range needed; chunked or compressed datasets fall back to `hdf5-pure` row-window reads.
 
 use crate::ObserveError;
-use hdf5_pure::{ChunkCacheConfig, Datatype, DatatypeByteOrder, FileAccessProperties, Layout, MetadataCacheConfig};
+use hdf5_pure::{
+    ChunkCacheConfig, Datatype, DatatypeByteOrder, FileAccessProperties, Layout,
+    MetadataCacheConfig,
+};
 use std::collections::HashMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -76,12 +79,19 @@ pub(crate) struct H5File {
 }
 
 fn io_err(path: &Path, msg: impl std::fmt::Display) -> ObserveError {
-    ObserveError::Io { path: path.to_path_buf(), msg: msg.to_string() }
+    ObserveError::Io {
+        path: path.to_path_buf(),
+        msg: msg.to_string(),
+    }
 }
 
 fn classify(dt: &Datatype) -> ElemType {
     match dt {
-        Datatype::FloatingPoint { size, byte_order, layout } => {
+        Datatype::FloatingPoint {
+            size,
+            byte_order,
+            layout,
+        } => {
             let big_endian = matches!(byte_order, DatatypeByteOrder::BigEndian);
             let vax = matches!(byte_order, DatatypeByteOrder::Vax);
             // IEEE binary16/32/64 only: exponent/mantissa placement as the standard has it.
@@ -99,9 +109,17 @@ fn classify(dt: &Datatype) -> ElemType {
                 8 if !vax && ieee(52, 11, 52, 1023) => Elem::F64,
                 _ => Elem::Other("non-IEEE float"),
             };
-            ElemType { elem, size: *size as usize, big_endian }
+            ElemType {
+                elem,
+                size: *size as usize,
+                big_endian,
+            }
         }
-        Datatype::FixedPoint { size, byte_order, layout } => {
+        Datatype::FixedPoint {
+            size,
+            byte_order,
+            layout,
+        } => {
             let big_endian = matches!(byte_order, DatatypeByteOrder::BigEndian);
             let elem = match (size, layout.signed) {
                 (2, false) if layout.bit_offset == 0 && layout.bit_precision == 16 => Elem::U16,
@@ -114,7 +132,11 @@ fn classify(dt: &Datatype) -> ElemType {
                 (8, true) => Elem::Other("int64"),
                 _ => Elem::Other("integer"),
             };
-            ElemType { elem, size: *size as usize, big_endian }
+            ElemType {
+                elem,
+                size: *size as usize,
+                big_endian,
+            }
         }
         other => {
             let name = match other {
@@ -122,7 +144,11 @@ fn classify(dt: &Datatype) -> ElemType {
                 Datatype::Compound { .. } => "compound",
                 _ => "unsupported type",
             };
-            ElemType { elem: Elem::Other(name), size: other.type_size().max(1) as usize, big_endian: false }
+            ElemType {
+                elem: Elem::Other(name),
+                size: other.type_size().max(1) as usize,
+                big_endian: false,
+            }
         }
     }
 }
@@ -130,7 +156,8 @@ fn classify(dt: &Datatype) -> ElemType {
 fn is_missing(e: &hdf5_pure::Error) -> bool {
     matches!(
         e,
-        hdf5_pure::Error::Format(hdf5_pure::FormatError::PathNotFound(_)) | hdf5_pure::Error::NotADataset(_)
+        hdf5_pure::Error::Format(hdf5_pure::FormatError::PathNotFound(_))
+            | hdf5_pure::Error::NotADataset(_)
     )
 }
 
@@ -168,11 +195,23 @@ impl H5File {
             .with_chunk_cache(ChunkCacheConfig::disabled().with_index_cache(true));
         let h5 = hdf5_pure::File::open_streaming_with_options(path, props)
             .map_err(|e| io_err(path, format!("not a readable HDF5 file: {e}")))?;
-        Ok(H5File { path: path.to_path_buf(), h5, raw, len, entries: RwLock::new(HashMap::new()), keep_handles, indexed: RwLock::new(false) })
+        Ok(H5File {
+            path: path.to_path_buf(),
+            h5,
+            raw,
+            len,
+            entries: RwLock::new(HashMap::new()),
+            keep_handles,
+            indexed: RwLock::new(false),
+        })
     }
 
     fn h5_err(&self, key: &str, e: hdf5_pure::Error) -> ObserveError {
-        ObserveError::Invalid { path: self.path.clone(), key: key.to_string(), msg: format!("HDF5 read failed: {e}") }
+        ObserveError::Invalid {
+            path: self.path.clone(),
+            key: key.to_string(),
+            msg: format!("HDF5 read failed: {e}"),
+        }
     }
 
     /// The dataset `key`, or `None` if the file has no such dataset.
@@ -189,7 +228,10 @@ impl H5File {
             Err(e) => return Err(self.h5_err(key, e)),
         };
         let entry = Arc::new(self.make_entry(key, ds)?);
-        self.entries.write().expect("entry cache poisoned").insert(key.to_string(), entry.clone());
+        self.entries
+            .write()
+            .expect("entry cache poisoned")
+            .insert(key.to_string(), entry.clone());
         Ok(Some(entry))
     }
 
@@ -197,24 +239,39 @@ impl H5File {
     /// walks them all again, so this is the cheaper way to reach most keys of a big file).
     /// Returns the number of datasets indexed.
     pub(crate) fn index_all(&self) -> Result<usize, ObserveError> {
-        let all = self.h5.root().iter_datasets().map_err(|e| self.h5_err("/", e))?;
+        let all = self
+            .h5
+            .root()
+            .iter_datasets()
+            .map_err(|e| self.h5_err("/", e))?;
         let mut map = HashMap::with_capacity(all.len());
         for (name, ds) in all {
             let entry = self.make_entry(&name, ds)?;
             map.insert(name, Arc::new(entry));
         }
         let n = map.len();
-        self.entries.write().expect("entry cache poisoned").extend(map);
+        self.entries
+            .write()
+            .expect("entry cache poisoned")
+            .extend(map);
         *self.indexed.write().expect("entry cache poisoned") = true;
         Ok(n)
     }
 
     fn make_entry(&self, key: &str, ds: hdf5_pure::Dataset) -> Result<Entry, ObserveError> {
-        let shape: Vec<usize> = ds.shape().map_err(|e| self.h5_err(key, e))?.into_iter().map(|d| d as usize).collect();
+        let shape: Vec<usize> = ds
+            .shape()
+            .map_err(|e| self.h5_err(key, e))?
+            .into_iter()
+            .map(|d| d as usize)
+            .collect();
         let ty = classify(&ds.datatype().map_err(|e| self.h5_err(key, e))?);
         let bytes = shape.iter().product::<usize>() as u64 * ty.size as u64;
         let storage = match ds.layout().map_err(|e| self.h5_err(key, e))? {
-            Layout::Contiguous { address: Some(a), size } if ds.filters().is_empty() => {
+            Layout::Contiguous {
+                address: Some(a),
+                size,
+            } if ds.filters().is_empty() => {
                 if size < bytes || a.checked_add(bytes).is_none_or(|end| end > self.len) {
                     return Err(ObserveError::Invalid {
                         path: self.path.clone(),
@@ -229,12 +286,20 @@ impl H5File {
         };
         // The handle holds the parsed header; keep it only where attributes will be read.
         let dataset = self.keep_handles.then_some(ds);
-        Ok(Entry { shape, ty, storage, dataset })
+        Ok(Entry {
+            shape,
+            ty,
+            storage,
+            dataset,
+        })
     }
 
     /// The dataset `key`, or a `MissingKey` error naming the file and the key.
     pub(crate) fn entry(&self, key: &str) -> Result<Arc<Entry>, ObserveError> {
-        self.find(key)?.ok_or_else(|| ObserveError::MissingKey { path: self.path.clone(), key: key.to_string() })
+        self.find(key)?.ok_or_else(|| ObserveError::MissingKey {
+            path: self.path.clone(),
+            key: key.to_string(),
+        })
     }
 
     /// Calls `f` with the raw (file byte order) bytes of the leading-dimension rows `rows` of a
@@ -265,7 +330,8 @@ impl H5File {
                         Err(_) => &mut fresh,
                     };
                     buf.resize(len, 0);
-                    pread(&self.raw, &mut buf[..len], offset).map_err(|e| io_err(&self.path, format!("{key}: {e}")))?;
+                    pread(&self.raw, &mut buf[..len], offset)
+                        .map_err(|e| io_err(&self.path, format!("{key}: {e}")))?;
                     Ok(f(&buf[..len]))
                 });
             }
@@ -274,7 +340,12 @@ impl H5File {
     }
 
     /// Raw (file byte order) bytes of the leading-dimension rows `rows` of a dataset.
-    pub(crate) fn read_rows(&self, key: &str, entry: &Entry, rows: Range<usize>) -> Result<Vec<u8>, ObserveError> {
+    pub(crate) fn read_rows(
+        &self,
+        key: &str,
+        entry: &Entry,
+        rows: Range<usize>,
+    ) -> Result<Vec<u8>, ObserveError> {
         let n0 = entry.shape.first().copied().unwrap_or(1);
         if rows.start > rows.end || rows.end > n0 {
             return Err(ObserveError::Invalid {
@@ -288,12 +359,15 @@ impl H5File {
         match &entry.storage {
             Storage::Contiguous(addr) => {
                 let mut buf = vec![0u8; len];
-                pread(&self.raw, &mut buf, addr + (rows.start * row_bytes) as u64).map_err(|e| io_err(&self.path, format!("{key}: {e}")))?;
+                pread(&self.raw, &mut buf, addr + (rows.start * row_bytes) as u64)
+                    .map_err(|e| io_err(&self.path, format!("{key}: {e}")))?;
                 Ok(buf)
             }
             Storage::Unallocated => Ok(vec![0u8; len]),
             Storage::Handle(ds) => {
-                let buf = ds.read_raw_rows(rows.start as u64, (rows.end - rows.start) as u64).map_err(|e| self.h5_err(key, e))?;
+                let buf = ds
+                    .read_raw_rows(rows.start as u64, (rows.end - rows.start) as u64)
+                    .map_err(|e| self.h5_err(key, e))?;
                 if buf.len() != len {
                     return Err(ObserveError::Invalid {
                         path: self.path.clone(),
@@ -307,7 +381,11 @@ impl H5File {
     }
 
     /// The attributes of a dataset.
-    pub(crate) fn attrs(&self, key: &str, entry: &Entry) -> Result<HashMap<String, hdf5_pure::AttrValue>, ObserveError> {
+    pub(crate) fn attrs(
+        &self,
+        key: &str,
+        entry: &Entry,
+    ) -> Result<HashMap<String, hdf5_pure::AttrValue>, ObserveError> {
         match &entry.dataset {
             Some(ds) => ds.attrs(),
             None => self.h5.dataset(key).and_then(|ds| ds.attrs()),
@@ -350,16 +428,34 @@ pub(crate) fn decode_floats(src: &[u8], ty: ElemType, out: &mut Vec<f32>) {
     match (ty.elem, ty.big_endian) {
         (Elem::F16, false) => {
             let t = f16_table();
-            out.extend(src.chunks_exact(2).map(|b| t[u16::from_le_bytes([b[0], b[1]]) as usize]))
+            out.extend(
+                src.chunks_exact(2)
+                    .map(|b| t[u16::from_le_bytes([b[0], b[1]]) as usize]),
+            )
         }
         (Elem::F16, true) => {
             let t = f16_table();
-            out.extend(src.chunks_exact(2).map(|b| t[u16::from_be_bytes([b[0], b[1]]) as usize]))
+            out.extend(
+                src.chunks_exact(2)
+                    .map(|b| t[u16::from_be_bytes([b[0], b[1]]) as usize]),
+            )
         }
-        (Elem::F32, false) => out.extend(src.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
-        (Elem::F32, true) => out.extend(src.chunks_exact(4).map(|b| f32::from_be_bytes([b[0], b[1], b[2], b[3]]))),
-        (Elem::F64, false) => out.extend(src.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32)),
-        (Elem::F64, true) => out.extend(src.chunks_exact(8).map(|b| f64::from_be_bytes(b.try_into().unwrap()) as f32)),
+        (Elem::F32, false) => out.extend(
+            src.chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+        ),
+        (Elem::F32, true) => out.extend(
+            src.chunks_exact(4)
+                .map(|b| f32::from_be_bytes([b[0], b[1], b[2], b[3]])),
+        ),
+        (Elem::F64, false) => out.extend(
+            src.chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32),
+        ),
+        (Elem::F64, true) => out.extend(
+            src.chunks_exact(8)
+                .map(|b| f64::from_be_bytes(b.try_into().unwrap()) as f32),
+        ),
         _ => out.extend(std::iter::repeat_n(f32::NAN, src.len() / ty.size.max(1))),
     }
 }
@@ -395,14 +491,21 @@ mod tests {
 
     #[test]
     fn fast_f16_path_matches_the_exact_one() {
-        let ty = ElemType { elem: Elem::F16, size: 2, big_endian: false };
+        let ty = ElemType {
+            elem: Elem::F16,
+            size: 2,
+            big_endian: false,
+        };
         let src: Vec<u8> = (0..=u16::MAX).flat_map(|h| h.to_le_bytes()).collect();
         let mut out = Vec::new();
         decode_floats(&src, ty, &mut out);
         for (h, x) in (0..=u16::MAX).zip(&out) {
             assert_eq!(x.to_bits(), f16_to_f32(h).to_bits(), "{h:#06x}");
         }
-        let be = ElemType { big_endian: true, ..ty };
+        let be = ElemType {
+            big_endian: true,
+            ..ty
+        };
         let mut out = Vec::new();
         decode_floats(&[0x3c, 0x00, 0xc0, 0x00], be, &mut out);
         assert_eq!(out, vec![1.0, -2.0]);
