@@ -110,6 +110,44 @@ fn merged_shards_equal_a_single_run() {
         sub0.to_str().unwrap(),
     ]);
     assert!(ok && out.contains("wrote 10 trajectories"), "{out}{err}");
+    // The merged journal carries the shards' run id.
+    let first_line = |p: std::path::PathBuf| {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap()
+            .to_string()
+    };
+    assert!(first_line(s0.join("baseline.jsonl")).starts_with("{\"run\":"));
+    assert_eq!(
+        first_line(merged.join("baseline.jsonl")),
+        first_line(single.join("baseline.jsonl"))
+    );
+    // ... so a compare of the whole run resumes into the merged folder (nothing left to run).
+    let before = std::fs::read(merged.join("per_episode.csv")).unwrap();
+    run(&merged, None);
+    assert_eq!(
+        std::fs::read(merged.join("per_episode.csv")).unwrap(),
+        before
+    );
+    // A shard whose journal was made by another run (other weights at the same path, say) is refused.
+    let j1 = s1.join("decay-only.jsonl");
+    let text = std::fs::read_to_string(&j1).unwrap();
+    let (_, rest) = text.split_once('\n').unwrap();
+    std::fs::write(&j1, format!("{{\"run\":\"0123456789abcdef\"}}\n{rest}")).unwrap();
+    let (ok, _, err) = dart_vln(&[
+        "merge",
+        "--out",
+        d.join("mixed").to_str().unwrap(),
+        s0.to_str().unwrap(),
+        s1.to_str().unwrap(),
+        s2.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("different runs") && err.contains("decay-only.jsonl"),
+        "{err}"
+    );
     // Overlapping shards are refused.
     let (ok, _, err) = dart_vln(&[
         "merge",

@@ -25,6 +25,24 @@ pub fn is_header(line: &str) -> bool {
     serde_json::from_str::<Header>(line).is_ok()
 }
 
+/// The run id in the header of the journal at `path`; `None` when its first line is not a header.
+pub fn run_of(path: &Path) -> anyhow::Result<Option<String>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let first = text.lines().find(|l| !l.trim().is_empty()).unwrap_or("");
+    Ok(serde_json::from_str::<Header>(first).ok().map(|h| h.run))
+}
+
+/// The header line that [`Appender::open`] writes first, with its newline.
+pub fn header_line(run_id: &str) -> String {
+    let mut line = serde_json::to_string(&Header {
+        run: run_id.to_string(),
+    })
+    .expect("header json");
+    line.push('\n');
+    line
+}
+
 /// Reads the finished episodes of `path` that belong to `episodes` (none if it does not exist).
 /// With `run_id`, a journal whose header names another run is an error.
 pub fn resume(
@@ -100,10 +118,7 @@ impl Appender {
             .open(path)
             .with_context(|| format!("cannot open {}", path.display()))?;
         if file.metadata().map(|m| m.len()).unwrap_or(0) == 0 {
-            let mut line = serde_json::to_string(&Header {
-                run: run_id.to_string(),
-            })?;
-            line.push('\n');
+            let line = header_line(run_id);
             file.write_all(line.as_bytes())
                 .and_then(|_| file.flush())
                 .with_context(|| format!("cannot write {}", path.display()))?;

@@ -32,6 +32,28 @@ fn read_summary(dir: &Path) -> anyhow::Result<CompareSummary> {
     serde_json::from_str(&text).with_context(|| format!("{}: malformed summary", p.display()))
 }
 
+/// The run id that every shard's journal of `variant` carries: shards of one run were made by
+/// the same weights, config, observations and DART settings, which the summaries alone do not show.
+fn shared_run_id(shards: &[PathBuf], variant: &str) -> anyhow::Result<String> {
+    let mut first: Option<(String, PathBuf)> = None;
+    for d in shards {
+        let j = d.join(format!("{variant}.jsonl"));
+        let id = crate::journal::run_of(&j)?.with_context(|| {
+            format!("{}: has no run header (written by an older dart-vln), so it cannot be checked against the other shards", j.display())
+        })?;
+        match &first {
+            None => first = Some((id, j)),
+            Some((want, p)) if *want != id => bail!(
+                "{} (run {id}) and {} (run {want}) were made by different runs (another model, weights or setting): they are not shards of one run",
+                j.display(),
+                p.display()
+            ),
+            _ => {}
+        }
+    }
+    first.map(|(id, _)| id).context("no shards given")
+}
+
 pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
     let sums: Vec<CompareSummary> = a
         .shards
@@ -62,10 +84,11 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
     let mut covered: Option<HashSet<String>> = None;
     for (vi, name) in variants.iter().enumerate() {
         let variant: Variant = name.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let run_id = shared_run_id(&a.shards, name)?;
         let mut by_id = HashMap::new();
         for d in &a.shards {
             let j = d.join(format!("{name}.jsonl"));
-            for r in crate::journal::resume(&j, &all, None)
+            for r in crate::journal::resume(&j, &all, Some(&run_id))
                 .with_context(|| format!("reading {}", j.display()))?
                 .into_values()
             {
@@ -87,8 +110,9 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
             .iter()
             .filter_map(|e| by_id.remove(&e.instr_id))
             .collect();
-        // The merged folder is a complete results folder: its journal too.
-        let mut lines = String::new();
+        // The merged folder is a complete results folder: its journal too, under the shards' run
+        // id, so that `compare` can resume into it.
+        let mut lines = crate::journal::header_line(&run_id);
         for r in &results {
             lines.push_str(&serde_json::to_string(r)?);
             lines.push('\n');

@@ -10,11 +10,11 @@ use crate::{Objects, Observation, ObservationSource, ObserveError, Patches};
 use std::sync::Arc;
 use vln_scans::ScanSet;
 
-/// SplitMix64: tiny, fast, good enough for test features.
-struct Rng(u64);
+/// SplitMix64: tiny, fast, good enough for test features (the HDF5 test fixtures use it too).
+pub struct SplitMix64(pub u64);
 
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
+impl SplitMix64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -23,7 +23,7 @@ impl Rng {
     }
 
     /// Uniform in [0, 1).
-    fn unit(&mut self) -> f32 {
+    pub fn unit(&mut self) -> f32 {
         (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
     }
 }
@@ -70,7 +70,7 @@ impl ObservationSource for SyntheticObservations {
     fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
         let s = self.scans.get(scan)?;
         let pos = s.viewpoint(s.index_of(vp)?).pos;
-        let mut rng = Rng(hash(self.seed, &[scan, vp]));
+        let mut rng = SplitMix64(hash(self.seed, &[scan, vp]));
         let views: Vec<f32> = (0..36 * self.view_dim)
             .map(|_| rng.unit() * 2.0 - 1.0)
             .collect();

@@ -39,6 +39,7 @@
 //! signal. [`BuildOptions::detections`] is kept so the cache records the choice; setting it
 //! is rejected.
 
+use crate::arrays::CacheArrays;
 use crate::minilm::{MiniLm, MINILM_DIM};
 use crate::{SemanticError, CACHE_FILE, CACHE_VERSION, SETTING};
 use nalgebra::Point3;
@@ -318,33 +319,6 @@ pub fn reverie_candidates(
     out
 }
 
-/// Flat arrays under construction.
-#[derive(Default)]
-struct Arrays {
-    vp_pos: Vec<f32>,
-    los_off: Vec<u32>,
-    los_name: Vec<u32>,
-    los_xyz: Vec<f32>,
-    los_geo: Vec<f32>,
-    los_views: Vec<u64>,
-    cand_off: Vec<u32>,
-    cand_view: Vec<u8>,
-    cand_geo: Vec<f32>,
-    obj_off: Vec<u32>,
-    obj_name: Vec<u32>,
-    obj_geo: Vec<f32>,
-    obj_size: Vec<f32>,
-    obj_ids: Vec<String>,
-}
-
-fn le_bytes<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(v.len() * N);
-    for &x in v {
-        out.extend_from_slice(&f(x));
-    }
-    out
-}
-
 /// Builds the cache for the scans of `opts` and writes it to `out` (a file path, or a
 /// directory that receives [`CACHE_FILE`]). Deterministic: the same inputs give the same bytes.
 pub fn build_cache(
@@ -386,7 +360,9 @@ pub fn build_cache(
     scans.dedup();
     let encoder = MiniLm::load(text_encoder_dir)?;
 
-    let mut arr = Arrays::default();
+    let mut arr = CacheArrays::default();
+    // One REVERIE objId per `obj` row; they go into the JSON index.
+    let mut obj_ids: Vec<String> = Vec::new();
     let mut index_scans = Vec::new();
     let mut viewpoints = Vec::new();
     let mut names: BTreeSet<String> = BTreeSet::new();
@@ -464,10 +440,10 @@ pub fn build_cache(
                     c.dz as f32,
                 ]);
                 arr.obj_size.extend(c.size.map(|x| x as f32));
-                arr.obj_ids.push(c.obj_id);
+                obj_ids.push(c.obj_id);
                 obj_sum += 1;
             }
-            arr.obj_off.push(arr.obj_ids.len() as u32);
+            arr.obj_off.push(obj_ids.len() as u32);
         }
         index_scans.push((scan_id.clone(), scan.len()));
     }
@@ -508,7 +484,7 @@ pub fn build_cache(
         scans: index_scans,
         viewpoints,
         names,
-        obj_ids: std::mem::take(&mut arr.obj_ids),
+        obj_ids,
         stats: st.clone(),
     };
     let bytes = serialize(&arr, &emb_flat, &index).map_err(|msg| SemanticError::Malformed {
@@ -529,72 +505,11 @@ pub fn build_cache(
     })
 }
 
-fn serialize(a: &Arrays, emb: &[f32], index: &CacheIndex) -> Result<Vec<u8>, String> {
-    let nv = index.viewpoints.len();
+fn serialize(a: &CacheArrays, emb: &[f32], index: &CacheIndex) -> Result<Vec<u8>, String> {
     let nn = index.names.len();
-    let f32b = |v: &[f32]| le_bytes(v, f32::to_le_bytes);
-    let u32b = |v: &[u32]| le_bytes(v, u32::to_le_bytes);
-    let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-        ("names.emb", Dtype::F32, vec![nn, MINILM_DIM], f32b(emb)),
-        ("vp.pos", Dtype::F32, vec![nv, 3], f32b(&a.vp_pos)),
-        ("los.off", Dtype::U32, vec![nv + 1], u32b(&a.los_off)),
-        (
-            "los.name",
-            Dtype::U32,
-            vec![a.los_name.len()],
-            u32b(&a.los_name),
-        ),
-        (
-            "los.xyz",
-            Dtype::F32,
-            vec![a.los_name.len(), 3],
-            f32b(&a.los_xyz),
-        ),
-        (
-            "los.geo",
-            Dtype::F32,
-            vec![a.los_name.len(), 4],
-            f32b(&a.los_geo),
-        ),
-        (
-            "los.views",
-            Dtype::U64,
-            vec![a.los_views.len()],
-            le_bytes(&a.los_views, u64::to_le_bytes),
-        ),
-        ("cand.off", Dtype::U32, vec![nv + 1], u32b(&a.cand_off)),
-        (
-            "cand.view",
-            Dtype::U8,
-            vec![a.cand_view.len()],
-            a.cand_view.clone(),
-        ),
-        (
-            "cand.geo",
-            Dtype::F32,
-            vec![a.cand_view.len(), 4],
-            f32b(&a.cand_geo),
-        ),
-        ("obj.off", Dtype::U32, vec![nv + 1], u32b(&a.obj_off)),
-        (
-            "obj.name",
-            Dtype::U32,
-            vec![a.obj_name.len()],
-            u32b(&a.obj_name),
-        ),
-        (
-            "obj.geo",
-            Dtype::F32,
-            vec![a.obj_name.len(), 4],
-            f32b(&a.obj_geo),
-        ),
-        (
-            "obj.size",
-            Dtype::F32,
-            vec![a.obj_name.len(), 2],
-            f32b(&a.obj_size),
-        ),
-    ];
+    let emb_bytes: Vec<u8> = emb.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let mut tensors = vec![("names.emb", Dtype::F32, vec![nn, MINILM_DIM], emb_bytes)];
+    tensors.extend(a.to_tensors(index.viewpoints.len()));
     let views = tensors
         .iter()
         .map(|(n, dt, shape, data)| {

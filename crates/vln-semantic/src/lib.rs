@@ -63,6 +63,7 @@
 //! `observe` ≈ 11–33 µs. Run `cargo run -p vln-semantic --release --example
 //! build_semantic_cache -- OUT.safetensors` to rebuild and print these.
 
+mod arrays;
 pub mod build;
 pub mod minilm;
 pub mod source;
