@@ -136,16 +136,20 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
     }
 }
 
+/// The environment's episodes as one batch, keyed by position.
+fn batch(e: &Env) -> Vec<(u64, &Episode)> {
+    e.eps
+        .iter()
+        .enumerate()
+        .map(|(i, ep)| (i as u64, ep))
+        .collect()
+}
+
 fn losses(e: &Env, steps: usize, teacher_ratio: f64) -> (Trainer, Vec<f64>) {
     let text = FakeText;
     let c = ctx(e, &text, teacher_ratio);
     let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    let batch: Vec<(u64, &Episode)> = e
-        .eps
-        .iter()
-        .enumerate()
-        .map(|(i, ep)| (i as u64, ep))
-        .collect();
+    let batch = batch(e);
     let mut out = Vec::new();
     for _ in 0..steps {
         let s = t.batch_step(&c, &batch).unwrap();
@@ -178,12 +182,7 @@ fn checkpoint_resume_round_trip() {
     let e = env();
     let text = FakeText;
     let c = ctx(&e, &text, 0.5);
-    let batch: Vec<(u64, &Episode)> = e
-        .eps
-        .iter()
-        .enumerate()
-        .map(|(i, ep)| (i as u64, ep))
-        .collect();
+    let batch = batch(&e);
     // Reference: 3 uninterrupted steps.
     let (_, reference) = losses(&e, 3, 0.5);
     // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
@@ -231,12 +230,7 @@ fn checkpoint_resume_round_trip() {
 fn stop_weight_scales_only_the_stop_step_loss() {
     let e = env();
     let text = FakeText;
-    let batch: Vec<(u64, &Episode)> = e
-        .eps
-        .iter()
-        .enumerate()
-        .map(|(i, ep)| (i as u64, ep))
-        .collect();
+    let batch = batch(&e);
     // Teacher-forced, so the decisions (and the one STOP step per episode) do not depend on the weight.
     let loss = |w: f64| {
         let mut c = ctx(&e, &text, 1.0);
