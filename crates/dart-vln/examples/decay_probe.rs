@@ -31,7 +31,7 @@ fn main() -> anyhow::Result<()> {
         &vln_data::cache_dir().join("semantic-features.safetensors"),
     )?;
     let cfg = DartConfig::for_variant(Variant::DecayOnly);
-    let name_dim = vln_semantic::MINILM_DIM;
+    let name_dim = vln_text::MINILM_DIM;
     let (mut readouts, mut kept, mut multi, mut one_object, mut slots_in_multi) =
         (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut changes: Vec<f64> = Vec::new();

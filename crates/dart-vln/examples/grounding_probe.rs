@@ -28,8 +28,8 @@ fn main() -> anyhow::Result<()> {
     let obs = vln_semantic::SemanticFeatures::open(
         &vln_data::cache_dir().join("semantic-features.safetensors"),
     )?;
-    let enc = vln_semantic::MiniLm::load(&vln_data::locate_text_encoder(None)?)?;
-    let d = vln_semantic::MINILM_DIM;
+    let enc = vln_text::MiniLm::load(&vln_data::locate_text_encoder(None)?)?;
+    let d = vln_text::MINILM_DIM;
     let mut words: HashMap<String, Vec<f32>> = HashMap::new();
     let (mut used, mut with_target, mut inv_n, mut sent_ok, mut word_ok, mut name_ceiling) =
         (0usize, 0usize, 0f64, 0usize, 0usize, 0f64);

@@ -99,7 +99,7 @@ pub fn resume(
             ),
         }
     }
-    crate::score::write_atomic(path, kept.as_bytes())?;
+    vln_data::io::write_atomic(path, kept.as_bytes())?;
     Ok(done)
 }
 

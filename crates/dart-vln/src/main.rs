@@ -1,21 +1,27 @@
 //! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
 //! controls, and compare the controls on R2R and REVERIE.
+//!
+//! Layout: `cmd/` has one module per subcommand and nothing else imports them. What commands
+//! share sits beside it: `session` (episodes + scans + navigator package + observations + text
+//! encoder, and the episode loop with journals), `report` (the results folder `compare` and
+//! `merge` write), `journal`, `args` (flag groups), `semantic_cache`, `ctx`. File reading and
+//! writing is `vln_data::io`, the navigator package `vln_nav::ModelPackage`.
 
-mod compare;
-mod dart_args;
-mod data_cmd;
-mod eval;
-mod export;
-mod features;
+mod args;
+mod cmd;
+mod ctx;
 mod journal;
-mod merge;
-mod model_cmds;
-mod score;
-mod setup;
-mod show;
-mod train;
+mod report;
+mod semantic_cache;
+mod session;
+
+use cmd::{
+    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show,
+    train,
+};
 
 use clap::{Parser, Subcommand};
+use ctx::Ctx;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -60,17 +66,17 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Benchmark data: verify a folder against the checksum manifest.
     #[command(subcommand)]
-    Data(data_cmd::DataCmd),
+    Data(data::DataCmd),
     /// Observation feature caches.
     #[command(subcommand)]
     Features(features::FeaturesCmd),
     /// Check GridMM against upstream PyTorch outputs (a parity fixture); exit 0 only if all ≤ 1e-4.
-    Parity(model_cmds::ParityArgs),
+    Parity(parity::ParityArgs),
     /// Convert an official .pt checkpoint to safetensors (inference weights only).
-    Convert(model_cmds::ConvertArgs),
+    Convert(convert::ConvertArgs),
     /// Benchmarks.
     #[command(subcommand)]
-    Bench(model_cmds::BenchCmd),
+    Bench(bench::BenchCmd),
 }
 
 fn main() -> ExitCode {
@@ -99,10 +105,10 @@ fn main() -> ExitCode {
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
-        Command::Data(c) => data_cmd::run(&ctx, c),
-        Command::Parity(a) => model_cmds::parity(a),
-        Command::Convert(a) => model_cmds::convert(a),
-        Command::Bench(c) => model_cmds::bench(c),
+        Command::Data(c) => data::run(&ctx, c),
+        Command::Parity(a) => parity::run(a),
+        Command::Convert(a) => convert::run(a),
+        Command::Bench(c) => bench::run(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -110,17 +116,5 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
-    }
-}
-
-/// Options every subcommand shares.
-pub struct Ctx {
-    pub data: Option<PathBuf>,
-    pub quiet: bool,
-}
-
-impl Ctx {
-    pub fn data_dir(&self) -> anyhow::Result<vln_data::DataDir> {
-        Ok(vln_data::DataDir::locate(self.data.as_deref())?)
     }
 }

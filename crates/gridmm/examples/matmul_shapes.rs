@@ -1,5 +1,6 @@
 //! GEMM throughput of the linear shapes GridMM runs at navigation step 7, with the weight as
-//! stored upstream (`x · Wᵀ`, a column-major rhs) and pre-transposed (row-major rhs):
+//! stored upstream (`x · Wᵀ`, a column-major rhs through candle's matmul) and through the
+//! model's own [`gridmm::nn::Linear`] (pre-transposed row-major rhs, fused kernel):
 //! `cargo run --release -p gridmm --example matmul_shapes`.
 use candle_core::{Device, Tensor};
 use std::time::Instant;
@@ -24,18 +25,16 @@ fn main() -> candle_core::Result<()> {
     for (m, k, n) in shapes {
         let x = Tensor::randn(0f32, 1.0, (m, k), &dev)?;
         let w = Tensor::randn(0f32, 0.02, (n, k), &dev)?;
-        let wt = w.t()?.contiguous()?;
+        let lin = gridmm::nn::Linear::from_parts(w.clone(), None)?;
         let flop = 2.0 * (m * k * n) as f64;
         let mut res = vec![];
-        for (i, rhs) in [w.t()?, wt.clone()].into_iter().enumerate() {
+        let rhs = w.t()?;
+        for i in 0..2 {
             let f = |x: &Tensor| -> candle_core::Result<Tensor> {
                 if i == 0 {
                     x.matmul(&rhs)
                 } else {
-                    Ok(
-                        gridmm::fast::linear(x, &rhs, None, None, gridmm::fast::Act::None)?
-                            .expect("fast path"),
-                    )
+                    candle_core::Module::forward(&lin, x)
                 }
             };
             let _ = f(&x)?;

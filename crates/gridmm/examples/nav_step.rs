@@ -20,7 +20,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
     for r in 0..runs {
         if r == 1 {
-            gridmm::prof::reset();
+            gridmm::bench::reset_profile();
         }
         let (s, c) = (Instant::now(), gridmm::bench::cpu_ns());
         case.run_cached(&model, &text)?;
@@ -32,7 +32,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         println!("run {r}: {ms:.1} ms wall, {cpu:.1} ms cpu");
     }
-    for (name, ms, n) in gridmm::prof::report() {
+    for (name, ms, n) in gridmm::bench::profile_report() {
         println!(
             "  {name:<28} {:>8.2} ms/call ({n} spans)",
             ms / (runs - 1).max(1) as f64

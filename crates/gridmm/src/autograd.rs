@@ -30,8 +30,10 @@ fn cpu_vec(t: &Tensor) -> Result<Vec<f32>> {
 
 /// True when the fused training kernels apply (CPU f32 tensors).
 pub fn applies(ts: &[&Tensor]) -> bool {
-    ts.iter()
-        .all(|t| t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu))
+    !crate::fast::composed()
+        && ts
+            .iter()
+            .all(|t| t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu))
 }
 
 /// `x + b` with `b` `(N,)` broadcast over the rows of `x` `(.., N)`.

@@ -21,6 +21,12 @@ use crate::error::Result;
 use crate::model::{GridFeatures, GridItem, NavigationInputs, PanoramaInputs};
 use crate::{GridMM, GridMMConfig, GridPatches};
 
+/// The profiler's totals `(span name, ms, count)` since the last [`reset_profile`] (spans are
+/// recorded when `GRIDMM_PROFILE` is set).
+pub use crate::prof::report as profile_report;
+/// Clears the profiler's totals.
+pub use crate::prof::reset as reset_profile;
+
 /// Patches per observation (12 views × 7 × 7).
 pub const PATCHES_PER_STEP: usize = 588;
 
@@ -286,7 +292,7 @@ pub struct NavCase {
     pub base: NavigationInputs,
     pub grid_fts: Vec<Tensor>,
     pub cells: Vec<Vec<i64>>,
-    pub weights: Vec<Vec<f32>>,
+    pub log_priors: Vec<Vec<f32>>,
     /// Cached projections of the first t−1 observations, per item.
     pub kept: Vec<GridPatches>,
 }
@@ -319,11 +325,12 @@ impl NavCase {
                     .collect()
             })
             .collect();
-        let weights: Vec<Vec<f32>> = (0..b)
+        // Log-priors of decay weights in [0.35, 0.95] (what DART would hand the model).
+        let log_priors: Vec<Vec<f32>> = (0..b)
             .map(|i| {
                 pseudo(n_p, 30 + i as u64)
                     .iter()
-                    .map(|x| 0.35 + 0.3 * (x + 1.0))
+                    .map(|x| (0.35 + 0.3 * (x + 1.0)).ln())
                     .collect()
             })
             .collect();
@@ -392,7 +399,7 @@ impl NavCase {
             base,
             grid_fts,
             cells,
-            weights,
+            log_priors,
             kept,
         })
     }
@@ -404,7 +411,7 @@ impl NavCase {
             .map(|i| GridItem {
                 features: GridFeatures::Raw(self.grid_fts[i].clone()),
                 cell_ids: self.cells[i].clone(),
-                memory_weights: Some(self.weights[i].clone()),
+                log_priors: Some(self.log_priors[i].clone()),
             })
             .collect();
         raw
@@ -430,7 +437,7 @@ impl NavCase {
             inp.grid.push(GridItem {
                 features: GridFeatures::Projected(g),
                 cell_ids: self.cells[i].clone(),
-                memory_weights: Some(self.weights[i].clone()),
+                log_priors: Some(self.log_priors[i].clone()),
             });
         }
         drop(sp);

@@ -57,22 +57,6 @@ pub struct GridMMConfig {
     /// Must be false: the language branch of the x-layers is not part of GridMM checkpoints.
     #[serde(default)]
     pub use_lang2visn_attn: bool,
-    // DART read-side decay parameters as upstream's config carries them (the model only
-    // consumes per-patch weights; the formula lives in the `dart` crate).
-    #[serde(default)]
-    pub dynamic_memory_enabled: bool,
-    #[serde(default = "default_mode")]
-    pub dynamic_memory_mode: String,
-    #[serde(default)]
-    pub dynamic_memory_decay_enabled: bool,
-    #[serde(default = "default_repeat_w")]
-    pub dynamic_memory_repeat_weight: f64,
-    #[serde(default = "default_lambda")]
-    pub dynamic_memory_decay_lambda: f64,
-    #[serde(default = "default_min_w")]
-    pub dynamic_memory_min_mem_weight: f64,
-    #[serde(default = "default_max_w")]
-    pub dynamic_memory_max_mem_weight: f64,
 }
 
 fn default_type_vocab() -> usize {
@@ -86,21 +70,6 @@ fn default_grid_cells() -> usize {
 }
 fn default_true() -> bool {
     true
-}
-fn default_mode() -> String {
-    "off".to_string()
-}
-fn default_repeat_w() -> f64 {
-    0.15
-}
-fn default_lambda() -> f64 {
-    0.12
-}
-fn default_min_w() -> f64 {
-    0.35
-}
-fn default_max_w() -> f64 {
-    1.0
 }
 
 impl GridMMConfig {
@@ -128,13 +97,6 @@ impl GridMMConfig {
             graph_sprels: true,
             glocal_fuse: true,
             use_lang2visn_attn: false,
-            dynamic_memory_enabled: false,
-            dynamic_memory_mode: default_mode(),
-            dynamic_memory_decay_enabled: false,
-            dynamic_memory_repeat_weight: default_repeat_w(),
-            dynamic_memory_decay_lambda: default_lambda(),
-            dynamic_memory_min_mem_weight: default_min_w(),
-            dynamic_memory_max_mem_weight: default_max_w(),
         }
     }
 
@@ -211,13 +173,5 @@ impl GridMMConfig {
     /// Whether the model has an object-grounding head (REVERIE).
     pub fn has_objects(&self) -> bool {
         self.obj_feat_size > 0
-    }
-
-    /// Whether upstream would enable the read-side decay for this config
-    /// (`dynamic_memory_enabled and (mode in {decay_only, full} or decay_enabled)`).
-    pub fn decay_enabled(&self) -> bool {
-        self.dynamic_memory_enabled
-            && (matches!(self.dynamic_memory_mode.as_str(), "decay_only" | "full")
-                || self.dynamic_memory_decay_enabled)
     }
 }

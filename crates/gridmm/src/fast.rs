@@ -24,9 +24,36 @@ fn threads() -> usize {
     candle_core::utils::get_num_threads()
 }
 
-/// True when `t` can take the fast path: f32 on the CPU and not on the autograd tape.
+thread_local! {
+    /// Set while [`with_composed`] runs: every entry point then declines.
+    static COMPOSED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether [`with_composed`] is running on this thread (the custom autograd ops decline too).
+pub(crate) fn composed() -> bool {
+    COMPOSED.with(|c| c.get())
+}
+
+/// Runs `f` with the fast paths (and the custom autograd ops) off on this thread, so only
+/// candle's own ops run; restored afterwards, also on panic.
+pub fn with_composed<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            COMPOSED.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(COMPOSED.with(|c| c.replace(true)));
+    f()
+}
+
+/// True when `t` can take the fast path: f32 on the CPU, not on the autograd tape, and not
+/// inside [`with_composed`].
 fn eligible(t: &Tensor) -> bool {
-    !t.track_op() && t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
+    !t.track_op()
+        && t.dtype() == DType::F32
+        && matches!(t.device(), Device::Cpu)
+        && !composed()
 }
 
 /// Runs `f` on the f32 storage of `t` (whole buffer) and its layout.

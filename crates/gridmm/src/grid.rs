@@ -153,11 +153,13 @@ impl GridPatches {
 }
 
 /// One batch item of the readout: its patches, the cell of each patch at this step (0..cells,
-/// anything else = invalid / not in the map), and optionally DART's per-patch memory weights.
+/// anything else = invalid / not in the map), and optionally an additive log-prior per patch
+/// (DART's read-side decay: the caller computes it, the model only adds it to the intra-cell
+/// softmax logits).
 pub struct CellAssignment<'a> {
     pub patches: &'a GridPatches,
     pub cell_ids: &'a [i64],
-    pub memory_weights: Option<&'a [f32]>,
+    pub log_priors: Option<&'a [f32]>,
 }
 
 /// Result of the readout: kept (non-empty) cells in cell-id order, zero-padded to the batch max.
@@ -240,10 +242,10 @@ pub fn aggregate_cells(
                 it.patches.width()
             )));
         }
-        if let Some(w) = it.memory_weights {
+        if let Some(w) = it.log_priors {
             if w.len() != p {
                 return Err(GridMMError::Input(format!(
-                    "item {i}: {} memory weights for {p} patches",
+                    "item {i}: {} memory log-priors for {p} patches",
                     w.len()
                 )));
             }
@@ -269,8 +271,8 @@ pub fn aggregate_cells(
             if c >= 0 && (c as usize) < n_cells {
                 valid.push(k as u32);
                 slot.push(slot_of[c as usize]);
-                if let Some(w) = it.memory_weights {
-                    logits_const.push(w[k].max(1e-6).ln());
+                if let Some(lp) = it.log_priors {
+                    logits_const.push(lp[k]);
                 }
             }
         }
@@ -401,7 +403,7 @@ pub fn aggregate_cells(
                     )
                 };
                 let rel = rel.to_dtype(DType::F32)?;
-                let logits = if it.memory_weights.is_some() {
+                let logits = if it.log_priors.is_some() {
                     (&rel + Tensor::new(plan.logits_const.as_slice(), dev)?)?
                 } else {
                     rel
@@ -472,6 +474,8 @@ mod tests {
         let rel_v: Vec<f32> = vec![5.0, -2.0, 80.0, 0.5, 1.0, 1.0, -100.0, 3.0, 2.0];
         let cells: Vec<i64> = vec![4, 4, 1, -1, 4, 7, 1, 1, 300];
         let w: Vec<f32> = vec![0.5, 1.0, 0.9, 0.4, 0.35, 1.0, 0.7, 1e-9, 0.6];
+        // The caller's log-prior (DART floors the weight at 1e-6 before the log).
+        let lp: Vec<f32> = w.iter().map(|x| x.max(1e-6).ln()).collect();
         // Two chunks, to exercise the chunk walk; grid_proj = identity, so the cells are the
         // weighted sums themselves.
         let mut patches = GridPatches::new(
@@ -492,7 +496,7 @@ mod tests {
             &[CellAssignment {
                 patches: &patches,
                 cell_ids: &cells,
-                memory_weights: Some(&w),
+                log_priors: Some(&lp),
             }],
             &pos,
             n_cells,
@@ -506,7 +510,7 @@ mod tests {
             &[CellAssignment {
                 patches: &tracked,
                 cell_ids: &cells,
-                memory_weights: Some(&w),
+                log_priors: Some(&lp),
             }],
             &pos,
             n_cells,
@@ -526,7 +530,7 @@ mod tests {
             let members: Vec<usize> = (0..p).filter(|&k| cells[k] == cell as i64).collect();
             let logits: Vec<f64> = members
                 .iter()
-                .map(|&k| rel_v[k] as f64 + (w[k].max(1e-6) as f64).ln())
+                .map(|&k| rel_v[k] as f64 + lp[k] as f64)
                 .collect();
             let m = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
             let z: f64 = logits.iter().map(|l| (l - m).exp()).sum();

@@ -19,16 +19,19 @@
 //! It does not own the environment (grid cell assignment, the ×13 cell multiplier, graph
 //! bookkeeping), the DART write-side update, or the agent's decoding loop.
 
-pub mod autograd;
+// Kernels and the profiler are private: callers reach them through the `nn` layers (which
+// pick the fused kernel at inference and the differentiable composition under autograd) and
+// through `bench` (the profiler's report).
+mod autograd;
 pub mod bench;
 pub mod config;
 pub mod error;
-pub mod fast;
+mod fast;
 pub mod grid;
 pub mod model;
 pub mod nn;
 pub mod parity;
-pub mod prof;
+mod prof;
 pub mod weights;
 
 pub use config::GridMMConfig;

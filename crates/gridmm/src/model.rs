@@ -232,8 +232,9 @@ pub struct GridItem {
     pub features: GridFeatures,
     /// Cell id per patch at this step (`0..grid_cells`, −1 = invalid patch).
     pub cell_ids: Vec<i64>,
-    /// DART read-side decay weight per patch (`None` = GridMM baseline).
-    pub memory_weights: Option<Vec<f32>>,
+    /// Additive log-prior per patch for the intra-cell softmax: DART's read-side decay, as
+    /// `dart::log_prior` of each slot's weight (`None` = GridMM baseline).
+    pub log_priors: Option<Vec<f32>>,
 }
 
 /// Inputs of [`GridMM::forward_navigation`] (names as upstream's batch dict; masks any dtype,
@@ -315,7 +316,7 @@ impl GridMM {
         let h = cfg.hidden_size;
         let lvb = vb.pp("lang_encoder").pp("layer");
         let lang_encoder = (0..cfg.num_l_layers)
-            .map(|i| BertLayer::load(cfg, lvb.pp(i)))
+            .map(|i| BertLayer::load(&cfg.into(), lvb.pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         let le = vb.pp("local_encoder");
         let ge = vb.pp("global_encoder");
@@ -643,7 +644,7 @@ impl GridMM {
             .map(|(it, p)| CellAssignment {
                 patches: p.as_ref(),
                 cell_ids: &it.cell_ids,
-                memory_weights: it.memory_weights.as_deref(),
+                log_priors: it.log_priors.as_deref(),
             })
             .collect();
         let pos = self.grid_pos_embeddings.forward(gridmap_pos_fts)?;

@@ -19,6 +19,15 @@ const W_INIT: Init = Init::Randn {
     stdev: 0.02,
 };
 
+/// Runs `f` with candle's composed ops instead of the fused inference kernels on this thread.
+///
+/// The fused kernels agree with the composed ops up to summation order and their own `exp`/`erf`
+/// (last bits). A frozen encoder whose outputs other artefacts were computed from (the MiniLM
+/// features the shipped navigators were trained on) runs under this to keep its exact values.
+pub fn with_composed_ops<R>(f: impl FnOnce() -> R) -> R {
+    fast::with_composed(f)
+}
+
 /// True when the op must stay on the autograd tape.
 fn tracks(ts: &[&Tensor]) -> bool {
     ts.iter().any(|t| t.track_op())
@@ -330,7 +339,7 @@ pub struct BertAttentionBlock {
 }
 
 impl BertAttentionBlock {
-    pub fn load(cfg: &crate::GridMMConfig, att_name: &str, vb: VarBuilder) -> Result<Self> {
+    pub fn load(cfg: &BertDims, att_name: &str, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
         Ok(Self {
             att: QkvAttention::load(h, cfg.num_attention_heads, vb.pp(att_name))?,
@@ -361,12 +370,7 @@ pub struct BertFfn {
 }
 
 impl BertFfn {
-    pub fn load(
-        cfg: &crate::GridMMConfig,
-        inter_name: &str,
-        out_name: &str,
-        vb: VarBuilder,
-    ) -> Result<Self> {
+    pub fn load(cfg: &BertDims, inter_name: &str, out_name: &str, vb: VarBuilder) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Self {
             inter: Linear::load(h, i, vb.pp(inter_name).pp("dense"))?,
@@ -379,6 +383,27 @@ impl BertFfn {
     }
 }
 
+/// The sizes of a BERT layer stack: GridMM's own encoders and any BERT checkpoint (e.g. the
+/// frozen MiniLM text encoder) share the same layers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BertDims {
+    pub hidden_size: usize,
+    pub num_attention_heads: usize,
+    pub intermediate_size: usize,
+    pub layer_norm_eps: f64,
+}
+
+impl From<&crate::GridMMConfig> for BertDims {
+    fn from(c: &crate::GridMMConfig) -> Self {
+        BertDims {
+            hidden_size: c.hidden_size,
+            num_attention_heads: c.num_attention_heads,
+            intermediate_size: c.intermediate_size,
+            layer_norm_eps: c.layer_norm_eps,
+        }
+    }
+}
+
 /// `BertLayer`: post-LN self-attention + FFN (text encoder).
 #[derive(Debug, Clone)]
 pub struct BertLayer {
@@ -387,7 +412,7 @@ pub struct BertLayer {
 }
 
 impl BertLayer {
-    pub fn load(cfg: &crate::GridMMConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn load(cfg: &BertDims, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             attention: BertAttentionBlock::load(cfg, "self", vb.pp("attention"))?,
             ffn: BertFfn::load(cfg, "intermediate", "output", vb.clone())?,
@@ -411,10 +436,11 @@ pub struct GraphLxrtXLayer {
 
 impl GraphLxrtXLayer {
     pub fn load(cfg: &crate::GridMMConfig, vb: VarBuilder) -> Result<Self> {
+        let d = BertDims::from(cfg);
         Ok(Self {
-            visual_attention: BertAttentionBlock::load(cfg, "att", vb.pp("visual_attention"))?,
-            visn_self_att: BertAttentionBlock::load(cfg, "self", vb.pp("visn_self_att"))?,
-            visn_ffn: BertFfn::load(cfg, "visn_inter", "visn_output", vb.clone())?,
+            visual_attention: BertAttentionBlock::load(&d, "att", vb.pp("visual_attention"))?,
+            visn_self_att: BertAttentionBlock::load(&d, "self", vb.pp("visn_self_att"))?,
+            visn_ffn: BertFfn::load(&d, "visn_inter", "visn_output", vb.clone())?,
         })
     }
     pub fn project_ctx(&self, ctx: &Tensor) -> Result<ProjectedKv> {

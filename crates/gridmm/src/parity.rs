@@ -22,6 +22,15 @@ use crate::{GridMM, GridMMConfig};
 /// own DART; the caller passes DART's formula in.
 pub type DecayFormula<'a> = &'a dyn Fn(&[f32], &[f32], &[f32]) -> Vec<f32>;
 
+/// DART's read-side contract as the caller supplies it.
+pub struct ReadDecay<'a> {
+    /// Checked against upstream's per-patch weights when given.
+    pub formula: Option<DecayFormula<'a>>,
+    /// Weight -> additive log-prior of the intra-cell softmax (`dart::log_prior`), applied to
+    /// upstream's per-patch weights for the decay-on runs.
+    pub log_prior: &'a dyn Fn(f32) -> f32,
+}
+
 /// Tolerance on max |Δ| for every compared tensor.
 pub const PARITY_TOLERANCE: f32 = 1e-4;
 
@@ -241,7 +250,7 @@ fn fixture_checkpoint(dir: &Path) -> Result<PathBuf> {
 pub fn run_parity(
     fixture_dir: &Path,
     weights_override: Option<&Path>,
-    decay: Option<DecayFormula<'_>>,
+    decay: &ReadDecay<'_>,
 ) -> Result<ParityReport> {
     let meta_path = fixture_dir.join("meta.json");
     let meta_txt =
@@ -334,7 +343,7 @@ pub fn run_parity(
         };
         upstream_w.push(Some(w.to_dtype(DType::F32)?.to_vec1::<f32>()?));
         let age = format!("input.grid_age.{i}");
-        if let (Some(formula), Some(_)) = (decay, io.opt(&age)) {
+        if let (Some(formula), Some(_)) = (decay.formula, io.opt(&age)) {
             let ours = formula(
                 &io.f32s(&age)?,
                 &io.f32s(&format!("input.grid_visit_count.{i}"))?,
@@ -346,7 +355,7 @@ pub fn run_parity(
         }
     }
 
-    let run = |decay: bool, cached: bool| -> Result<NavigationOutputs> {
+    let run = |decay_on: bool, cached: bool| -> Result<NavigationOutputs> {
         let mut inp = base.clone();
         for (i, (fts, cells)) in raw_items.iter().enumerate() {
             let features = if cached {
@@ -363,17 +372,18 @@ pub fn run_parity(
             } else {
                 GridFeatures::Raw(fts.clone())
             };
-            let memory_weights = if decay {
-                Some(upstream_w[i].clone().ok_or_else(|| {
+            let log_priors = if decay_on {
+                let w = upstream_w[i].as_ref().ok_or_else(|| {
                     GridMMError::Fixture(format!("io.safetensors lacks output.memory_weights.{i}"))
-                })?)
+                })?;
+                Some(w.iter().map(|&x| (decay.log_prior)(x)).collect())
             } else {
                 None
             };
             inp.grid.push(GridItem {
                 features,
                 cell_ids: cells.clone(),
-                memory_weights,
+                log_priors,
             });
         }
         model.forward_navigation(&text, &inp)

@@ -10,9 +10,12 @@
 //!    this binary was built from.
 //!
 //! [`DataDir`] also owns the file layout inside that folder, so no other crate spells out
-//! file names such as `R2R_val_unseen.json`.
+//! file names such as `R2R_val_unseen.json`; [`io`] owns how those files (and results) are read
+//! and written: JSON errors with line and column, atomic writes, checksums.
 
 use std::path::{Path, PathBuf};
+
+pub mod io;
 
 /// Environment variable that points at the data folder.
 pub const DATA_ENV: &str = "DART_VLN_DATA";

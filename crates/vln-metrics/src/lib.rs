@@ -25,13 +25,8 @@ pub enum MetricsError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{file}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json {
-        file: String,
-        line: usize,
-        column: usize,
-        msg: String,
-    },
+    #[error(transparent)]
+    File(#[from] vln_data::io::FileError),
     #[error("{file}: {item}: {msg}")]
     Invalid {
         file: String,

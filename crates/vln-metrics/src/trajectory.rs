@@ -43,12 +43,7 @@ pub fn read_trajectories(path: &Path) -> Result<Vec<Trajectory>, MetricsError> {
 /// Parses trajectory JSON; `path` is used in error messages only.
 pub fn parse_trajectories(bytes: &[u8], path: &Path) -> Result<Vec<Trajectory>, MetricsError> {
     let file = path.display().to_string();
-    let root: Value = serde_json::from_slice(bytes).map_err(|e| MetricsError::Json {
-        file: file.clone(),
-        line: e.line(),
-        column: e.column(),
-        msg: e.to_string(),
-    })?;
+    let root: Value = vln_data::io::parse_json(bytes, path)?;
     let items = root.as_array().ok_or_else(|| MetricsError::Invalid {
         file: file.clone(),
         item: "top level".into(),

@@ -12,9 +12,11 @@
 
 pub mod env;
 pub mod graph_map;
+pub mod package;
 mod step;
 
 pub use graph_map::GraphMap;
+pub use package::{ModelPackage, PackageError};
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use dart::{AntiLoop, AntiLoopCounters, AntiLoopState, DartConfig, SlotMemory};
@@ -26,6 +28,7 @@ use std::time::Instant;
 use vln_observe::{Observation, ObservationSource};
 use vln_scans::{Scan, ScanSet};
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+use vln_text::TextFeatures;
 
 #[derive(Debug, thiserror::Error)]
 pub enum NavError {
@@ -56,6 +59,11 @@ pub enum NavError {
     },
     #[error("{instr_id}: {msg}")]
     Input { instr_id: String, msg: String },
+    #[error("{instr_id}: {source}")]
+    Text {
+        instr_id: String,
+        source: vln_text::TextError,
+    },
 }
 
 /// Settings of the loop (upstream `max_action_len`, `max_instr_len`) and the DART controls.
@@ -109,11 +117,6 @@ pub struct EncodedText {
     pub ctx: TextContext,
 }
 
-/// A frozen external text encoder for models with `text_feature_size > 0` (e.g. MiniLM).
-pub trait TextFeatures: Send + Sync {
-    /// Token features `(1, L, text_feature_size)` of an instruction, `[CLS] … [SEP]` included.
-    fn features(&self, text: &str, max_len: usize) -> Result<Tensor, String>;
-}
 
 /// What a [`Policy`] sees at one decision step.
 pub struct StepView<'s> {
@@ -178,9 +181,9 @@ impl<'a> Navigator<'a> {
             };
             let feats = enc
                 .features(&ep.instruction, self.cfg.max_instr_len.min(max_pos))
-                .map_err(|msg| NavError::Input {
+                .map_err(|source| NavError::Text {
                     instr_id: ep.instr_id.clone(),
-                    msg,
+                    source,
                 })?;
             let l = feats.dim(1).map_err(t)?;
             let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;

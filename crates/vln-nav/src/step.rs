@@ -446,16 +446,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             self.heading,
             half,
         );
-        let memory_weights = if self.nav.cfg.dart.read_decay {
-            Some(self.memory.decay_weights())
-        } else {
-            None
-        };
         self.patches = Some(cache.clone());
         Ok(GridItem {
             features: GridFeatures::Projected(cache),
             cell_ids,
-            memory_weights,
+            log_priors: self.memory.read_log_priors(),
         })
     }
 }

@@ -36,8 +36,7 @@ pub const DEFAULT_DEPTH_FILE: &str = "depth.hdf5";
 pub const DEFAULT_VIEWPOINT_INFO: &str = "viewpoint_info.json";
 pub const DEFAULT_OBJECT_FILE: &str = "obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5";
 
-/// Panorama views per viewpoint.
-pub const NUM_VIEWS: usize = 36;
+pub use vln_scans::NUM_VIEWS;
 /// Horizon (elevation 0) views with grid features: absolute view indices 12..24.
 pub const GRID_VIEWS: usize = 12;
 /// First absolute view index of the horizon row.
@@ -311,14 +310,8 @@ impl UpstreamFeatures {
             path: path.to_path_buf(),
             msg: e.to_string(),
         })?;
-        let raw: HashMap<String, InfoPos> = serde_json::from_str(&text).map_err(|e| {
-            ObserveError::Scan(ScanError::Json {
-                path: path.to_path_buf(),
-                line: e.line(),
-                column: e.column(),
-                msg: e.to_string(),
-            })
-        })?;
+        let raw: HashMap<String, InfoPos> = vln_data::io::parse_json(text.as_bytes(), path)
+            .map_err(|e| ObserveError::Scan(ScanError::File(e)))?;
         Ok(raw.into_iter().map(|(k, p)| (k, [p.x, p.y, p.z])).collect())
     }
 

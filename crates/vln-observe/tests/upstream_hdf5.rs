@@ -776,9 +776,9 @@ fn malformed_viewpoint_info_gives_line_and_column() {
     std::fs::write(dir.path().join("viewpoint_info.json"), "{\n  \"scanA_vp0\": {\"x\": 1.0, \"y\": 2.0, \"z\": 3.0},\n  \"scanA_vp1\": {\"x\": 1.0, \"y\": oops}\n}\n").unwrap();
     let err = UpstreamFeatures::open(dir.path(), UpstreamOptions::default()).unwrap_err();
     match &err {
-        ObserveError::Scan(ScanError::Json {
+        ObserveError::Scan(ScanError::File(vln_data::io::FileError::Json {
             path, line, column, ..
-        }) => {
+        })) => {
             assert!(path.ends_with("viewpoint_info.json"));
             assert_eq!(*line, 3, "{err}");
             assert!(*column > 20, "{err}");

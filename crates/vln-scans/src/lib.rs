@@ -25,13 +25,8 @@ pub enum ScanError {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{path}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        msg: String,
-    },
+    #[error(transparent)]
+    File(#[from] vln_data::io::FileError),
     #[error("{path}: viewpoint entry {index}: {msg}")]
     Malformed {
         path: PathBuf,
@@ -92,12 +87,7 @@ impl Scan {
 
     /// Parses connectivity JSON; `path` is only used in error messages.
     pub fn from_json(text: &str, path: &Path, id: &str) -> Result<Scan, ScanError> {
-        let raw: Vec<RawViewpoint> = serde_json::from_str(text).map_err(|e| ScanError::Json {
-            path: path.to_path_buf(),
-            line: e.line(),
-            column: e.column(),
-            msg: e.to_string(),
-        })?;
+        let raw: Vec<RawViewpoint> = vln_data::io::parse_json(text.as_bytes(), path)?;
         let n_all = raw.len();
         let bad = |index: usize, msg: String| ScanError::Malformed {
             path: path.to_path_buf(),

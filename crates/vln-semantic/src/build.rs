@@ -40,7 +40,7 @@
 //! is rejected.
 
 use crate::arrays::CacheArrays;
-use crate::minilm::{MiniLm, MINILM_DIM};
+use vln_text::{MiniLm, MINILM_DIM};
 use crate::{SemanticError, CACHE_FILE, CACHE_VERSION, SETTING};
 use nalgebra::Point3;
 use safetensors::tensor::{Dtype, TensorView};
@@ -350,7 +350,7 @@ pub fn build_cache(
         "REVERIE object positions (objpos.json)",
     )?;
     let ann = ObjectAnnotations::load(&bbox_path)?;
-    let objpos: BTreeMap<String, BTreeMap<String, [f64; 3]>> = vln_tasks::read_json(&objpos_path)?;
+    let objpos: BTreeMap<String, BTreeMap<String, [f64; 3]>> = vln_data::io::read_json(&objpos_path).map_err(vln_tasks::TaskError::from)?;
     let set = ScanSet::new(data.connectivity_dir());
     let mut scans = match &opts.scans {
         Some(s) => s.clone(),

@@ -2,11 +2,8 @@
 //!
 //! No image features exist for this project, so the agent perceives *what is where*: REVERIE's
 //! annotated objects placed at their world positions, the connectivity graph's geometry, and
-//! object names embedded by the frozen MiniLM-L6 text encoder. This crate
+//! object names embedded by the frozen MiniLM-L6 text encoder ([`vln_text::MiniLm`]). This crate
 //!
-//! * [`minilm`] — MiniLM-L6 (6-layer BERT, hidden 384) in candle: [`MiniLm::load`],
-//!   [`MiniLm::encode`] (`last_hidden_state`), [`MiniLm::sentence_embeddings`] (masked mean +
-//!   L2 norm, the sentence-transformers pooling);
 //! * [`build`] — [`build_cache`]: one deterministic safetensors file for all scans;
 //! * [`source`] — [`SemanticFeatures`], the [`vln_observe::ObservationSource`] over that file.
 //!
@@ -65,13 +62,12 @@
 
 mod arrays;
 pub mod build;
-pub mod minilm;
 pub mod source;
 
 use std::path::{Path, PathBuf};
 
 pub use build::{build_cache, BuildOptions, CacheReport};
-pub use minilm::{MiniLm, MINILM_DIM};
+use vln_text::MINILM_DIM;
 pub use source::SemanticFeatures;
 
 /// Distance scale of the view pooling weights `exp(−d/σ)`, metres.
@@ -97,8 +93,8 @@ pub enum SemanticError {
     Missing { what: String, path: PathBuf },
     #[error("{path}: {msg}")]
     Malformed { path: PathBuf, msg: String },
-    #[error("text encoder: {0}")]
-    Encoder(String),
+    #[error(transparent)]
+    Text(#[from] vln_text::TextError),
     #[error("{0}")]
     Data(#[from] vln_data::DataError),
     #[error("{0}")]

@@ -5,7 +5,7 @@
 
 use crate::arrays::{bad, CacheArrays, Reader};
 use crate::build::{CacheIndex, CacheStats, INDEX_KEY};
-use crate::minilm::MINILM_DIM;
+use vln_text::MINILM_DIM;
 use crate::{SemanticError, CACHE_VERSION, GRID_DIM, OBJ_DIM, SETTING, SIGMA_M, VIEW_DIM};
 use safetensors::SafeTensors;
 use std::collections::HashMap;

@@ -17,18 +17,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TaskError {
-    #[error("cannot read {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: malformed JSON at line {line}, column {column}: {msg}")]
-    Json {
-        path: PathBuf,
-        line: usize,
-        column: usize,
-        msg: String,
-    },
+    #[error(transparent)]
+    File(#[from] vln_data::io::FileError),
     #[error("{path}: item {index}: {msg}")]
     Malformed {
         path: PathBuf,
@@ -45,19 +35,7 @@ pub enum TaskError {
     Tokenizer(String),
 }
 
-/// Reads and parses a JSON file, reporting line and column on malformed input.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TaskError> {
-    let bytes = std::fs::read(path).map_err(|source| TaskError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    serde_json::from_slice(&bytes).map_err(|e| TaskError::Json {
-        path: path.to_path_buf(),
-        line: e.line(),
-        column: e.column(),
-        msg: e.to_string(),
-    })
-}
+use vln_data::io::read_json;
 
 /// One instruction to follow.
 #[derive(Debug, Clone, PartialEq)]

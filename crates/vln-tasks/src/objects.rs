@@ -1,6 +1,7 @@
 //! REVERIE object annotations (`BBoxes.json`): which objects each viewpoint sees, and where.
 
-use crate::{read_json, TaskError};
+use crate::TaskError;
+use vln_data::io::read_json;
 use serde::Deserialize;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;

@@ -41,7 +41,7 @@ fn main() {
     let scans = vln_scans::ScanSet::new(data.connectivity_dir());
     let obs = vln_semantic::SemanticFeatures::open(&features).unwrap();
     let tok = vln_train::zero_id_tokenizer().unwrap();
-    let text = vln_train::MiniLmText::load(&vln_data::locate_text_encoder(None).unwrap()).unwrap();
+    let text = vln_text::MiniLmText::load(&vln_data::locate_text_encoder(None).unwrap()).unwrap();
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()

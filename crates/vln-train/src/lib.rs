@@ -10,7 +10,6 @@
 //!   episodes in parallel (each thread backpropagates its episode; gradients are summed per
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
 //! * [`train`]: the whole run (text features once, epochs, validation, log, checkpoints, resume);
-//! * [`text::MiniLmText`]: frozen MiniLM features for `text_feature_size = 384` models.
 //!
 //! Resume restores the weights, the AdamW moments and step count, and the epoch counter; the
 //! data order and sampling are functions of (seed, epoch, episode), so a resumed run continues
@@ -19,9 +18,7 @@
 pub mod adamw;
 pub mod expert;
 pub mod rng;
-pub mod text;
 
-pub use text::MiniLmText;
 
 use candle_core::{DType, Device, IndexOp, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -34,7 +31,8 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use vln_data::{DataDir, Task};
-use vln_nav::{NavConfig, NavError, Navigator, Policy, StepView, TextFeatures};
+use vln_nav::{NavConfig, NavError, Navigator, Policy, StepView};
+use vln_text::{MiniLmText, TextFeatures};
 use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
@@ -59,6 +57,8 @@ pub enum TrainError {
     Scan(#[from] vln_scans::ScanError),
     #[error("{path}: {msg}")]
     Io { path: PathBuf, msg: String },
+    #[error("{0}")]
+    Text(#[from] vln_text::TextError),
     #[error("{0}")]
     Other(String),
 }
@@ -92,7 +92,7 @@ pub fn small_config(task: Task) -> GridMMConfig {
         // Object names are MiniLM embeddings, as is the instruction: let the head use the match.
         og_text_match: task == Task::Reverie,
         num_l_layers: 1,
-        text_feature_size: vln_semantic::MINILM_DIM,
+        text_feature_size: vln_text::MINILM_DIM,
         num_pano_layers: 1,
         num_x_layers: 2,
         // REVERIE's object tokens include all-zero rows; with BERT's 1e-12 their LayerNorm
@@ -796,7 +796,7 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
     let obs = vln_semantic::SemanticFeatures::open(&opts.features)?;
     let tok = zero_id_tokenizer()?;
     let enc_dir = vln_data::locate_text_encoder(opts.text_encoder.as_deref())?;
-    let text = MiniLmText::load(&enc_dir).map_err(TrainError::Other)?;
+    let text = MiniLmText::load(&enc_dir)?;
     let cfg = opts
         .model
         .clone()
@@ -817,8 +817,7 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
     };
     if let Some(p) = &opts.text_cache {
         let n = text
-            .load_disk(p, &all_texts, max_len)
-            .map_err(TrainError::Other)?;
+            .load_disk(p, &all_texts, max_len)?;
         log(&format!(
             "text cache {}: {n} instructions loaded",
             p.display()
@@ -830,11 +829,10 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
             if k % 2000 == 0 {
                 tracing::info!("MiniLM: {k} instructions encoded");
             }
-        })
-        .map_err(TrainError::Other)?;
+        })?;
     if computed > 0 {
         if let Some(p) = &opts.text_cache {
-            text.save_disk(p, max_len).map_err(TrainError::Other)?;
+            text.save_disk(p, max_len)?;
         }
     }
     let text_secs = t_text.elapsed().as_secs_f64();
@@ -980,7 +978,7 @@ fn train_inner(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Resul
             keep_epoch(&opts.out_dir, epoch)?;
         }
         if let (Some(p), false) = (&opts.text_cache, opts.precompute_text) {
-            text.save_disk(p, max_len).map_err(TrainError::Other)?;
+            text.save_disk(p, max_len)?;
         }
         let l = EpochLog {
             epoch,

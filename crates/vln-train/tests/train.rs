@@ -5,7 +5,8 @@ use candle_core::{Device, Tensor};
 use gridmm::GridMMConfig;
 use std::sync::Arc;
 use vln_data::{DataDir, Task};
-use vln_nav::{NavConfig, TextFeatures};
+use vln_nav::NavConfig;
+use vln_text::{TextError, TextFeatures};
 use vln_observe::synthetic::SyntheticObservations;
 use vln_scans::ScanSet;
 use vln_tasks::Episode;
@@ -18,7 +19,7 @@ const TF: usize = 16;
 /// Deterministic pseudo-features of the instruction's words (hash → values).
 struct FakeText;
 impl TextFeatures for FakeText {
-    fn features(&self, text: &str, max_len: usize) -> Result<Tensor, String> {
+    fn features(&self, text: &str, max_len: usize) -> Result<Tensor, TextError> {
         let words: Vec<&str> = text
             .split_whitespace()
             .take(max_len.saturating_sub(2))
@@ -35,7 +36,7 @@ impl TextFeatures for FakeText {
             v.extend((0..TF).map(|_| r.normal() as f32));
         }
         let l = v.len() / TF;
-        Tensor::from_vec(v, (1, l, TF), &Device::Cpu).map_err(|e| e.to_string())
+        Tensor::from_vec(v, (1, l, TF), &Device::Cpu).map_err(|e| TextError::Encode(e.to_string()))
     }
 }
 

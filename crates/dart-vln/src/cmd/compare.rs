@@ -1,0 +1,130 @@
+//! `dart-vln compare`: every DART variant on the same episodes, the paper's tables, and paired
+//! bootstrap intervals of each variant's difference from the baseline.
+
+use crate::args::{DartArgs, ModelArgs};
+use crate::report::{finish, RunMeta, VariantRun};
+use crate::session::Shard;
+use crate::ctx::Ctx;
+use anyhow::{bail, Context};
+use dart::Variant;
+use std::path::PathBuf;
+use std::time::Instant;
+use vln_data::Task;
+
+#[derive(clap::Args)]
+pub struct CompareArgs {
+    /// Benchmark: r2r or reverie.
+    #[arg(long, default_value = "r2r")]
+    pub task: Task,
+    /// Split: val_seen, val_unseen (or train).
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// Variants to run (comma-separated); the first is the reference of the deltas unless
+    /// `baseline` is among them.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "baseline,update-only,decay-only,full-mode,decay+anti-loop"
+    )]
+    pub variants: Vec<Variant>,
+    #[command(flatten)]
+    pub m: ModelArgs,
+    /// Results folder (default: results/<task>-<split>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Only the first N episodes.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Bootstrap resamples.
+    #[arg(long, default_value_t = 10_000)]
+    pub resamples: usize,
+    /// Bootstrap seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run only shard K of N (0 ≤ K < N): episodes whose split index ≡ K mod N. Combine with `merge`.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
+    /// Print summary.json to stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Print mean ms per decision step by step index for each variant.
+    #[arg(long)]
+    pub profile: bool,
+    #[command(flatten)]
+    pub dart: DartArgs,
+}
+
+pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
+    if a.variants.is_empty() {
+        bail!("--variants is empty");
+    }
+    let model_dir = a.m.model_dir(a.task);
+    let session = a.m.session(ctx, a.task, &a.split, a.limit, a.shard)?;
+    let out_dir = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(format!("{}-{}", a.task, a.split)));
+    std::fs::create_dir_all(&out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
+
+    // Text is encoded once and shared, so variants are compared on the model loop alone.
+    let t_text = Instant::now();
+    let texts = session.encode_all(&session.navigator(dart::DartConfig::default()))?;
+    let text_encoding_s = t_text.elapsed().as_secs_f64();
+
+    let mut runs = Vec::new();
+    for &v in &a.variants {
+        let nav = session.navigator(a.dart.config(v)?);
+        let t0 = Instant::now();
+        let journal = out_dir.join(format!("{v}.jsonl"));
+        let resumed = std::fs::read_to_string(&journal)
+            .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count())
+            .unwrap_or(0);
+        let results = session.run(&nav, &texts, &v.to_string(), ctx.quiet, Some(&journal))?;
+        let runtime = t0.elapsed().as_secs_f64();
+        runs.push(VariantRun {
+            variant: v,
+            results,
+            runtime_s: runtime,
+            resumed: resumed.min(session.episodes.len()),
+        });
+    }
+    let meta = RunMeta {
+        task: a.task,
+        split: a.split.clone(),
+        model: model_dir.display().to_string(),
+        observations: session.observations.setting(),
+        text_encoding_s,
+        resamples: a.resamples,
+        seed: a.seed,
+        shard: a.shard.map(|s| s.to_string()),
+    };
+    let full = a.limit.is_none() && a.shard.is_none();
+    let (summary, tables) = finish(
+        &meta,
+        &session.episodes,
+        &session.scans,
+        &runs,
+        &out_dir,
+        !full,
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print!("{tables}");
+    }
+    if a.profile {
+        for r in &summary.variants {
+            let cells: Vec<String> = r
+                .ms_per_step
+                .iter()
+                .enumerate()
+                .map(|(k, ms)| format!("t{k}: {ms:.1}"))
+                .collect();
+            eprintln!("{} ms/step: {}", r.variant, cells.join("  "));
+        }
+    }
+    tracing::info!("results in {}", out_dir.display());
+    Ok(())
+}
+

@@ -1,0 +1,65 @@
+//! `dart-vln eval`: run one DART variant of a navigator over a split and write its trajectories.
+
+use crate::args::{DartArgs, ModelArgs};
+use crate::report::leaderboard_json;
+use crate::session::Shard;
+use crate::ctx::Ctx;
+use dart::Variant;
+use std::path::PathBuf;
+use vln_data::Task;
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Benchmark: r2r or reverie.
+    #[arg(long, default_value = "r2r")]
+    pub task: Task,
+    /// Split: val_seen, val_unseen (or train).
+    #[arg(long, default_value = "val_unseen")]
+    pub split: String,
+    /// DART variant: baseline, update-only, decay-only, full-mode, decay+anti-loop, anti-loop.
+    #[arg(long, default_value = "baseline")]
+    pub variant: Variant,
+    #[command(flatten)]
+    pub m: ModelArgs,
+    /// Leaderboard-format trajectories are written here.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Only the first N episodes of the split.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Run only shard K of N (0 ≤ K < N): episodes whose split index ≡ K mod N.
+    #[arg(long, value_name = "K/N")]
+    pub shard: Option<Shard>,
+    #[command(flatten)]
+    pub dart: DartArgs,
+}
+
+pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
+    let session = a.m.session(ctx, a.task, &a.split, a.limit, a.shard)?;
+    let cfg = a.dart.config(a.variant)?;
+    let nav = session.navigator(cfg);
+    let t0 = std::time::Instant::now();
+    let texts = session.encode_all(&nav)?;
+    let journal = a.out.with_extension("jsonl");
+    let results = session.run(
+        &nav,
+        &texts,
+        &a.variant.to_string(),
+        ctx.quiet,
+        Some(&journal),
+    )?;
+    let secs = t0.elapsed().as_secs_f64();
+    let text = serde_json::to_vec(&leaderboard_json(&results))?;
+    vln_data::io::write_atomic(&a.out, &text)?;
+    tracing::info!(
+        "{} episodes of {} {} with variant {} ({}) in {:.1} s; trajectories in {}",
+        results.len(),
+        a.task,
+        a.split,
+        a.variant,
+        session.observations.setting(),
+        secs,
+        a.out.display()
+    );
+    Ok(())
+}

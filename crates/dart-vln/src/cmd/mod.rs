@@ -1,0 +1,16 @@
+//! One module per subcommand. Each serves its own command only: what two commands share lives
+//! beside this folder (`session`, `report`, `journal`, `args`, `semantic_cache`) or in a crate.
+
+pub mod bench;
+pub mod compare;
+pub mod convert;
+pub mod data;
+pub mod eval;
+pub mod export;
+pub mod features;
+pub mod merge;
+pub mod parity;
+pub mod score;
+pub mod setup;
+pub mod show;
+pub mod train;

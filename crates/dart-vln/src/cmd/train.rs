@@ -1,0 +1,132 @@
+//! `dart-vln train`: imitation learning of the project's small GridMM on semantic observations.
+
+use crate::semantic_cache;
+use crate::ctx::Ctx;
+use std::path::PathBuf;
+use vln_data::Task;
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Benchmark: r2r or reverie (adds the grounding loss).
+    #[arg(long, default_value = "r2r")]
+    pub task: Task,
+    /// Output folder: config.json, model.safetensors, optimizer.safetensors, train_state.json,
+    /// train-log.jsonl (and epoch-NN/ with --keep-checkpoints).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Epochs to reach (counting those of a resumed run).
+    #[arg(long, default_value_t = 3)]
+    pub epochs: usize,
+    /// Episodes per epoch (default: the whole training split).
+    #[arg(long)]
+    pub epoch_size: Option<usize>,
+    #[arg(long, default_value_t = 5e-4)]
+    pub lr: f64,
+    /// Learning-rate schedule: constant, or linear warm-up over --warmup steps then linear
+    /// decay to 10 % at the last step.
+    #[arg(long, value_enum, default_value = "warmup-linear")]
+    pub lr_schedule: Schedule,
+    /// Warm-up optimizer steps of the warmup-linear schedule.
+    #[arg(long, default_value_t = 100)]
+    pub warmup: usize,
+    /// Global gradient-norm clip (0 = off).
+    #[arg(long, default_value_t = 10.0)]
+    pub clip_norm: f64,
+    /// Weight of REVERIE's object-grounding loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub grounding_weight: f64,
+    /// Weight of the navigation CE where the expert says STOP (1 = plain CE).
+    #[arg(long, default_value_t = 1.0)]
+    pub stop_weight: f64,
+    /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
+    /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub og_text_match: bool,
+    /// Disk cache of the frozen instruction features (default: `text-<task>.safetensors` in the
+    /// cache folder); made on the first run, reused after.
+    #[arg(long, value_name = "FILE")]
+    pub text_cache: Option<PathBuf>,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Share of teacher-forced episodes; the rest are sampled rollouts supervised by the expert.
+    #[arg(long, default_value_t = 0.5)]
+    pub teacher_ratio: f64,
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
+    /// Fixed val_unseen subset scored after every epoch.
+    #[arg(long, default_value_t = 200)]
+    pub val_episodes: usize,
+    /// Continue from the last checkpoint in --out.
+    #[arg(long)]
+    pub resume: bool,
+    /// Also keep every epoch's weights in --out/epoch-NN/ (a model folder for `eval --model`).
+    #[arg(long)]
+    pub keep_checkpoints: bool,
+    /// Semantic feature cache (default: the cache folder; built if missing).
+    #[arg(long, value_name = "FILE")]
+    pub features: Option<PathBuf>,
+    /// Only the first N training episodes.
+    #[arg(long)]
+    pub limit: Option<usize>,
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum Schedule {
+    Constant,
+    WarmupLinear,
+}
+
+pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
+    let features = match a.features {
+        Some(f) => f,
+        None => {
+            let p = semantic_cache::default_path();
+            if !p.exists() {
+                semantic_cache::build(ctx, &p, None, None)?;
+            }
+            p
+        }
+    };
+    let mut o = vln_train::TrainOptions::new(a.task, a.out, features);
+    o.epochs = a.epochs;
+    o.epoch_size = a.epoch_size;
+    o.lr = a.lr;
+    o.lr_schedule = match a.lr_schedule {
+        Schedule::Constant => vln_train::LrSchedule::Constant,
+        Schedule::WarmupLinear => vln_train::LrSchedule::WarmupLinear { warmup: a.warmup },
+    };
+    o.clip_norm = a.clip_norm;
+    o.grounding_weight = a.grounding_weight;
+    o.stop_weight = a.stop_weight;
+    if a.task == Task::Reverie && !a.og_text_match {
+        o.model = Some(gridmm::GridMMConfig {
+            og_text_match: false,
+            ..vln_train::small_config(a.task)
+        });
+    }
+    o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
+        vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))
+    }));
+    o.seed = a.seed;
+    o.teacher_ratio = a.teacher_ratio;
+    o.batch_size = a.batch_size;
+    o.val_episodes = a.val_episodes;
+    o.resume = a.resume;
+    o.keep_checkpoints = a.keep_checkpoints;
+    o.limit = a.limit;
+    o.threads = a.threads;
+    o.progress_bar = !ctx.quiet;
+    let mut log = |line: &str| {
+        tracing::info!("{line}");
+    };
+    let r = vln_train::train(&o, &mut log)?;
+    println!(
+        "trained {} epochs ({} parameters) into {}",
+        r.epochs_done,
+        r.params,
+        r.out_dir.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,284 @@
+//! A session: the episodes of a task/split, the scan graphs, a navigator package (model,
+//! observation setting, text encoder) and the loop that runs them, with journals. Every command
+//! that runs the navigator (`eval`, `compare`, `show`) opens one; none opens the parts itself.
+
+use crate::ctx::Ctx;
+use anyhow::{bail, Context};
+use candle_core::Device;
+use gridmm::{GridMM, GridMMConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use vln_data::Task;
+use vln_nav::{EncodedText, EpisodeResult, ModelPackage, Navigator};
+use vln_observe::ObservationSource;
+use vln_scans::ScanSet;
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+/// The shipped model of a task: `models/<task>-semantic-small` beside the working directory or
+/// in the checkout this binary was built from.
+pub fn default_model(task: Task) -> PathBuf {
+    let name = format!("{}-semantic-small", task.name());
+    let here = PathBuf::from("models").join(&name);
+    if here.is_dir() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../models")
+        .join(name)
+}
+
+/// Builds the observation source named by `spec`.
+pub fn observations(
+    ctx: &Ctx,
+    spec: &str,
+    scans: &Arc<ScanSet>,
+    cfg: &GridMMConfig,
+) -> anyhow::Result<Box<dyn ObservationSource>> {
+    let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
+    match kind {
+        "synthetic" => {
+            let seed = if arg.is_empty() { 0 } else { arg.parse().with_context(|| format!("bad synthetic seed {arg:?}"))? };
+            Ok(Box::new(vln_observe::synthetic::SyntheticObservations {
+                scans: scans.clone(),
+                view_dim: cfg.image_feat_size,
+                grid_dim: cfg.grid_feat_size,
+                obj_dim: (cfg.obj_feat_size > 0).then_some(cfg.obj_feat_size),
+                seed,
+            }))
+        }
+        "upstream" => {
+            if arg.is_empty() {
+                bail!("--features upstream:DIR needs the folder of the upstream HDF5 files");
+            }
+            let opts = vln_observe::hdf5::UpstreamOptions {
+                view_dim: cfg.image_feat_size,
+                grid_dim: cfg.grid_feat_size,
+                obj_dim: cfg.obj_feat_size.max(1),
+                scans: Some(scans.clone()),
+                ..Default::default()
+            };
+            Ok(Box::new(vln_observe::hdf5::UpstreamFeatures::open(Path::new(arg), opts)?))
+        }
+        "semantic" => {
+            let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
+            Ok(Box::new(crate::semantic_cache::open(ctx, path.as_deref())?))
+        }
+        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], synthetic[:SEED] or upstream:DIR"),
+    }
+}
+
+/// `K/N`: the episodes whose index in the split is ≡ K (mod N), 0 ≤ K < N.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub k: usize,
+    pub n: usize,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("bad shard {s:?}: expected K/N with 0 <= K < N, e.g. 0/4");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let (k, n): (usize, usize) = (
+            k.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if n == 0 || k >= n {
+            return Err(bad());
+        }
+        Ok(Shard { k, n })
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.k, self.n)
+    }
+}
+
+/// What a session is opened on.
+pub struct SessionSpec<'a> {
+    pub task: Task,
+    /// `val_seen`, `val_unseen`, `train`, ...
+    pub split: &'a str,
+    /// Navigator package folder (see [`ModelPackage`]).
+    pub model_dir: &'a Path,
+    /// Observation setting; `None` = the one the package names (else `synthetic`).
+    pub features: Option<&'a str>,
+    /// Text-encoder folder; `None` = the usual lookup (`vln_data::locate_text_encoder`).
+    pub text_encoder: Option<&'a Path>,
+    /// Only the first N episodes of the split.
+    pub limit: Option<usize>,
+    /// Only this shard of those.
+    pub shard: Option<Shard>,
+}
+
+/// Everything a run of one or more variants shares.
+pub struct Session {
+    pub episodes: Vec<Episode>,
+    pub scans: Arc<ScanSet>,
+    pub model: GridMM,
+    pub package: ModelPackage,
+    pub observations: Box<dyn ObservationSource>,
+    pub tokenizer: InstructionTokenizer,
+    /// The frozen MiniLM encoder, for models that take text features.
+    pub text_features: Option<vln_text::MiniLmText>,
+    /// SHA-256 of `model.safetensors`, read once (part of every variant's run id).
+    weights_sha256: String,
+}
+
+impl Session {
+    pub fn open(ctx: &Ctx, spec: &SessionSpec<'_>) -> anyhow::Result<Self> {
+        let SessionSpec {
+            task,
+            split,
+            model_dir,
+            features,
+            text_encoder,
+            limit,
+            shard,
+        } = *spec;
+        let data = ctx.data_dir()?;
+        let mut episodes = vln_tasks::load_split(&data, task, split)?;
+        if let Some(n) = limit {
+            episodes.truncate(n);
+        }
+        if let Some(s) = shard {
+            episodes = episodes
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| i % s.n == s.k)
+                .map(|(_, e)| e)
+                .collect();
+        }
+        let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
+        let package = ModelPackage::open(model_dir)?;
+        let model = package.load_model(model_dir, &Device::Cpu)?;
+        let setting = features
+            .map(String::from)
+            .or_else(|| package.features.clone())
+            .unwrap_or_else(|| "synthetic".into());
+        let observations = observations(ctx, &setting, &scans, &package.model)?;
+        let enc = vln_data::locate_text_encoder(text_encoder)?;
+        let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
+        let text_features = if package.model.text_feature_size > 0 {
+            Some(vln_text::MiniLmText::load(&enc)?)
+        } else {
+            None
+        };
+        let weights_sha256 = vln_data::io::sha256_file(&ModelPackage::weights_path(model_dir))?;
+        Ok(Session {
+            text_features,
+            episodes,
+            scans,
+            model,
+            package,
+            observations,
+            tokenizer,
+            weights_sha256,
+        })
+    }
+
+    pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
+        Navigator {
+            model: &self.model,
+            scans: &self.scans,
+            observations: self.observations.as_ref(),
+            tokenizer: &self.tokenizer,
+            text_features: self
+                .text_features
+                .as_ref()
+                .map(|t| t as &dyn vln_text::TextFeatures),
+            cfg: self.package.nav_config(dart),
+        }
+    }
+
+    /// What makes this session's results what they are — the weights, the model config, the
+    /// observation setting and the loop/DART settings of `nav` — as a short hash. Journals carry
+    /// it, so resuming under another model or variant is refused.
+    pub fn run_id(&self, nav: &Navigator<'_>) -> anyhow::Result<String> {
+        use sha2::{Digest, Sha256};
+        let mut h = Sha256::new();
+        h.update(self.weights_sha256.as_bytes());
+        h.update(serde_json::to_vec(&self.package.model)?);
+        h.update(self.observations.setting().as_bytes());
+        h.update(format!("{:?}", nav.cfg).as_bytes());
+        Ok(h.finalize()
+            .iter()
+            .take(8)
+            .map(|b| format!("{b:02x}"))
+            .collect())
+    }
+
+    /// Encodes every instruction once (in parallel), in split order.
+    pub fn encode_all(&self, nav: &Navigator<'_>) -> anyhow::Result<Vec<EncodedText>> {
+        Ok(self
+            .episodes
+            .par_iter()
+            .map(|ep| nav.encode_text(ep))
+            .collect::<Result<Vec<_>, _>>()?)
+    }
+
+    /// Runs every episode (in parallel) with pre-encoded instructions, in split order.
+    ///
+    /// With a `journal`, each finished episode is appended to it as one JSON line (flushed), and
+    /// episodes already in it are not run again: an interrupted run resumes where it stopped.
+    pub fn run(
+        &self,
+        nav: &Navigator<'_>,
+        texts: &[EncodedText],
+        label: &str,
+        quiet: bool,
+        journal: Option<&Path>,
+    ) -> anyhow::Result<Vec<EpisodeResult>> {
+        let run_id = self.run_id(nav)?;
+        let done = match journal {
+            Some(p) => crate::journal::resume(p, &self.episodes, Some(&run_id))?,
+            None => Default::default(),
+        };
+        let writer = journal
+            .map(|p| crate::journal::Appender::open(p, &run_id))
+            .transpose()?;
+        let todo: Vec<usize> = (0..self.episodes.len())
+            .filter(|&i| !done.contains_key(&self.episodes[i].instr_id))
+            .collect();
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(self.episodes.len() as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+            )
+            .expect("valid template")
+            .progress_chars("=> "),
+        );
+        bar.set_message(label.to_string());
+        bar.set_position(done.len() as u64);
+        let new: Vec<EpisodeResult> = todo
+            .par_iter()
+            .map(|&i| -> anyhow::Result<EpisodeResult> {
+                let r = nav.run(&self.episodes[i], &texts[i])?;
+                if let Some(w) = &writer {
+                    w.append(&r)?;
+                }
+                bar.inc(1);
+                Ok(r)
+            })
+            .collect::<anyhow::Result<_>>()?;
+        bar.finish_and_clear();
+        let mut by_id = done;
+        for r in new {
+            by_id.insert(r.instr_id.clone(), r);
+        }
+        Ok(self
+            .episodes
+            .iter()
+            .map(|e| by_id.remove(&e.instr_id).expect("every episode ran"))
+            .collect())
+    }
+}
+

@@ -1,0 +1,9 @@
+//! gridmm's integration tests in one binary (a module per concern), so the test build links
+//! candle once: model shapes and invariants, the upstream parity fixture, malformed
+//! checkpoints, the bench harness.
+
+mod common;
+mod bad_checkpoints;
+mod bench;
+mod model;
+mod parity;

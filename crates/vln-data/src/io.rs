@@ -1,0 +1,130 @@
+//! Reading and writing the project's files: JSON with the position of a syntax error, writes
+//! that never leave a half-written file, and SHA-256 checksums. Every crate that reads a data
+//! file or writes a result goes through here, so each error names the file in one wording.
+
+use sha2::{Digest, Sha256};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// A file that could not be read, parsed or written, with its path.
+#[derive(Debug, thiserror::Error)]
+pub enum FileError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: malformed JSON at line {line}, column {column}: {msg}")]
+    Json {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        msg: String,
+    },
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+impl FileError {
+    /// The file the error is about.
+    pub fn path(&self) -> &Path {
+        match self {
+            FileError::Read { path, .. }
+            | FileError::Json { path, .. }
+            | FileError::Write { path, .. } => path,
+        }
+    }
+}
+
+/// Reads `path` whole.
+pub fn read(path: &Path) -> Result<Vec<u8>, FileError> {
+    std::fs::read(path).map_err(|source| FileError::Read {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Reads and parses the JSON file at `path`.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, FileError> {
+    parse_json(&read(path)?, path)
+}
+
+/// Parses JSON `bytes`; `path` names the source in the error (line and column of the fault).
+pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8], path: &Path) -> Result<T, FileError> {
+    serde_json::from_slice(bytes).map_err(|e| FileError::Json {
+        path: path.to_path_buf(),
+        line: e.line(),
+        column: e.column(),
+        msg: e.to_string(),
+    })
+}
+
+/// Writes `bytes` to `path` through `<path>.<ext>.tmp` and a rename, so a reader (or a run
+/// killed half-way) never sees a partial file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ));
+    let err = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| FileError::Write { path: p, source }
+    };
+    std::fs::write(&tmp, bytes).map_err(err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(err(path))
+}
+
+/// Lower-case hex SHA-256 of the file at `path`, read in 1 MiB blocks.
+pub fn sha256_file(path: &Path) -> Result<String, FileError> {
+    let read_err = |source| FileError::Read {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut f = std::fs::File::open(path).map_err(read_err)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(read_err)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_errors_name_the_file_line_and_column() {
+        let e = parse_json::<Vec<u32>>(b"[1,\n 2,, 3]", Path::new("x/a.json")).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.starts_with("x/a.json: malformed JSON at line 2, column 4"), "{msg}");
+        assert_eq!(e.path(), Path::new("x/a.json"));
+    }
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temp_file() {
+        let dir = std::env::temp_dir().join(format!("vln-data-io-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("out.json");
+        write_atomic(&p, b"[1]").unwrap();
+        write_atomic(&p, b"[2]").unwrap();
+        assert_eq!(read_json::<Vec<u32>>(&p).unwrap(), vec![2]);
+        assert!(!dir.join("out.json.tmp").exists());
+        // sha256("[2]")
+        assert_eq!(
+            sha256_file(&p).unwrap(),
+            "038966de9f6b9a901b20b4c6ca8b2a46009feebe031babc842d43690c0bc222b"
+        );
+        let missing = dir.join("nope.json");
+        let e = read_json::<Vec<u32>>(&missing).unwrap_err();
+        assert!(e.to_string().contains("nope.json"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

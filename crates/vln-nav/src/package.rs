@@ -1,0 +1,126 @@
+//! A navigator package: the folder that training writes and every evaluation reads —
+//! `config.json` (the GridMM config, the loop settings and the observation setting the model
+//! was trained on) beside `model.safetensors` (and a model card). One type for both sides, so
+//! a default or a field exists once.
+
+use candle_core::Device;
+use gridmm::{GridMM, GridMMConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use vln_data::io::{self, FileError};
+
+/// The package's configuration file.
+pub const CONFIG_FILE: &str = "config.json";
+/// The package's weights.
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+#[derive(Debug, thiserror::Error)]
+pub enum PackageError {
+    #[error(transparent)]
+    File(#[from] FileError),
+    #[error("loading {path}: {source}")]
+    Weights {
+        path: PathBuf,
+        source: gridmm::GridMMError,
+    },
+}
+
+/// `config.json` of a navigator package.
+///
+/// Older packages carry GridMM fields that are no longer read (e.g. `dynamic_memory_*`, which
+/// upstream parses but DART controls at run time); unknown fields are ignored, so they load.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelPackage {
+    pub model: GridMMConfig,
+    /// Decision steps before the episode is ended (upstream `--max_action_len`).
+    #[serde(default = "default_max_action_len")]
+    pub max_action_len: usize,
+    /// Instruction tokens kept (upstream `--max_instr_len`).
+    #[serde(default = "default_max_instr_len")]
+    pub max_instr_len: usize,
+    /// Observation setting the model was trained on (`semantic`, `synthetic:SEED`, `upstream:DIR`).
+    #[serde(default)]
+    pub features: Option<String>,
+}
+
+fn default_max_action_len() -> usize {
+    15
+}
+
+fn default_max_instr_len() -> usize {
+    200
+}
+
+impl ModelPackage {
+    /// Reads `dir/config.json`.
+    pub fn open(dir: &Path) -> Result<Self, PackageError> {
+        Ok(io::read_json(&dir.join(CONFIG_FILE))?)
+    }
+
+    /// Writes `dir/config.json` (atomically).
+    pub fn write_config(&self, dir: &Path) -> Result<(), PackageError> {
+        let text = serde_json::to_string_pretty(self).expect("a package serialises");
+        Ok(io::write_atomic(&dir.join(CONFIG_FILE), text.as_bytes())?)
+    }
+
+    /// The weights file of the package in `dir`.
+    pub fn weights_path(dir: &Path) -> PathBuf {
+        dir.join(WEIGHTS_FILE)
+    }
+
+    /// Loads the model from `dir/model.safetensors` with this config.
+    pub fn load_model(&self, dir: &Path, device: &Device) -> Result<GridMM, PackageError> {
+        let path = Self::weights_path(dir);
+        GridMM::load(&self.model, &path, device).map_err(|source| PackageError::Weights { path, source })
+    }
+
+    /// The loop settings of this package with the given DART controls.
+    pub fn nav_config(&self, dart: dart::DartConfig) -> crate::NavConfig {
+        crate::NavConfig {
+            max_action_len: self.max_action_len,
+            max_instr_len: self.max_instr_len,
+            dart,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn writes_what_it_reads_and_old_fields_are_ignored() {
+        let dir = std::env::temp_dir().join(format!("vln-nav-package-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = ModelPackage {
+            model: GridMMConfig::tiny(),
+            max_action_len: 9,
+            max_instr_len: 40,
+            features: Some("semantic".into()),
+        };
+        p.write_config(&dir).unwrap();
+        let back = ModelPackage::open(&dir).unwrap();
+        assert_eq!(serde_json::to_value(&back).unwrap(), serde_json::to_value(&p).unwrap());
+        // A package written before the dead `dynamic_memory_*` fields were dropped.
+        let mut old = serde_json::to_value(&p).unwrap();
+        old["model"]["dynamic_memory_enabled"] = false.into();
+        old["model"]["dynamic_memory_mode"] = "off".into();
+        old["model"]["dynamic_memory_decay_lambda"] = 0.12.into();
+        std::fs::write(dir.join(CONFIG_FILE), serde_json::to_vec(&old).unwrap()).unwrap();
+        let back = ModelPackage::open(&dir).unwrap();
+        assert_eq!(serde_json::to_value(&back).unwrap(), serde_json::to_value(&p).unwrap());
+        // Defaults of a minimal config.
+        std::fs::write(
+            dir.join(CONFIG_FILE),
+            serde_json::to_vec(&serde_json::json!({"model": serde_json::to_value(&p.model).unwrap()})).unwrap(),
+        )
+        .unwrap();
+        let min = ModelPackage::open(&dir).unwrap();
+        assert_eq!((min.max_action_len, min.max_instr_len, min.features), (15, 200, None));
+        // Malformed config names the file.
+        std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();
+        let e = ModelPackage::open(&dir).unwrap_err().to_string();
+        assert!(e.contains("config.json") && e.contains("malformed JSON"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,95 @@
+//! MiniLM against the PyTorch reference (`../shared/fixtures/minilm-reference`), and errors.
+
+use crate::MiniLm;
+use std::path::{Path, PathBuf};
+
+fn encoder_dir() -> PathBuf {
+    vln_data::locate_text_encoder(None)
+        .expect("text encoder (../shared/models/minilm-l6) is required for this test")
+}
+
+fn read_f32(t: &safetensors::tensor::TensorView) -> Vec<f32> {
+    assert_eq!(t.dtype(), safetensors::Dtype::F32);
+    t.data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+fn read_i64(t: &safetensors::tensor::TensorView) -> Vec<i64> {
+    t.data()
+        .chunks_exact(8)
+        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+#[test]
+fn minilm_matches_the_pytorch_reference() {
+    let shared = vln_data::shared_dir().expect("../shared is required for this test");
+    let refdir = shared.join("fixtures/minilm-reference");
+    let bytes = std::fs::read(refdir.join("reference.safetensors"))
+        .expect("minilm-reference fixture is required");
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(refdir.join("meta.json")).unwrap()).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (ids_t, mask_t) = (
+        st.tensor("input_ids").unwrap(),
+        st.tensor("attention_mask").unwrap(),
+    );
+    let (b, l) = (ids_t.shape()[0], ids_t.shape()[1]);
+    let ids: Vec<u32> = read_i64(&ids_t).into_iter().map(|x| x as u32).collect();
+    let mask: Vec<f32> = read_i64(&mask_t).into_iter().map(|x| x as f32).collect();
+    let want_h = read_f32(&st.tensor("last_hidden_state").unwrap());
+    let want_p = read_f32(&st.tensor("mean_pooled_normalized").unwrap());
+
+    let m = MiniLm::load(&encoder_dir()).unwrap();
+    let dev = m.device().clone();
+    let idt = candle_core::Tensor::from_vec(ids, (b, l), &dev).unwrap();
+    let mt = candle_core::Tensor::from_vec(mask.clone(), (b, l), &dev).unwrap();
+    let h = m.encode(&idt, &mt).unwrap();
+    assert_eq!(h.dims(), &[b, l, 384]);
+    let got_h: Vec<f32> = h.flatten_all().unwrap().to_vec1().unwrap();
+    let mut max_h = 0f32;
+    for i in 0..b * l {
+        if mask[i] == 1.0 {
+            for k in 0..384 {
+                max_h = max_h.max((got_h[i * 384 + k] - want_h[i * 384 + k]).abs());
+            }
+        }
+    }
+    let pooled = MiniLm::mean_pool_normalize(&h, &mt).unwrap();
+    let got_p: Vec<f32> = pooled.flatten_all().unwrap().to_vec1().unwrap();
+    let max_p = got_p
+        .iter()
+        .zip(&want_p)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    // One sentence at a time (no padding), as the cache embeds names.
+    let sents: Vec<&str> = meta["sentences"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    let single = m.sentence_embeddings(&sents).unwrap();
+    let max_s = single
+        .iter()
+        .flatten()
+        .zip(&want_p)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!("max |Δ| last_hidden_state {max_h:.2e}, pooled (batched) {max_p:.2e}, pooled (one by one) {max_s:.2e}");
+    assert!(max_h <= 1e-4, "last_hidden_state max |Δ| {max_h}");
+    assert!(max_p <= 1e-4, "mean_pooled_normalized max |Δ| {max_p}");
+    assert!(max_s <= 1e-4, "sentence_embeddings max |Δ| {max_s}");
+}
+
+#[test]
+fn missing_encoder_files_are_named() {
+    let err = MiniLm::load(Path::new("/nonexistent/minilm"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("/nonexistent/minilm/config.json"), "{err}");
+}
+

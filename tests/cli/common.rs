@@ -1,0 +1,53 @@
+//! Helpers shared by the end-to-end tests: scratch folders, the binary, a tiny random model.
+#![allow(dead_code)]
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+pub fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dart-vln-e2e-{}-{tag}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs the binary; returns (exit ok, stdout, stderr).
+pub fn dart_vln(args: &[&str]) -> (bool, String, String) {
+    dart_vln_env(args, &[])
+}
+
+pub fn dart_vln_env(args: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dart-vln"));
+    c.args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let out = c.output().unwrap();
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// Writes a navigator folder with random tiny weights and synthetic observations.
+pub fn tiny_model(dir: &Path, reverie: bool) {
+    let mut cfg = gridmm::GridMMConfig::tiny();
+    cfg.vocab_size = 30522;
+    cfg.max_position_embeddings = 128;
+    if reverie {
+        cfg.obj_feat_size = 16;
+    }
+    let vm = VarMap::new();
+    gridmm::GridMM::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    vm.save(vln_nav::ModelPackage::weights_path(dir)).unwrap();
+    vln_nav::ModelPackage {
+        model: cfg,
+        max_action_len: 15,
+        max_instr_len: 200,
+        features: Some("synthetic:11".into()),
+    }
+    .write_config(dir)
+    .unwrap();
+}
