@@ -2,11 +2,13 @@
 //!
 //! Both variants ran on the same episodes, so each resample draws instruction indices with
 //! replacement once and evaluates both variants on that same draw; the 2.5 % and 97.5 %
-//! quantiles of the difference give a 95 % interval. A seeded SplitMix64 makes the result
-//! reproducible and independent of thread count.
+//! quantiles of the difference give a 95 % interval. A seeded [`vln_rng::Rng`] (raw state =
+//! seed, Lemire multiply-shift indices) makes the result reproducible and independent of
+//! thread count.
 
 use crate::EpisodeScore;
 use serde::Serialize;
+use vln_rng::Rng;
 
 /// A statistic of a set of episodes, evaluated on a resample (`idx` into the rows).
 pub type Statistic = fn(&[EpisodeScore], &[usize]) -> f64;
@@ -59,23 +61,6 @@ pub struct Delta {
     pub significant: bool,
 }
 
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (Lemire's multiply-shift; the tiny bias is irrelevant here).
-    fn below(&mut self, n: usize) -> usize {
-        ((self.next() >> 32) * n as u64 >> 32) as usize
-    }
-}
-
 /// Paired bootstrap of `stats` between `base` and `variant`, whose rows must be the same
 /// episodes in the same order.
 pub fn paired_bootstrap(
@@ -105,11 +90,11 @@ pub fn paired_bootstrap(
     let n = base.len();
     let all: Vec<usize> = (0..n).collect();
     let mut samples: Vec<Vec<f64>> = vec![Vec::with_capacity(resamples); stats.len()];
-    let mut rng = SplitMix(seed);
+    let mut rng = Rng::from_state(seed);
     let mut idx = vec![0usize; n];
     for _ in 0..resamples {
         for slot in idx.iter_mut() {
-            *slot = rng.below(n);
+            *slot = rng.below_mul_shift(n);
         }
         for (k, (_, f)) in stats.iter().enumerate() {
             samples[k].push(f(variant, &idx) - f(base, &idx));

@@ -8,25 +8,8 @@
 
 use crate::{Objects, Observation, ObservationSource, ObserveError, Patches};
 use std::sync::Arc;
+use vln_rng::Rng;
 use vln_scans::ScanSet;
-
-/// SplitMix64: tiny, fast, good enough for test features (the HDF5 test fixtures use it too).
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
 
 fn hash(seed: u64, parts: &[&str]) -> u64 {
     // FNV-1a over the parts, mixed with the seed.
@@ -70,13 +53,13 @@ impl ObservationSource for SyntheticObservations {
     fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
         let s = self.scans.get(scan)?;
         let pos = s.viewpoint(s.index_of(vp)?).pos;
-        let mut rng = SplitMix64(hash(self.seed, &[scan, vp]));
+        let mut rng = Rng::from_state(hash(self.seed, &[scan, vp]));
         let views: Vec<f32> = (0..36 * self.view_dim)
-            .map(|_| rng.unit() * 2.0 - 1.0)
+            .map(|_| rng.uniform_f32() * 2.0 - 1.0)
             .collect();
         let n = 12 * 49;
         let feats: Vec<f32> = (0..n * self.grid_dim)
-            .map(|_| rng.unit() * 2.0 - 1.0)
+            .map(|_| rng.uniform_f32() * 2.0 - 1.0)
             .collect();
         let mut xy = Vec::with_capacity(n);
         let mut valid = Vec::with_capacity(n);
@@ -84,8 +67,12 @@ impl ObservationSource for SyntheticObservations {
             for _r in 0..7 {
                 for c in 0..7 {
                     let a = (v as f32 * 30.0 + (c as f32 - 3.0) * 30.0 / 7.0).to_radians();
-                    let ok = rng.unit() > 0.05;
-                    let d = if ok { 1.0 + 3.0 * rng.unit() } else { 0.0 };
+                    let ok = rng.uniform_f32() > 0.05;
+                    let d = if ok {
+                        1.0 + 3.0 * rng.uniform_f32()
+                    } else {
+                        0.0
+                    };
                     xy.push([pos.x as f32 + d * a.sin(), pos.y as f32 + d * a.cos()]);
                     valid.push(ok);
                 }
@@ -94,13 +81,20 @@ impl ObservationSource for SyntheticObservations {
         let objects = self.obj_dim.map(|dim| {
             let k = (rng.next_u64() % 4) as usize;
             Objects {
-                feats: (0..k * dim).map(|_| rng.unit() * 2.0 - 1.0).collect(),
+                feats: (0..k * dim)
+                    .map(|_| rng.uniform_f32() * 2.0 - 1.0)
+                    .collect(),
                 dim,
                 directions: (0..k)
-                    .map(|_| [rng.unit() * 6.28, rng.unit() - 0.5])
+                    .map(|_| [rng.uniform_f32() * 6.28, rng.uniform_f32() - 0.5])
                     .collect(),
                 sizes: (0..k)
-                    .map(|_| [20.0 + 200.0 * rng.unit(), 20.0 + 200.0 * rng.unit()])
+                    .map(|_| {
+                        [
+                            20.0 + 200.0 * rng.uniform_f32(),
+                            20.0 + 200.0 * rng.uniform_f32(),
+                        ]
+                    })
                     .collect(),
                 ids: (0..k)
                     .map(|i| format!("{}", (rng.next_u64() % 50) as usize * 4 + i))

@@ -18,7 +18,6 @@
 
 pub mod adamw;
 pub mod expert;
-pub mod rng;
 pub mod text;
 
 pub use text::MiniLmText;
@@ -29,13 +28,13 @@ use dart::{DartConfig, Variant};
 use gridmm::{GridMM, GridMMConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use rng::Rng;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use vln_data::{DataDir, Task};
 use vln_nav::{NavConfig, NavError, Navigator, Policy, StepView, TextFeatures};
 use vln_observe::ObservationSource;
+use vln_rng::Rng;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 

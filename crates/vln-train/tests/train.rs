@@ -7,11 +7,10 @@ use std::sync::Arc;
 use vln_data::{DataDir, Task};
 use vln_nav::{NavConfig, TextFeatures};
 use vln_observe::synthetic::SyntheticObservations;
+use vln_rng::Rng;
 use vln_scans::ScanSet;
 use vln_tasks::Episode;
-use vln_train::{
-    expert, rng::Rng, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer,
-};
+use vln_train::{expert, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer};
 
 const TF: usize = 16;
 
