@@ -1,0 +1,25 @@
+//! [`Hyper`]: the loss and rollout settings every training step reads (via [`crate::TrainCtx`]).
+
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of the loss and the rollouts.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Hyper {
+    pub task_is_reverie: bool,
+    /// Probability that an episode is teacher-forced (else sampled, still expert-supervised).
+    pub teacher_ratio: f64,
+    /// Weight of the REVERIE grounding CE.
+    pub grounding_weight: f64,
+    /// Weight of the navigation CE at steps whose expert action is STOP (1 = plain CE). STOP is
+    /// one decision per episode against several moves, and a navigator that never stops loses
+    /// most of its SPL.
+    #[serde(default = "one")]
+    pub stop_weight: f64,
+    /// Global gradient-norm clip (0 = off).
+    pub clip_norm: f64,
+    pub seed: u64,
+}
+
+fn one() -> f64 {
+    1.0
+}

@@ -1,0 +1,125 @@
+//! What a run is told: [`TrainOptions`] and the shipped model config.
+
+use crate::LrSchedule;
+use gridmm::GridMMConfig;
+use serde::Serialize;
+use std::path::PathBuf;
+use vln_data::Task;
+
+/// The shipped small config: semantic observations (views 776, grid slots 386), MiniLM text
+/// features (384), hidden 128, 1 text / 1 panorama / 2 cross layers.
+pub fn small_config(task: Task) -> GridMMConfig {
+    GridMMConfig {
+        hidden_size: 128,
+        num_attention_heads: 4,
+        intermediate_size: 512,
+        vocab_size: 1,
+        max_position_embeddings: 128,
+        grid_feat_size: vln_semantic::GRID_DIM,
+        max_action_steps: 20,
+        image_feat_size: vln_semantic::VIEW_DIM,
+        obj_feat_size: if task == Task::Reverie {
+            vln_semantic::OBJ_DIM
+        } else {
+            0
+        },
+        // Object names are MiniLM embeddings, as is the instruction: let the head use the match.
+        og_text_match: task == Task::Reverie,
+        num_l_layers: 1,
+        text_feature_size: vln_semantic::MINILM_DIM,
+        num_pano_layers: 1,
+        num_x_layers: 2,
+        // REVERIE's object tokens include all-zero rows; with BERT's 1e-12 their LayerNorm
+        // gradients reach ~1e5 at init. (The shipped R2R model keeps 1e-12, as trained.)
+        layer_norm_eps: if task == Task::Reverie { 1e-5 } else { 1e-12 },
+        ..GridMMConfig::full()
+    }
+}
+
+fn ser_task<S: serde::Serializer>(t: &Task, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(t.name())
+}
+
+/// Options of [`crate::train`].
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainOptions {
+    #[serde(serialize_with = "ser_task")]
+    pub task: Task,
+    /// Epochs to reach (counting those of a resumed run).
+    pub epochs: usize,
+    /// Episodes per epoch; `None` = the whole training split (shorter "epochs" give more
+    /// frequent checkpoints and validation; the data stream stays one shuffled pass after another).
+    pub epoch_size: Option<usize>,
+    pub lr: f64,
+    /// Learning-rate schedule over the optimizer steps of the whole run.
+    pub lr_schedule: LrSchedule,
+    pub weight_decay: f64,
+    pub seed: u64,
+    /// Share of teacher-forced episodes (the rest are sampled rollouts, expert-supervised).
+    pub teacher_ratio: f64,
+    pub batch_size: usize,
+    /// Fixed val_unseen subset for the per-epoch validation (evenly spaced episodes); 0 = none.
+    pub val_episodes: usize,
+    pub out_dir: PathBuf,
+    pub resume: bool,
+    /// Semantic feature cache (default: `$DART_VLN_CACHE/semantic-features.safetensors`, built if missing... not here: must exist).
+    pub features: PathBuf,
+    /// Text-encoder folder (default: the located MiniLM-L6).
+    pub text_encoder: Option<PathBuf>,
+    /// Disk cache of the instruction features (f16); written after first encoding.
+    pub text_cache: Option<PathBuf>,
+    /// Only the first N training episodes (quick runs).
+    pub limit: Option<usize>,
+    pub max_action_len: usize,
+    pub max_instr_len: usize,
+    pub threads: usize,
+    pub grounding_weight: f64,
+    /// See [`crate::Hyper::stop_weight`].
+    pub stop_weight: f64,
+    pub clip_norm: f64,
+    /// Model config (default: [`small_config`]).
+    pub model: Option<GridMMConfig>,
+    /// Encode all training instructions before the first epoch (else on first use, cached the
+    /// same way; training starts at once and the encoder cost is spread over the first pass).
+    pub precompute_text: bool,
+    pub progress_bar: bool,
+    /// Log a progress line every N batches.
+    pub log_every: usize,
+    /// Also keep each epoch's weights in `epoch-NN/` (config.json + model.safetensors), so the
+    /// best epoch on the validation subset is not lost when the next one overwrites the checkpoint.
+    pub keep_checkpoints: bool,
+}
+
+impl TrainOptions {
+    pub fn new(task: Task, out_dir: PathBuf, features: PathBuf) -> Self {
+        TrainOptions {
+            task,
+            epochs: 3,
+            epoch_size: None,
+            lr: 5e-4,
+            lr_schedule: LrSchedule::Constant,
+            weight_decay: 0.01,
+            seed: 0,
+            teacher_ratio: 0.5,
+            batch_size: 8,
+            val_episodes: 200,
+            out_dir,
+            resume: false,
+            features,
+            text_encoder: None,
+            text_cache: None,
+            limit: None,
+            max_action_len: 15,
+            max_instr_len: 80,
+            threads: 2,
+            grounding_weight: 1.0,
+            stop_weight: 1.0,
+            clip_norm: 10.0,
+            model: None,
+            precompute_text: true,
+            progress_bar: true,
+            log_every: 50,
+            keep_checkpoints: false,
+        }
+    }
+}

@@ -1,0 +1,123 @@
+//! The checkpoint on disk: a model package (`config.json`, `model.safetensors`) plus the
+//! optimizer and `train_state.json` that resume needs, and the kept per-epoch copies.
+
+use crate::error::io_err;
+use crate::{Result, Trainer};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+impl Trainer {
+    /// Writes `config.json`, `model.safetensors`, `optimizer.safetensors` and `train_state.json`
+    /// into `dir`, each through a temporary file; the state file is written last.
+    pub fn save(&self, dir: &Path, package: &PackageMeta, state: &TrainState) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
+        let cfg = serde_json::json!({
+            "model": self.cfg,
+            "max_action_len": package.max_action_len,
+            "max_instr_len": package.max_instr_len,
+            "features": package.features,
+        });
+        write_atomic(
+            &dir.join("config.json"),
+            serde_json::to_string_pretty(&cfg).expect("json").as_bytes(),
+        )?;
+        let w = dir.join("model.safetensors");
+        let tmp = dir.join("model.safetensors.tmp");
+        self.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, &w).map_err(|e| io_err(&w, e))?;
+        let o = dir.join("optimizer.safetensors");
+        let tmp = dir.join("optimizer.safetensors.tmp");
+        self.opt.save(&tmp)?;
+        std::fs::rename(&tmp, &o).map_err(|e| io_err(&o, e))?;
+        write_atomic(
+            &dir.join("train_state.json"),
+            serde_json::to_string_pretty(state)
+                .expect("json")
+                .as_bytes(),
+        )?;
+        Ok(())
+    }
+
+    /// Restores weights, optimizer moments and returns the state saved by [`Self::save`].
+    pub fn load(&mut self, dir: &Path) -> Result<TrainState> {
+        let sp = dir.join("train_state.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| io_err(&sp, e))?;
+        let state: TrainState = serde_json::from_str(&text).map_err(|e| io_err(&sp, e))?;
+        self.varmap.load(dir.join("model.safetensors"))?;
+        self.opt.load(&dir.join("optimizer.safetensors"))?;
+        self.opt.step_t = state.optimizer_steps;
+        Ok(state)
+    }
+}
+
+/// Copies the checkpoint's `config.json` and `model.safetensors` into `dir/epoch-NN/`: a model
+/// package that `eval --model` loads like a shipped one.
+pub(crate) fn keep_epoch(dir: &Path, epoch: usize) -> Result<()> {
+    let kept = dir.join(format!("epoch-{epoch:02}"));
+    std::fs::create_dir_all(&kept).map_err(|e| io_err(&kept, e))?;
+    for f in ["config.json", "model.safetensors"] {
+        let (from, to) = (dir.join(f), kept.join(f));
+        std::fs::copy(&from, &to)
+            .map_err(|e| io_err(&to, format!("copying {}: {e}", from.display())))?;
+    }
+    Ok(())
+}
+
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
+/// The `ModelPackage` fields besides the model config.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PackageMeta {
+    pub max_action_len: usize,
+    pub max_instr_len: usize,
+    pub features: String,
+}
+
+/// `train_state.json`: where a run stands after a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Epochs completed.
+    pub epoch: usize,
+    pub seed: u64,
+    pub optimizer_steps: usize,
+    /// Training-stream position (episodes consumed).
+    pub stream_pos: u64,
+    pub train_secs: f64,
+    pub options: serde_json::Value,
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn keep_epoch_copies_the_package_and_names_a_missing_file() {
+        let dir = std::env::temp_dir().join(format!("vln-train-keep-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("config.json"), b"{\"a\":1}").unwrap();
+        std::fs::write(dir.join("model.safetensors"), b"weights-3").unwrap();
+        super::keep_epoch(&dir, 3).unwrap();
+        let kept = dir.join("epoch-03");
+        assert_eq!(
+            std::fs::read(kept.join("model.safetensors")).unwrap(),
+            b"weights-3"
+        );
+        assert_eq!(
+            std::fs::read(kept.join("config.json")).unwrap(),
+            b"{\"a\":1}"
+        );
+        // The next epoch's checkpoint overwrites the top level, not the kept copy.
+        std::fs::write(dir.join("model.safetensors"), b"weights-4").unwrap();
+        super::keep_epoch(&dir, 4).unwrap();
+        assert_eq!(
+            std::fs::read(kept.join("model.safetensors")).unwrap(),
+            b"weights-3"
+        );
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        let err = super::keep_epoch(&dir, 5).unwrap_err().to_string();
+        assert!(err.contains("epoch-05"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

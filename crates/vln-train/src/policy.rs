@@ -1,0 +1,90 @@
+//! The training policy: imitation loss at every step, then teacher forcing or sampling.
+
+use crate::expert;
+use candle_core::{IndexOp, Tensor};
+use vln_nav::{NavError, Policy, StepView};
+use vln_rng::Rng;
+
+/// Per-episode accumulation of the imitation loss while the navigator runs.
+pub struct TrainPolicy<'g> {
+    pub teacher: bool,
+    pub rng: Rng,
+    pub goals: &'g [usize],
+    pub obj_id: Option<&'g str>,
+    pub grounding_weight: f64,
+    pub stop_weight: f64,
+    pub nav_losses: Vec<Tensor>,
+    pub ground_losses: Vec<Tensor>,
+    /// Steps where the expert agreed with the model's argmax.
+    pub agree: usize,
+}
+
+fn ce_at(logits: &Tensor, target: usize) -> candle_core::Result<Tensor> {
+    let lp = candle_nn::ops::log_softmax(logits, 1)?;
+    lp.i((0, target))?.neg()
+}
+
+impl Policy for TrainPolicy<'_> {
+    fn choose(&mut self, s: &StepView<'_>) -> std::result::Result<usize, NavError> {
+        let terr = |source| NavError::Tensor {
+            instr_id: s.episode.instr_id.clone(),
+            source,
+        };
+        let expert = expert::expert_action(s.scan, s.cur, s.nodes, s.visited, self.goals);
+        let logits: Vec<f32> = s
+            .fused_logits
+            .i(0)
+            .and_then(|x| x.to_vec1())
+            .map_err(terr)?;
+        let selectable = |a: usize| a < logits.len() && logits[a].is_finite();
+        let argmax = (0..logits.len())
+            .filter(|&a| selectable(a))
+            .fold(0, |b, a| {
+                if logits[a] > logits[b] || !selectable(b) {
+                    a
+                } else {
+                    b
+                }
+            });
+        if let Some(e) = expert.filter(|&e| selectable(e)) {
+            let ce = ce_at(s.fused_logits, e).map_err(terr)?;
+            // A weight of exactly 1 leaves the graph (and the shipped runs) bit for bit as before.
+            let ce = if e == 0 && self.stop_weight != 1.0 {
+                (ce * self.stop_weight).map_err(terr)?
+            } else {
+                ce
+            };
+            self.nav_losses.push(ce);
+            self.agree += (e == argmax) as usize;
+        }
+        // REVERIE grounding: at a goal viewpoint where the target object is a candidate.
+        if let (Some(ol), Some(obj)) = (s.obj_logits, self.obj_id) {
+            if self.goals.contains(&s.cur) {
+                if let Some(k) = s.obj_ids.iter().position(|o| o == obj) {
+                    let l = ce_at(ol, s.obj_token_start + k)
+                        .and_then(|x| x * self.grounding_weight)
+                        .map_err(terr)?;
+                    self.ground_losses.push(l);
+                }
+            }
+        }
+        if self.teacher {
+            return Ok(expert.filter(|&e| selectable(e)).unwrap_or(argmax));
+        }
+        let m = logits
+            .iter()
+            .filter(|x| x.is_finite())
+            .fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+        let w: Vec<f64> = logits
+            .iter()
+            .map(|&x| {
+                if x.is_finite() {
+                    ((x - m) as f64).exp()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        Ok(self.rng.categorical(&w).unwrap_or(argmax))
+    }
+}

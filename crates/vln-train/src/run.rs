@@ -1,0 +1,343 @@
+//! A whole training run: inputs, text features, start or resume, then epochs of steps, each
+//! followed by validation, a checkpoint and a log line.
+
+use crate::error::io_err;
+use crate::package::keep_epoch;
+use crate::progress::{batch_line, epoch_bar};
+use crate::stream::Stream;
+use crate::{
+    fixed_subset, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog, Hyper,
+    MiniLmText, PackageMeta, Result, TrainCtx, TrainError, TrainOptions, TrainReport, TrainState,
+    Trainer, ValScores,
+};
+use dart::{DartConfig, Variant};
+use gridmm::GridMMConfig;
+use std::time::Instant;
+use vln_data::{DataDir, Task};
+use vln_nav::NavConfig;
+use vln_scans::ScanSet;
+use vln_semantic::SemanticFeatures;
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+/// Where progress lines go.
+type Log<'l> = &'l mut (dyn FnMut(&str) + Send);
+
+/// Runs the training described by `opts`; `log` receives human-readable progress lines.
+///
+/// Episodes run one per pool thread, so candle's GEMM must not spread each small matmul over
+/// threads of its own: it reads `RAYON_NUM_THREADS` for that, and this sets it to 1 unless the
+/// caller set it (nested threading made training 1.8x slower on 2 cores, same results).
+pub fn train(opts: &TrainOptions, log: &mut (dyn FnMut(&str) + Send)) -> Result<TrainReport> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads.max(1))
+        .build()
+        .map_err(|e| TrainError::Other(e.to_string()))?;
+    pool.install(|| train_inner(opts, log))
+}
+
+fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
+    let inputs = Inputs::load(opts)?;
+    let text_secs = prepare_text(opts, &inputs, log)?;
+    let (trainer, state) = start_or_resume(opts, &inputs.cfg, log)?;
+    log(&format!(
+        "model: {} parameters; {} training episodes, {} validation episodes",
+        trainer.num_params(),
+        inputs.train_eps.len(),
+        inputs.val_eps.len()
+    ));
+    let epoch_size = opts.epoch_size.unwrap_or(inputs.train_eps.len()).max(1);
+    let mut run = Run {
+        opts,
+        ctx: rollout_ctx(opts, &inputs),
+        stream: Stream::new(&inputs.train_eps, opts.seed),
+        trainer,
+        state,
+        epoch_size,
+        total_steps: opts.epochs * epoch_size.div_ceil(opts.batch_size.max(1)),
+    };
+    let meta = PackageMeta {
+        max_action_len: opts.max_action_len,
+        max_instr_len: opts.max_instr_len,
+        features: "semantic".into(),
+    };
+    let log_path = opts.out_dir.join("train-log.jsonl");
+    let mut logs = Vec::new();
+    while run.state.epoch < opts.epochs {
+        let epoch = run.state.epoch + 1;
+        let (agg, secs) = run.train_epoch(epoch, log)?;
+        let val = run.validate(&inputs)?;
+        run.checkpoint(&meta, &inputs)?;
+        let l = EpochLog::new(
+            epoch,
+            &agg,
+            run.state.optimizer_steps,
+            val,
+            run.trainer.opt.lr,
+            secs,
+        );
+        let line = l.append_to(&log_path)?;
+        log(&format!("epoch {epoch} done: {line}"));
+        logs.push(l);
+    }
+    Ok(TrainReport {
+        epochs_done: run.state.epoch,
+        logs,
+        params: run.trainer.num_params(),
+        out_dir: opts.out_dir.clone(),
+        text_secs,
+    })
+}
+
+/// Everything a run reads before its first step.
+struct Inputs {
+    /// The training split (its first `--limit` episodes).
+    train_eps: Vec<Episode>,
+    /// The fixed val_unseen subset validated after every epoch.
+    val_eps: Vec<Episode>,
+    scans: ScanSet,
+    obs: SemanticFeatures,
+    tok: InstructionTokenizer,
+    text: MiniLmText,
+    cfg: GridMMConfig,
+    /// Instruction length the text features are computed (and cached) for.
+    max_len: usize,
+}
+
+impl Inputs {
+    /// Opens the splits, scans, semantic features and text encoder up front, so a missing file
+    /// fails the run before any training time is spent.
+    fn load(opts: &TrainOptions) -> Result<Self> {
+        let data = DataDir::locate(None)?;
+        let mut train_eps = vln_tasks::load_split(&data, opts.task, "train")?;
+        if let Some(n) = opts.limit {
+            train_eps.truncate(n);
+        }
+        let val_all = vln_tasks::load_split(&data, opts.task, "val_unseen")?;
+        let val_eps = fixed_subset(&val_all, opts.val_episodes);
+        let scans = ScanSet::new(data.connectivity_dir());
+        let obs = SemanticFeatures::open(&opts.features)?;
+        let tok = zero_id_tokenizer()?;
+        let enc_dir = vln_data::locate_text_encoder(opts.text_encoder.as_deref())?;
+        let text = MiniLmText::load(&enc_dir).map_err(TrainError::Other)?;
+        let cfg = opts
+            .model
+            .clone()
+            .unwrap_or_else(|| small_config(opts.task));
+        let max_len = opts.max_instr_len.min(cfg.max_position_embeddings);
+        Ok(Inputs {
+            train_eps,
+            val_eps,
+            scans,
+            obs,
+            tok,
+            text,
+            cfg,
+            max_len,
+        })
+    }
+}
+
+/// Instruction features: once, frozen, cached. The disk cache (if any) is loaded for all
+/// instructions; then the validation instructions, and with `precompute_text` the training
+/// ones too, are encoded if missing, and a grown cache is saved at once, so an interrupted run
+/// keeps the encoder's work. Returns the seconds this took.
+fn prepare_text(opts: &TrainOptions, inputs: &Inputs, log: Log<'_>) -> Result<f64> {
+    let (text, max_len) = (&inputs.text, inputs.max_len);
+    let t_text = Instant::now();
+    let all_texts: Vec<&str> = inputs
+        .train_eps
+        .iter()
+        .chain(inputs.val_eps.iter())
+        .map(|e| e.instruction.as_str())
+        .collect();
+    let texts: Vec<&str> = if opts.precompute_text {
+        all_texts.clone()
+    } else {
+        inputs
+            .val_eps
+            .iter()
+            .map(|e| e.instruction.as_str())
+            .collect()
+    };
+    if let Some(p) = &opts.text_cache {
+        let n = text
+            .load_disk(p, &all_texts, max_len)
+            .map_err(TrainError::Other)?;
+        log(&format!(
+            "text cache {}: {n} instructions loaded",
+            p.display()
+        ));
+    }
+    let total = texts.len();
+    let computed = text
+        .precompute(&texts, max_len, &|k| {
+            if k % 2000 == 0 {
+                tracing::info!("MiniLM: {k} instructions encoded");
+            }
+        })
+        .map_err(TrainError::Other)?;
+    if computed > 0 {
+        if let Some(p) = &opts.text_cache {
+            text.save_disk(p, max_len).map_err(TrainError::Other)?;
+        }
+    }
+    let text_secs = t_text.elapsed().as_secs_f64();
+    log(&format!(
+        "text features: {} instructions ({computed} encoded) in {text_secs:.1} s",
+        total
+    ));
+    Ok(text_secs)
+}
+
+/// The model and run state to start from. The model is always initialised from the seed first
+/// (that builds its variables); with `resume` and a checkpoint in the output folder, the
+/// checkpoint's weights, AdamW moments, step count and stream position replace the fresh ones,
+/// keeping this run's options. A fresh run without `resume` starts a new `train-log.jsonl`.
+fn start_or_resume(
+    opts: &TrainOptions,
+    cfg: &GridMMConfig,
+    log: Log<'_>,
+) -> Result<(Trainer, TrainState)> {
+    let mut trainer = Trainer::new(cfg, opts.seed, opts.lr, opts.weight_decay)?;
+    let mut state = TrainState {
+        epoch: 0,
+        seed: opts.seed,
+        optimizer_steps: 0,
+        stream_pos: 0,
+        train_secs: 0.0,
+        options: serde_json::to_value(opts).expect("json"),
+    };
+    let log_path = opts.out_dir.join("train-log.jsonl");
+    std::fs::create_dir_all(&opts.out_dir).map_err(|e| io_err(&opts.out_dir, e))?;
+    if opts.resume && opts.out_dir.join("train_state.json").is_file() {
+        let s = trainer.load(&opts.out_dir)?;
+        log(&format!(
+            "resumed from {} after epoch {} ({} optimizer steps; AdamW moments restored)",
+            opts.out_dir.display(),
+            s.epoch,
+            s.optimizer_steps
+        ));
+        state = TrainState {
+            options: state.options,
+            ..s
+        };
+    } else if !opts.resume {
+        let _ = std::fs::remove_file(&log_path);
+    }
+    Ok((trainer, state))
+}
+
+/// What the rollouts of this run see: its inputs, navigation limits, the DART baseline
+/// variant (training learns the plain navigator), and the loss hyper-parameters.
+fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
+    TrainCtx {
+        scans: &inputs.scans,
+        observations: &inputs.obs,
+        tokenizer: &inputs.tok,
+        text: &inputs.text,
+        nav: NavConfig {
+            max_action_len: opts.max_action_len,
+            max_instr_len: opts.max_instr_len,
+            dart: DartConfig::for_variant(Variant::Baseline),
+        },
+        hyper: Hyper {
+            task_is_reverie: opts.task == Task::Reverie,
+            teacher_ratio: opts.teacher_ratio,
+            grounding_weight: opts.grounding_weight,
+            stop_weight: opts.stop_weight,
+            clip_norm: opts.clip_norm,
+            seed: opts.seed,
+        },
+    }
+}
+
+/// A run between its steps: the model, where it stands, and what it reads.
+struct Run<'a> {
+    opts: &'a TrainOptions,
+    ctx: TrainCtx<'a>,
+    stream: Stream<'a>,
+    trainer: Trainer,
+    state: TrainState,
+    /// Episodes per epoch.
+    epoch_size: usize,
+    /// Optimizer steps of all `opts.epochs` epochs: the span of the lr schedule, so a resumed
+    /// run continues the schedule of its own `--epochs`.
+    total_steps: usize,
+}
+
+impl Run<'_> {
+    /// The mini-batch steps of `epoch`: the next `epoch_size` episodes of the stream, the lr
+    /// set from the schedule before each step. Marks the epoch done in the state and returns
+    /// the epoch's summed statistics and its training seconds.
+    fn train_epoch(&mut self, epoch: usize, log: Log<'_>) -> Result<(BatchStats, f64)> {
+        let opts = self.opts;
+        let epoch_size = self.epoch_size;
+        let t0 = Instant::now();
+        let bar = epoch_bar(opts.progress_bar, epoch_size, epoch);
+        let mut agg = BatchStats::default();
+        let mut done = 0usize;
+        let mut batches = 0usize;
+        while done < epoch_size {
+            let b = opts.batch_size.min(epoch_size - done);
+            let batch = self.stream.batch(self.state.stream_pos, b);
+            self.trainer.opt.lr = opts.lr
+                * opts
+                    .lr_schedule
+                    .factor(self.trainer.opt.step_t, self.total_steps);
+            let st = self.trainer.batch_step(&self.ctx, &batch)?;
+            self.state.stream_pos += b as u64;
+            self.state.optimizer_steps = self.trainer.opt.step_t;
+            done += b;
+            batches += 1;
+            agg.add(&st);
+            bar.inc(b as u64);
+            if opts.log_every > 0 && batches % opts.log_every == 0 {
+                let el = t0.elapsed().as_secs_f64();
+                log(&batch_line(epoch, done, epoch_size, &agg, &st, el));
+            }
+        }
+        bar.finish_and_clear();
+        let secs = t0.elapsed().as_secs_f64();
+        self.state.train_secs += secs;
+        self.state.epoch = epoch;
+        Ok((agg, secs))
+    }
+
+    /// Scores of the current weights on the fixed validation subset (`None` without one).
+    fn validate(&self, inputs: &Inputs) -> Result<Option<ValScores>> {
+        if inputs.val_eps.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(validate(
+            &self.trainer.model,
+            &inputs.scans,
+            &inputs.obs,
+            &inputs.tok,
+            &inputs.text,
+            self.opts.task,
+            &inputs.val_eps,
+            self.opts.max_action_len,
+            self.opts.max_instr_len,
+        )?))
+    }
+
+    /// Saves the checkpoint (and, with `keep_checkpoints`, the epoch's own copy). Without
+    /// `precompute_text` the text cache grows during the epoch, so it is saved here too.
+    fn checkpoint(&self, meta: &PackageMeta, inputs: &Inputs) -> Result<()> {
+        let opts = self.opts;
+        self.trainer.save(&opts.out_dir, meta, &self.state)?;
+        if opts.keep_checkpoints {
+            keep_epoch(&opts.out_dir, self.state.epoch)?;
+        }
+        if let (Some(p), false) = (&opts.text_cache, opts.precompute_text) {
+            inputs
+                .text
+                .save_disk(p, inputs.max_len)
+                .map_err(TrainError::Other)?;
+        }
+        Ok(())
+    }
+}

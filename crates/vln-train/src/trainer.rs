@@ -1,0 +1,231 @@
+//! The model under training and its mini-batch step (its `save` and `load` are with the
+//! checkpoint format, in `package.rs`).
+
+use crate::{adamw, expert, Hyper, Result, TrainPolicy};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use gridmm::{GridMM, GridMMConfig};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+use vln_nav::{NavConfig, Navigator, TextFeatures};
+use vln_observe::ObservationSource;
+use vln_rng::Rng;
+use vln_scans::ScanSet;
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+/// What the training rollouts need besides the model.
+pub struct TrainCtx<'a> {
+    pub scans: &'a ScanSet,
+    pub observations: &'a dyn ObservationSource,
+    pub tokenizer: &'a InstructionTokenizer,
+    pub text: &'a dyn TextFeatures,
+    pub nav: NavConfig,
+    pub hyper: Hyper,
+}
+
+/// Statistics of one mini-batch step.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct BatchStats {
+    pub episodes: usize,
+    /// Supervised decision steps.
+    pub steps: usize,
+    /// Sum of navigation CE over supervised steps.
+    pub nav_loss_sum: f64,
+    pub ground_loss_sum: f64,
+    pub ground_steps: usize,
+    pub agree: usize,
+    pub grad_norm: f64,
+    /// Thread-seconds in rollouts (forward) and in backward.
+    pub fwd_secs: f64,
+    pub bwd_secs: f64,
+}
+
+impl BatchStats {
+    /// Adds the counts and sums of `o` (not its gradient norm, which is per step).
+    pub fn add(&mut self, o: &BatchStats) {
+        self.episodes += o.episodes;
+        self.steps += o.steps;
+        self.nav_loss_sum += o.nav_loss_sum;
+        self.ground_loss_sum += o.ground_loss_sum;
+        self.ground_steps += o.ground_steps;
+        self.agree += o.agree;
+        self.fwd_secs += o.fwd_secs;
+        self.bwd_secs += o.bwd_secs;
+    }
+}
+
+/// The model being trained, its variables and optimizer.
+pub struct Trainer {
+    pub cfg: GridMMConfig,
+    pub varmap: VarMap,
+    pub model: GridMM,
+    pub opt: adamw::AdamW,
+}
+
+impl Trainer {
+    /// A freshly initialised model: BERT-style init (N(0, 0.02) weights, zero biases, unit
+    /// LayerNorm), drawn from [`Rng`] with `seed` so that it is reproducible.
+    pub fn new(cfg: &GridMMConfig, seed: u64, lr: f64, weight_decay: f64) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let model = GridMM::new(cfg, vb)?;
+        let mut named: Vec<(String, Var)> = varmap
+            .data()
+            .lock()
+            .expect("varmap lock")
+            .iter()
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        let mut rng = Rng::new(seed);
+        for (_, v) in &named {
+            let flat: Vec<f32> = v.as_tensor().flatten_all()?.to_vec1()?;
+            let constant = flat.iter().all(|&x| x == flat[0]);
+            if !constant {
+                let data: Vec<f32> = (0..flat.len())
+                    .map(|_| (rng.normal() * 0.02) as f32)
+                    .collect();
+                v.set(&Tensor::from_vec(data, v.shape(), &Device::Cpu)?)?;
+            }
+        }
+        let opt = adamw::AdamW::new(named, lr, weight_decay)?;
+        Ok(Trainer {
+            cfg: cfg.clone(),
+            varmap,
+            model,
+            opt,
+        })
+    }
+
+    pub fn num_params(&self) -> usize {
+        self.opt.vars().map(|(_, v)| v.elem_count()).sum()
+    }
+
+    pub fn navigator<'a>(&'a self, ctx: &TrainCtx<'a>) -> Navigator<'a> {
+        Navigator {
+            model: &self.model,
+            scans: ctx.scans,
+            observations: ctx.observations,
+            tokenizer: ctx.tokenizer,
+            text_features: Some(ctx.text),
+            cfg: ctx.nav.clone(),
+        }
+    }
+
+    /// Loss and per-parameter gradients of one episode. `key` (the episode's position in the
+    /// training stream) seeds its teacher/sample draw and sampling.
+    fn episode_grads(
+        &self,
+        ctx: &TrainCtx<'_>,
+        ep: &Episode,
+        key: u64,
+    ) -> Result<(Vec<Option<Tensor>>, BatchStats)> {
+        let nav = self.navigator(ctx);
+        let scan = ctx.scans.get(&ep.scan)?;
+        let goals = expert::goal_indices(&scan, ep);
+        let mut mode = Rng::derive(ctx.hyper.seed, key, 1);
+        let teacher = mode.uniform() < ctx.hyper.teacher_ratio;
+        let mut pol = TrainPolicy {
+            teacher,
+            rng: Rng::derive(ctx.hyper.seed, key, 2),
+            goals: &goals,
+            obj_id: if ctx.hyper.task_is_reverie {
+                ep.obj_id.as_deref()
+            } else {
+                None
+            },
+            grounding_weight: ctx.hyper.grounding_weight,
+            stop_weight: ctx.hyper.stop_weight,
+            nav_losses: Vec::new(),
+            ground_losses: Vec::new(),
+            agree: 0,
+        };
+        let t0 = Instant::now();
+        let text = nav.encode_text(ep)?;
+        nav.run_with(ep, &text, Some(&mut pol))?;
+        let fwd_secs = t0.elapsed().as_secs_f64();
+        let mut st = BatchStats {
+            episodes: 1,
+            steps: pol.nav_losses.len(),
+            ground_steps: pol.ground_losses.len(),
+            agree: pol.agree,
+            fwd_secs,
+            ..Default::default()
+        };
+        let all: Vec<Tensor> = pol
+            .nav_losses
+            .iter()
+            .chain(pol.ground_losses.iter())
+            .cloned()
+            .collect();
+        if all.is_empty() {
+            return Ok((vec![None; self.opt.len()], st));
+        }
+        if !pol.nav_losses.is_empty() {
+            st.nav_loss_sum = Tensor::stack(&pol.nav_losses, 0)?
+                .sum_all()?
+                .to_scalar::<f32>()? as f64;
+        }
+        if !pol.ground_losses.is_empty() {
+            st.ground_loss_sum = Tensor::stack(&pol.ground_losses, 0)?
+                .sum_all()?
+                .to_scalar::<f32>()? as f64;
+        }
+        let total = Tensor::stack(&all, 0)?.sum_all()?;
+        let t1 = Instant::now();
+        let grads = total.backward()?;
+        st.bwd_secs = t1.elapsed().as_secs_f64();
+        Ok((
+            self.opt
+                .vars()
+                .map(|(_, v)| grads.get(v.as_tensor()).cloned())
+                .collect(),
+            st,
+        ))
+    }
+
+    /// One mini-batch: every episode's summed loss, averaged over the batch, one AdamW step.
+    /// `batch` pairs each episode with its key (see [`Self::episode_grads`]).
+    pub fn batch_step(
+        &mut self,
+        ctx: &TrainCtx<'_>,
+        batch: &[(u64, &Episode)],
+    ) -> Result<BatchStats> {
+        let per: Vec<Result<(Vec<Option<Tensor>>, BatchStats)>> = batch
+            .par_iter()
+            .map(|(k, ep)| self.episode_grads(ctx, ep, *k))
+            .collect();
+        let b = batch.len().max(1) as f64;
+        let mut sum: Vec<Option<Tensor>> = vec![None; self.opt.len()];
+        let mut st = BatchStats::default();
+        for r in per {
+            let (g, s) = r?;
+            for (acc, gi) in sum.iter_mut().zip(g) {
+                if let Some(gi) = gi {
+                    *acc = Some(match acc.take() {
+                        Some(a) => (a + gi)?,
+                        None => gi,
+                    });
+                }
+            }
+            st.add(&s);
+        }
+        let mut sq = 0f64;
+        for g in sum.iter_mut().flatten() {
+            *g = (&*g / b)?;
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+        st.grad_norm = sq.sqrt();
+        if ctx.hyper.clip_norm > 0.0 && st.grad_norm > ctx.hyper.clip_norm {
+            let s = ctx.hyper.clip_norm / st.grad_norm;
+            for g in sum.iter_mut().flatten() {
+                *g = (&*g * s)?;
+            }
+        }
+        if st.grad_norm.is_finite() {
+            self.opt.step(&sum)?;
+        }
+        Ok(st)
+    }
+}

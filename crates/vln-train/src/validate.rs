@@ -1,0 +1,95 @@
+//! Per-epoch validation: argmax navigation of a fixed val_unseen subset, scored.
+
+use crate::Result;
+use dart::{DartConfig, Variant};
+use gridmm::GridMM;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+use vln_data::Task;
+use vln_nav::{NavConfig, NavError, Navigator, TextFeatures};
+use vln_observe::ObservationSource;
+use vln_scans::ScanSet;
+use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+
+/// Validation scores of one epoch (val_unseen subset, baseline variant, argmax).
+#[derive(Debug, Clone, Serialize)]
+pub struct ValScores {
+    pub episodes: usize,
+    pub sr: f64,
+    pub spl: f64,
+    pub ne: f64,
+    pub osr: f64,
+    pub rgs: f64,
+    pub rgspl: f64,
+    pub secs: f64,
+}
+
+/// Evenly spaced fixed subset of `n` episodes.
+pub fn fixed_subset(eps: &[Episode], n: usize) -> Vec<Episode> {
+    if n >= eps.len() {
+        return eps.to_vec();
+    }
+    (0..n).map(|i| eps[i * eps.len() / n].clone()).collect()
+}
+
+/// Argmax (DART baseline) navigation of `eps`, scored with `vln_metrics::score`.
+pub fn validate(
+    model: &GridMM,
+    scans: &ScanSet,
+    obs: &dyn ObservationSource,
+    tok: &InstructionTokenizer,
+    text: &dyn TextFeatures,
+    task: Task,
+    eps: &[Episode],
+    max_action_len: usize,
+    max_instr_len: usize,
+) -> Result<ValScores> {
+    let t0 = Instant::now();
+    let nav = Navigator {
+        model,
+        scans,
+        observations: obs,
+        tokenizer: tok,
+        text_features: Some(text),
+        cfg: NavConfig {
+            max_action_len,
+            max_instr_len,
+            dart: DartConfig::for_variant(Variant::Baseline),
+        },
+    };
+    let res: std::result::Result<Vec<_>, NavError> = eps
+        .par_iter()
+        .map(|ep| {
+            let t = nav.encode_text(ep)?;
+            nav.run(ep, &t)
+        })
+        .collect();
+    let trajs: Vec<vln_metrics::trajectory::Trajectory> = res?
+        .into_iter()
+        .map(|r| vln_metrics::trajectory::Trajectory {
+            instr_id: r.instr_id,
+            path: r.path,
+            pred_obj_id: r.pred_obj_id,
+        })
+        .collect();
+    let ev = vln_metrics::score(
+        task,
+        eps,
+        &trajs,
+        scans,
+        "validation",
+        &vln_metrics::ScoreOptions::default(),
+    )?;
+    let s = ev.summary;
+    Ok(ValScores {
+        episodes: s.episodes,
+        sr: s.sr,
+        spl: s.spl,
+        ne: s.ne,
+        osr: s.osr,
+        rgs: s.rgs,
+        rgspl: s.rgspl,
+        secs: t0.elapsed().as_secs_f64(),
+    })
+}
