@@ -8,11 +8,11 @@ use vln_data::{DataDir, Task};
 use vln_nav::NavConfig;
 use vln_text::{TextError, TextFeatures};
 use vln_observe::synthetic::SyntheticObservations;
+use vln_rng::Rng;
 use vln_scans::ScanSet;
 use vln_tasks::Episode;
-use vln_train::{
-    expert, rng::Rng, zero_id_tokenizer, Hyper, PackageMeta, TrainCtx, TrainState, Trainer,
-};
+use vln_nav::ModelPackage;
+use vln_train::{expert, zero_id_tokenizer, Hyper, TrainCtx, TrainState, Trainer};
 
 const TF: usize = 16;
 
@@ -192,10 +192,11 @@ fn checkpoint_resume_round_trip() {
         t.batch_step(&c, &batch).unwrap();
     }
     let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
-    let meta = PackageMeta {
+    let meta = ModelPackage {
+        model: tiny(),
         max_action_len: 8,
         max_instr_len: 40,
-        features: "synthetic:1".into(),
+        features: Some("synthetic:1".into()),
     };
     let st = TrainState {
         epoch: 2,
