@@ -103,6 +103,16 @@ impl Extent {
         }
     }
 
+    /// Widens the running extent by this step's written positions: in update mode every slot
+    /// after merging, otherwise the new patches. It never shrinks (upstream keeps `max_x`, … over
+    /// the episode, `if tmp_max_x > self.max_x`), so a merge that pulls an extreme slot inward
+    /// keeps the grid's size.
+    pub fn widen(&mut self, written: &[[f32; 2]]) {
+        for &xy in written {
+            self.include(xy);
+        }
+    }
+
     /// Half side of the egocentric square: ⅔ of the largest distance from `cur` to an extreme.
     pub fn half_len(&self, cur: [f64; 2]) -> f64 {
         let mut m: f64 = 0.0;
@@ -174,6 +184,24 @@ pub fn gridmap_pos_fts(half: f64) -> Vec<[f32; 5]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn running_extent_never_shrinks_when_a_merge_pulls_a_slot_inward() {
+        let mut e = Extent::default();
+        // Step 1: slots at the extremes.
+        e.widen(&[[-4.0, 0.0], [6.0, 2.0], [0.0, -3.0]]);
+        let cur = [0.0, 0.0];
+        let before = e.half_len(cur);
+        assert!((before - (2.0 / 3.0) * 6.0).abs() < 1e-12);
+        // Step 2: the update gate merged the x = 6 slot inward to x = 1 (and nothing is new).
+        e.widen(&[[-4.0, 0.0], [1.0, 2.0], [0.0, -3.0]]);
+        assert_eq!(e.max, [6.0, 2.0]);
+        assert_eq!(e.min, [-4.0, -3.0]);
+        assert_eq!(e.half_len(cur), before);
+        // Non-finite positions are ignored.
+        e.widen(&[[f32::NAN, 9.0]]);
+        assert_eq!(e.max, [6.0, 9.0]);
+    }
 
     #[test]
     fn angle_feature_repeats() {

@@ -392,17 +392,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 instr_id: self.ep.instr_id.clone(),
                 source,
             })?;
-        if self.nav.cfg.dart.write_update {
-            // Update mode: the extent is over the (moving) slot positions.
-            self.extent = Extent::default();
-            for &xy in self.memory.positions() {
-                self.extent.include(xy);
-            }
+        let written: &[[f32; 2]] = if self.nav.cfg.dart.write_update {
+            self.memory.positions()
         } else {
-            for &xy in &p.xy {
-                self.extent.include(xy);
-            }
-        }
+            &p.xy
+        };
+        self.extent.widen(written);
         let delta = self.memory.take_delta();
         let dev = self.nav.device().clone();
         let mut cache = match self.patches.take() {
