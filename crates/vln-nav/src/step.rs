@@ -59,7 +59,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
 
         // Grid memory: write the observation, then read it out egocentrically.
         let grid = self.grid_item(&obs)?;
-        let half = self.extent.half_len([self.pos(cur)[0], self.pos(cur)[1]]);
+        let half = self.extent.half_len(self.grid_centre(&obs));
         let gpos: Vec<f32> = env::gridmap_pos_fts(half).into_iter().flatten().collect();
         let gridmap_pos_fts =
             Tensor::from_vec(gpos, (1, GRID_CELLS, 5), &dev).map_err(|e| self.t_err(e))?;
@@ -382,6 +382,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         ))
     }
 
+    /// Centre of the egocentric grid: the position the observation's patches were placed from
+    /// (upstream features: `viewpoint_info.json`), else the connectivity pose.
+    fn grid_centre(&self, obs: &Observation) -> [f64; 2] {
+        let p = obs.origin.unwrap_or_else(|| self.pos(self.cur));
+        [p[0], p[1]]
+    }
+
     /// Writes the observation's patches into the slot memory and returns this step's grid input,
     /// re-projecting only new or changed slots.
     fn grid_item(&mut self, obs: &Observation) -> Result<GridItem, NavError> {
@@ -432,12 +439,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             let add = project(new, delta.new.len())?;
             cache.append(&add).map_err(|e| self.m_err(e))?;
         }
-        let pos = self.pos(self.cur);
-        let half = self.extent.half_len([pos[0], pos[1]]);
+        let centre = self.grid_centre(obs);
+        let half = self.extent.half_len(centre);
         let cell_ids = env::grid_cells(
             self.memory.positions(),
             self.memory.valid(),
-            [pos[0], pos[1]],
+            centre,
             self.heading,
             half,
         );

@@ -620,6 +620,7 @@ impl ObservationSource for UpstreamFeatures {
                 valid,
             },
             objects,
+            origin: Some(pos),
         })
     }
 }

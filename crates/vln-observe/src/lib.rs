@@ -93,6 +93,11 @@ pub struct Observation {
     pub view_dim: usize,
     pub patches: Patches,
     pub objects: Option<Objects>,
+    /// Where the patches were placed from, when that is not the connectivity pose (upstream
+    /// features: the `viewpoint_info.json` position). The egocentric grid is centred here, as
+    /// upstream centres it on the position it projects the patches from; `None` = the
+    /// connectivity position.
+    pub origin: Option<[f64; 3]>,
 }
 
 /// A source of observations (feature files, caches, synthetic generators).

@@ -111,6 +111,7 @@ impl ObservationSource for SyntheticObservations {
                 valid,
             },
             objects,
+            origin: None,
         })
     }
 }

@@ -239,6 +239,8 @@ impl SemanticFeatures {
             view_dim: VIEW_DIM,
             patches,
             objects: Some(objects),
+            // Object positions are in the connectivity frame: the grid centres on its pose.
+            origin: None,
         }
     }
 }
