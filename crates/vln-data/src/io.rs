@@ -53,7 +53,10 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, FileE
 }
 
 /// Parses JSON `bytes`; `path` names the source in the error (line and column of the fault).
-pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8], path: &Path) -> Result<T, FileError> {
+pub fn parse_json<T: serde::de::DeserializeOwned>(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<T, FileError> {
     serde_json::from_slice(bytes).map_err(|e| FileError::Json {
         path: path.to_path_buf(),
         line: e.line(),
@@ -62,19 +65,44 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8], path: &Path) -> 
     })
 }
 
+/// The temporary file beside `path` that [`write_atomic`] and [`write_atomic_with`] write first:
+/// `<path>.<ext>.tmp`.
+fn tmp_path(path: &Path) -> PathBuf {
+    path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ))
+}
+
 /// Writes `bytes` to `path` through `<path>.<ext>.tmp` and a rename, so a reader (or a run
 /// killed half-way) never sees a partial file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
-    let err = |p: &Path| {
-        let p = p.to_path_buf();
-        move |source| FileError::Write { path: p, source }
-    };
-    std::fs::write(&tmp, bytes).map_err(err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(err(path))
+    write_atomic_with(path, |tmp| {
+        std::fs::write(tmp, bytes).map_err(|source| FileError::Write {
+            path: tmp.to_path_buf(),
+            source,
+        })
+    })
+}
+
+/// [`write_atomic`] for writers that open the file themselves (candle's safetensors `save`,
+/// a checkpoint converter): `write` gets the temporary path; on success it is renamed to
+/// `path`, on failure it is removed and the writer's error returned.
+pub fn write_atomic_with<E: From<FileError>>(
+    path: &Path,
+    write: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(), E> {
+    let tmp = tmp_path(path);
+    if let Err(e) = write(&tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).map_err(|source| {
+        E::from(FileError::Write {
+            path: path.to_path_buf(),
+            source,
+        })
+    })
 }
 
 /// Lower-case hex SHA-256 of the file at `path`, read in 1 MiB blocks.
@@ -104,7 +132,10 @@ mod tests {
     fn json_errors_name_the_file_line_and_column() {
         let e = parse_json::<Vec<u32>>(b"[1,\n 2,, 3]", Path::new("x/a.json")).unwrap_err();
         let msg = e.to_string();
-        assert!(msg.starts_with("x/a.json: malformed JSON at line 2, column 4"), "{msg}");
+        assert!(
+            msg.starts_with("x/a.json: malformed JSON at line 2, column 4"),
+            "{msg}"
+        );
         assert_eq!(e.path(), Path::new("x/a.json"));
     }
 
@@ -125,6 +156,31 @@ mod tests {
         let missing = dir.join("nope.json");
         let e = read_json::<Vec<u32>>(&missing).unwrap_err();
         assert!(e.to_string().contains("nope.json"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn atomic_write_with_a_failing_writer_leaves_neither_file() {
+        let dir = std::env::temp_dir().join(format!("vln-data-io-with-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("w.safetensors");
+        write_atomic_with::<FileError>(&p, |tmp| {
+            assert_eq!(tmp, dir.join("w.safetensors.tmp"));
+            write_atomic(tmp, b"ok")
+        })
+        .unwrap();
+        assert_eq!(read(&p).unwrap(), b"ok");
+        let q = dir.join("bad.safetensors");
+        let e = write_atomic_with::<FileError>(&q, |tmp| {
+            std::fs::write(tmp, b"half").unwrap();
+            Err(FileError::Write {
+                path: tmp.to_path_buf(),
+                source: std::io::Error::other("disk full"),
+            })
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("disk full"), "{e}");
+        assert!(!q.exists() && !dir.join("bad.safetensors.tmp").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -133,16 +133,10 @@ impl MiniLmText {
                 source,
             })?;
         }
-        // candle writes the file itself: save beside it, then rename into place.
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&m, &tmp).map_err(|e| TextError::Malformed {
-            path: tmp.clone(),
-            msg: e.to_string(),
-        })?;
-        std::fs::rename(&tmp, path).map_err(|source| {
-            TextError::File(vln_data::io::FileError::Write {
-                path: path.to_path_buf(),
-                source,
+        vln_data::io::write_atomic_with(path, |tmp| {
+            candle_core::safetensors::save(&m, tmp).map_err(|e| TextError::Malformed {
+                path: tmp.to_path_buf(),
+                msg: e.to_string(),
             })
         })
     }

@@ -2,10 +2,10 @@
 //! optimizer and `train_state.json` that resume needs, and the kept per-epoch copies.
 
 use crate::error::io_err;
-use crate::{Result, Trainer};
+use crate::{Result, TrainError, Trainer};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use vln_data::io::write_atomic;
+use vln_data::io::{read_json, write_atomic, write_atomic_with};
 use vln_nav::ModelPackage;
 
 impl Trainer {
@@ -19,14 +19,12 @@ impl Trainer {
             ..package.clone()
         }
         .write_config(dir)?;
-        let w = ModelPackage::weights_path(dir);
-        let tmp = dir.join("model.safetensors.tmp");
-        self.varmap.save(&tmp)?;
-        std::fs::rename(&tmp, &w).map_err(|e| io_err(&w, e))?;
-        let o = dir.join("optimizer.safetensors");
-        let tmp = dir.join("optimizer.safetensors.tmp");
-        self.opt.save(&tmp)?;
-        std::fs::rename(&tmp, &o).map_err(|e| io_err(&o, e))?;
+        write_atomic_with(&ModelPackage::weights_path(dir), |tmp| {
+            self.varmap.save(tmp).map_err(TrainError::from)
+        })?;
+        write_atomic_with(&dir.join("optimizer.safetensors"), |tmp| {
+            self.opt.save(tmp).map_err(TrainError::from)
+        })?;
         write_atomic(
             &dir.join("train_state.json"),
             serde_json::to_string_pretty(state)
@@ -39,8 +37,7 @@ impl Trainer {
     /// Restores weights, optimizer moments and returns the state saved by [`Self::save`].
     pub fn load(&mut self, dir: &Path) -> Result<TrainState> {
         let sp = dir.join("train_state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| io_err(&sp, e))?;
-        let state: TrainState = serde_json::from_str(&text).map_err(|e| io_err(&sp, e))?;
+        let state: TrainState = read_json(&sp)?;
         self.varmap.load(dir.join("model.safetensors"))?;
         self.opt.load(&dir.join("optimizer.safetensors"))?;
         self.opt.step_t = state.optimizer_steps;

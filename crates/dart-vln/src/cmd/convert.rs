@@ -12,15 +12,15 @@ pub struct ConvertArgs {
 }
 
 pub fn run(a: ConvertArgs) -> anyhow::Result<()> {
-    let tmp = a.output.with_extension("safetensors.tmp");
-    let r = gridmm::convert(&a.input, &tmp)
-        .with_context(|| format!("converting {}", a.input.display()));
-    if r.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    let r = r?;
-    std::fs::rename(&tmp, &a.output)
-        .with_context(|| format!("cannot write {}", a.output.display()))?;
+    let mut report = None;
+    vln_data::io::write_atomic_with(&a.output, |tmp| {
+        report = Some(
+            gridmm::convert(&a.input, tmp)
+                .with_context(|| format!("converting {}", a.input.display()))?,
+        );
+        anyhow::Ok(())
+    })?;
+    let r = report.expect("written");
     println!(
         "wrote {} tensors ({:.2} M parameters) to {}",
         r.tensors,
