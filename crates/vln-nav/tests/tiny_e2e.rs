@@ -125,3 +125,113 @@ fn r2r_every_variant_scores() {
 fn reverie_every_variant_scores() {
     run_task(Task::Reverie, 6);
 }
+
+/// Synthetic observations whose `origin` (where the patches were placed from, as upstream
+/// features give it) is the connectivity pose plus `shift`; `None` leaves it unset.
+struct WithOrigin<'a> {
+    inner: &'a SyntheticObservations,
+    scans: &'a ScanSet,
+    shift: Option<[f64; 3]>,
+}
+
+impl vln_observe::ObservationSource for WithOrigin<'_> {
+    fn setting(&self) -> String {
+        self.inner.setting()
+    }
+    fn view_dim(&self) -> usize {
+        self.inner.view_dim()
+    }
+    fn grid_dim(&self) -> usize {
+        self.inner.grid_dim()
+    }
+    fn obj_dim(&self) -> Option<usize> {
+        self.inner.obj_dim()
+    }
+    fn observe(
+        &self,
+        scan: &str,
+        vp: &str,
+    ) -> Result<vln_observe::Observation, vln_observe::ObserveError> {
+        let mut obs = self.inner.observe(scan, vp)?;
+        if let Some(d) = self.shift {
+            let s = self.scans.get(scan)?;
+            let p = s.viewpoint(s.index_of(vp)?).pos;
+            obs.origin = Some([p.x + d[0], p.y + d[1], p.z + d[2]]);
+        }
+        Ok(obs)
+    }
+}
+
+/// Takes DART's argmax and records every step's fused logits.
+#[derive(Default)]
+struct Record(Vec<Vec<f32>>);
+
+impl vln_nav::Policy for Record {
+    fn choose(&mut self, step: &vln_nav::StepView<'_>) -> Result<usize, vln_nav::NavError> {
+        let l: Vec<f32> = step.fused_logits.flatten_all().unwrap().to_vec1().unwrap();
+        let best = (0..l.len())
+            .max_by(|&a, &b| l[a].total_cmp(&l[b]).then(b.cmp(&a)))
+            .unwrap();
+        self.0.push(l);
+        Ok(best)
+    }
+}
+
+/// The egocentric grid is centred on the observation's `origin` when it has one (upstream
+/// centres it on the viewpoint_info.json position it projects the patches from), else on the
+/// connectivity pose: an origin equal to the pose changes nothing, a shifted one moves the
+/// slots to other cells and so changes the logits.
+#[test]
+fn grid_is_centred_on_the_observation_origin() {
+    let data = DataDir::locate(None)
+        .expect("benchmark data (../shared/data or DART_VLN_DATA) is required");
+    let enc = vln_data::locate_text_encoder(None)
+        .expect("text encoder (../shared/models/minilm-l6) is required");
+    let tok = InstructionTokenizer::from_file(&enc.join("tokenizer.json")).unwrap();
+    let episodes: Vec<_> = vln_tasks::load_split(&data, Task::R2r, "val_unseen")
+        .unwrap()
+        .into_iter()
+        .step_by(211)
+        .take(3)
+        .collect();
+    let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
+    let cfg = tiny_config(false);
+    let model = gridmm::bench::seeded_model(&cfg, &Device::Cpu, 5).unwrap();
+    let synth = SyntheticObservations {
+        scans: scans.clone(),
+        view_dim: cfg.image_feat_size,
+        grid_dim: cfg.grid_feat_size,
+        obj_dim: None,
+        seed: 3,
+    };
+    let logits = |shift: Option<[f64; 3]>| -> Vec<Vec<f32>> {
+        let obs = WithOrigin {
+            inner: &synth,
+            scans: &scans,
+            shift,
+        };
+        let nav = Navigator {
+            model: &model,
+            scans: &scans,
+            observations: &obs,
+            tokenizer: &tok,
+            text_features: None,
+            cfg: NavConfig::default(),
+        };
+        let mut rec = Record::default();
+        for ep in &episodes {
+            let text = nav.encode_text(ep).unwrap();
+            nav.run_with(ep, &text, Some(&mut rec)).unwrap();
+        }
+        rec.0
+    };
+    let pose = logits(None);
+    assert!(!pose.is_empty());
+    assert_eq!(
+        logits(Some([0.0; 3])),
+        pose,
+        "origin = pose must change nothing"
+    );
+    let shifted = logits(Some([2.5, -1.5, 0.0]));
+    assert_ne!(shifted, pose, "a shifted origin must move the grid");
+}

@@ -403,6 +403,12 @@ fn viewpoint_info_wins_and_the_graph_fills_gaps() {
     );
     assert_eq!(src.position("scanA", "vp1").unwrap(), [10.0, 20.0, 0.0]);
     assert_eq!(src.position("scanA", "extra").unwrap(), [7.0, 8.0, 9.0]);
+    // The observation says where its patches were placed from: the navigator centres the
+    // egocentric grid there, not on the graph's pose.
+    assert_eq!(
+        src.observe("scanA", "vp1").unwrap().origin,
+        Some([10.0, 20.0, 0.0])
+    );
     // Info only: an unknown viewpoint is named.
     let src = open(dir.path(), UpstreamOptions::default());
     let err = src.observe("scanA", "ghost").unwrap_err();
