@@ -97,3 +97,119 @@ fn compare_writes_tables_and_is_deterministic_across_thread_counts() {
         serde_json::from_slice(&std::fs::read(b.join("summary.json")).unwrap()).unwrap();
     assert_eq!(strip(&s)["variants"], strip(&s2)["variants"]);
 }
+
+/// Renders an SVG file with the system fonts (DejaVu Sans first), as a reader's viewer would.
+pub fn render_svg(path: &std::path::Path) -> (resvg::usvg::Tree, resvg::tiny_skia::Pixmap) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut opt = resvg::usvg::Options::default();
+    opt.fontdb_mut().load_system_fonts();
+    opt.fontdb_mut().set_sans_serif_family("DejaVu Sans");
+    let tree = resvg::usvg::Tree::from_str(&text, &opt)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let size = tree.size().to_int_size();
+    let mut px = resvg::tiny_skia::Pixmap::new(size.width(), size.height()).unwrap();
+    resvg::render(&tree, resvg::tiny_skia::Transform::default(), &mut px.as_mut());
+    (tree, px)
+}
+
+/// Every text of the tree lies inside the picture (nothing cut at an edge).
+fn texts_inside(group: &resvg::usvg::Group, w: f32, h: f32, what: &str) -> usize {
+    let mut n = 0;
+    for node in group.children() {
+        match node {
+            resvg::usvg::Node::Group(g) => n += texts_inside(g, w, h, what),
+            resvg::usvg::Node::Text(t) => {
+                let b = t.abs_bounding_box();
+                assert!(
+                    b.left() >= 0.0 && b.top() >= 0.0 && b.right() <= w && b.bottom() <= h,
+                    "{what}: a text runs off the picture: {b:?} in {w}×{h}"
+                );
+                n += 1;
+            }
+            _ => {}
+        }
+    }
+    n
+}
+
+#[test]
+fn compare_draws_the_deltas_and_the_time_per_step() {
+    let d = tmp("compare-figures");
+    tiny_model(&d, true);
+    let out = d.join("out");
+    let (ok, _, err) = crate::common::dart_vln(&[
+        "compare",
+        "--task",
+        "reverie",
+        "--split",
+        "val_unseen",
+        "--model",
+        d.to_str().unwrap(),
+        "--limit",
+        "12",
+        "--resamples",
+        "200",
+        "--variants",
+        "baseline,decay-only,decay+anti-loop",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let tables = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(
+        tables.contains("](deltas.svg)") && tables.contains("](ms_per_step.svg)"),
+        "tables.md links the figures: {tables}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+
+    // Deltas: one panel per bootstrapped metric (REVERIE adds RGSPL), one CI per variant and
+    // metric, a zero line in each panel, the numbers printed beside each bar.
+    let svg = std::fs::read_to_string(out.join("deltas.svg")).unwrap();
+    for m in ["SR", "SPL", "TL", "NE", "backtrack_rate", "RGSPL"] {
+        assert!(svg.contains(&format!("id=\"panel-{m}\"")), "no {m} panel");
+    }
+    assert_eq!(svg.matches("class=\"zero\"").count(), 6);
+    assert_eq!(svg.matches("class=\"ci\"").count(), 2 * 6);
+    for v in ["decay-only", "decay+anti-loop"] {
+        assert_eq!(svg.matches(&format!("data-variant=\"{v}\"")).count(), 6, "{v}");
+        let sr = summary["variants"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|x| x["variant"] == v)
+            .unwrap()["deltas"][0]
+            .clone();
+        assert_eq!(sr["metric"], "SR");
+        let label = format!(
+            "{:+.2} [{:+.2}, {:+.2}]",
+            sr["delta"].as_f64().unwrap(),
+            sr["ci_low"].as_f64().unwrap(),
+            sr["ci_high"].as_f64().unwrap()
+        );
+        assert!(svg.contains(&label), "{v}: no {label} in the figure");
+    }
+    assert!(svg.contains("Δ SR (points)") && svg.contains("Δ TL (m)"));
+    let (tree, px) = render_svg(&out.join("deltas.svg"));
+    let (w, h) = (tree.size().width(), tree.size().height());
+    assert!(texts_inside(tree.root(), w, h, "deltas.svg") > 30);
+    let dark = px.pixels().iter().filter(|p| p.red() < 100 && p.alpha() > 200).count();
+    assert!(dark > 500, "only {dark} dark pixels: text and zero lines not drawn");
+
+    // Time per step: one line per variant, a legend naming each, axes labelled.
+    let svg = std::fs::read_to_string(out.join("ms_per_step.svg")).unwrap();
+    assert_eq!(svg.matches("class=\"series\"").count(), 3);
+    assert!(svg.contains("decision step (0-based)") && svg.contains("ms per step"));
+    for v in ["baseline", "decay-only", "decay+anti-loop"] {
+        assert!(svg.contains(&format!(">{v}</text>")), "legend lacks {v}");
+    }
+    let (tree, px) = render_svg(&out.join("ms_per_step.svg"));
+    let (w, h) = (tree.size().width(), tree.size().height());
+    assert!(texts_inside(tree.root(), w, h, "ms_per_step.svg") > 8);
+    let blue = px
+        .pixels()
+        .iter()
+        .filter(|p| p.blue() > 150 && p.red() < 60 && p.alpha() > 200)
+        .count();
+    assert!(blue > 100, "the first variant's line is not visible ({blue} px)");
+}

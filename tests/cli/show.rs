@@ -109,3 +109,48 @@ fn show_names_an_unknown_instr_id_and_writes_nothing() {
     assert!(err.contains("no_such_id_9"), "{err}");
     assert!(!svg.exists());
 }
+
+/// The legend box is as wide as its longest entry (it used to cut "decay+anti-loop (15.4 m,
+/// NE 2." on this episode): every legend text, as rendered with the system fonts, lies inside
+/// the box, and so inside the picture.
+#[test]
+fn show_legend_fits_its_text() {
+    let dir = tmp("show-legend");
+    let svg = dir.join("ep.svg");
+    let (ok, _, err) = dart_vln(&[
+        "show",
+        "--task",
+        "r2r",
+        "--split",
+        "val_unseen",
+        "--instr",
+        "4332_0",
+        "--variants",
+        "baseline,decay+anti-loop",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let (tree, _) = crate::compare::render_svg(&svg);
+    let Some(resvg::usvg::Node::Group(legend)) = tree.node_by_id("legend") else {
+        panic!("no legend group");
+    };
+    let mut boxr = None;
+    let mut texts = Vec::new();
+    for n in legend.children() {
+        match n {
+            resvg::usvg::Node::Path(p) if boxr.is_none() => boxr = Some(p.abs_bounding_box()),
+            resvg::usvg::Node::Text(t) => texts.push(t.abs_bounding_box()),
+            _ => {}
+        }
+    }
+    let b = boxr.expect("legend box");
+    assert!(texts.len() >= 6, "{} legend texts", texts.len());
+    for t in &texts {
+        assert!(
+            t.left() >= b.left() && t.right() <= b.right() - 4.0,
+            "legend text {t:?} runs out of its box {b:?}"
+        );
+    }
+    assert!(b.right() <= tree.size().width());
+}

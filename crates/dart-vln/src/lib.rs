@@ -1,19 +1,26 @@
 //! `dart-vln`: score VLN trajectories, run the GridMM navigator with DART test-time
 //! controls, and compare the controls on R2R and REVERIE.
 //!
+//! The crate is the command line ([`run_cli`], called by the `dart-vln` binary) and, for
+//! embedders such as the Python package, the main job as a function ([`compare`]) that takes
+//! the same flags and returns what the command writes.
+//!
 //! Layout: `cmd/` has one module per subcommand and nothing else imports them. What commands
 //! share sits beside it: `session` (episodes + scans + navigator package + observations + text
 //! encoder, and the episode loop with journals), `report` (the results folder `compare` and
-//! `merge` write), `journal`, `args` (flag groups), `semantic_cache`, `ctx`. File reading and
+//! `merge` write), `journal`, `args` (flag groups), `semantic_cache`, `ctx`, and the pictures: `svg` (escaping,
+//! label widths) and `figures` (the results folder's SVG figures). File reading and
 //! writing is `vln_data::io`, the navigator package `vln_nav::ModelPackage`.
 
 mod args;
 mod cmd;
 mod ctx;
+mod figures;
 mod journal;
 mod report;
 mod semantic_cache;
 mod session;
+mod svg;
 
 use cmd::{
     bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show,
@@ -22,8 +29,12 @@ use cmd::{
 
 use clap::{Parser, Subcommand};
 use ctx::Ctx;
+use std::ffi::OsString;
 use std::path::PathBuf;
 use std::process::ExitCode;
+
+pub use cmd::compare::Compared;
+pub use report::{CompareSummary, VariantReport};
 
 #[derive(Parser)]
 #[command(
@@ -79,8 +90,9 @@ enum Command {
     Bench(bench::BenchCmd),
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
+/// The `dart-vln` command line on `args` (the program name first, as `std::env::args_os`).
+pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) -> ExitCode {
+    let cli = Cli::parse_from(args);
     let level = if cli.quiet { "warn" } else { "info" };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
@@ -117,4 +129,21 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `dart-vln compare` as a function: `flags` are the words that would follow `compare` on the
+/// command line (`["--task", "reverie", "--limit", "50"]`), parsed and checked by the same
+/// parser, so defaults and error messages are the command's. `data` is the global `--data`;
+/// `quiet` hides the progress bars. Writes the same results folder and returns its contents.
+pub fn compare(flags: &[String], data: Option<PathBuf>, quiet: bool) -> anyhow::Result<Compared> {
+    #[derive(Parser)]
+    #[command(name = "compare", no_binary_name = true)]
+    struct Flags {
+        #[command(flatten)]
+        a: compare::CompareArgs,
+    }
+    let a = Flags::try_parse_from(flags)
+        .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim_end()))?
+        .a;
+    compare::execute(&Ctx { data, quiet }, &a)
 }

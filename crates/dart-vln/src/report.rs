@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 use vln_data::io::write_atomic;
 use vln_data::Task;
-use vln_metrics::bootstrap::{self, Delta, Statistic};
+use vln_metrics::bootstrap::{self, Delta};
 use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
 use vln_nav::EpisodeResult;
 
@@ -46,20 +46,6 @@ pub struct CompareSummary {
     pub variants: Vec<VariantReport>,
 }
 
-fn stats_for(task: Task) -> Vec<(&'static str, Statistic)> {
-    let mut s: Vec<(&str, Statistic)> = vec![
-        ("SR", bootstrap::stat_sr),
-        ("SPL", bootstrap::stat_spl),
-        ("TL", bootstrap::stat_tl),
-        ("NE", bootstrap::stat_ne),
-        ("backtrack_rate", bootstrap::stat_backtrack),
-    ];
-    if task == Task::Reverie {
-        s.push(("RGSPL", bootstrap::stat_rgspl));
-    }
-    s
-}
-
 /// One variant's finished episodes, in split order.
 pub struct VariantRun {
     pub variant: Variant,
@@ -80,6 +66,18 @@ pub struct RunMeta {
     pub shard: Option<String>,
 }
 
+/// The figures of a results folder (linked from `tables.md`).
+pub const DELTAS_SVG: &str = "deltas.svg";
+pub const MS_PER_STEP_SVG: &str = "ms_per_step.svg";
+
+/// What [`finish`] computed and wrote.
+pub struct Finished {
+    pub summary: CompareSummary,
+    pub tables: String,
+    /// Each variant's per-episode scores, in split order.
+    pub per_episode: Vec<(String, Vec<EpisodeScore>)>,
+}
+
 /// Scores every variant, bootstraps the deltas and writes the results folder (trajectories,
 /// summary.json, tables.md, per_episode.csv). Shared by `compare` and `merge`, so a merged run
 /// is computed exactly as a single one.
@@ -90,7 +88,7 @@ pub fn finish(
     runs: &[VariantRun],
     out_dir: &Path,
     partial: bool,
-) -> anyhow::Result<(CompareSummary, String)> {
+) -> anyhow::Result<Finished> {
     let mut scored = Vec::new();
     for run in runs {
         let v = run.variant;
@@ -130,7 +128,7 @@ pub fn finish(
         .iter()
         .position(|r| r.variant == Variant::Baseline)
         .unwrap_or(0);
-    let stats = stats_for(meta.task);
+    let stats = bootstrap::standard_stats(meta.task);
     let mut reports = Vec::new();
     for (k, (run, ev)) in runs.iter().zip(&scored).enumerate() {
         let deltas = if k == reference {
@@ -185,6 +183,14 @@ pub fn finish(
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
     write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;
+    write_atomic(
+        &out_dir.join(DELTAS_SVG),
+        crate::figures::deltas_svg(&summary).as_bytes(),
+    )?;
+    write_atomic(
+        &out_dir.join(MS_PER_STEP_SVG),
+        crate::figures::ms_per_step_svg(&summary).as_bytes(),
+    )?;
     let rows: Vec<(String, &[EpisodeScore])> = runs
         .iter()
         .zip(&scored)
@@ -194,7 +200,15 @@ pub fn finish(
         &out_dir.join("per_episode.csv"),
         per_episode_csv(&rows).as_bytes(),
     )?;
-    Ok((summary, tables))
+    Ok(Finished {
+        summary,
+        tables,
+        per_episode: runs
+            .iter()
+            .zip(scored)
+            .map(|(r, e)| (r.variant.to_string(), e.per_episode))
+            .collect(),
+    })
 }
 
 fn runtime_cell(r: &VariantReport) -> String {
@@ -305,6 +319,11 @@ fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
             c.action_changed_count
         );
     }
+    let _ = writeln!(
+        t,
+        "\n## Figures\n\n![Δ vs {} with 95% CI, per metric]({DELTAS_SVG})\n\n![ms per decision step by step index]({MS_PER_STEP_SVG})",
+        s.reference
+    );
     t
 }
 

@@ -98,6 +98,15 @@ impl<N: Clone + Eq + Hash> AntiLoopState<N> {
         Self::default()
     }
 
+    /// A state taken from a navigator that keeps its own bookkeeping: the node passed through
+    /// just before the current one and the decision-step visits of each node.
+    pub fn from_counts(prev: Option<N>, visits: impl IntoIterator<Item = (N, u32)>) -> Self {
+        Self {
+            prev,
+            visits: visits.into_iter().collect(),
+        }
+    }
+
     /// Call at the start of every decision step with the node the agent
     /// stands on. Only decision nodes are counted, not the intermediate
     /// nodes of a multi-hop move (upstream `vp_visit_counts`).

@@ -7,6 +7,7 @@
 //! thread count.
 
 use crate::EpisodeScore;
+use vln_data::Task;
 use serde::Serialize;
 use vln_rng::Rng;
 
@@ -39,6 +40,22 @@ pub fn stat_backtrack(r: &[EpisodeScore], idx: &[usize]) -> f64 {
     } else {
         100.0 * b as f64 / m as f64
     }
+}
+
+/// The statistics `compare` bootstraps for `task`: SR, SPL, TL, NE, backtrack rate, and RGSPL
+/// on REVERIE.
+pub fn standard_stats(task: Task) -> Vec<(&'static str, Statistic)> {
+    let mut s: Vec<(&str, Statistic)> = vec![
+        ("SR", stat_sr),
+        ("SPL", stat_spl),
+        ("TL", stat_tl),
+        ("NE", stat_ne),
+        ("backtrack_rate", stat_backtrack),
+    ];
+    if task == Task::Reverie {
+        s.push(("RGSPL", stat_rgspl));
+    }
+    s
 }
 
 fn mean(it: impl Iterator<Item = f64>) -> f64 {

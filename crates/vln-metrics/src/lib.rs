@@ -9,7 +9,7 @@ pub mod bootstrap;
 pub mod measures;
 pub mod trajectory;
 
-pub use trajectory::{read_trajectories, Trajectory};
+pub use trajectory::{parse_trajectories, read_trajectories, Trajectory};
 
 use serde::Serialize;
 use std::collections::HashMap;
@@ -47,7 +47,7 @@ pub enum MetricsError {
 }
 
 /// Metrics of one episode (lengths in metres, indicators as 0/1).
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct EpisodeScore {
     pub instr_id: String,
     pub scan: String,

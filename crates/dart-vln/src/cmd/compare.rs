@@ -2,7 +2,7 @@
 //! bootstrap intervals of each variant's difference from the baseline.
 
 use crate::args::{DartArgs, ModelArgs};
-use crate::report::{finish, RunMeta, VariantRun};
+use crate::report::{finish, CompareSummary, RunMeta, VariantRun};
 use crate::session::Shard;
 use crate::ctx::Ctx;
 use anyhow::{bail, Context};
@@ -10,6 +10,7 @@ use dart::Variant;
 use std::path::PathBuf;
 use std::time::Instant;
 use vln_data::Task;
+use vln_metrics::EpisodeScore;
 
 #[derive(clap::Args)]
 pub struct CompareArgs {
@@ -54,7 +55,41 @@ pub struct CompareArgs {
     pub dart: DartArgs,
 }
 
+/// What one `compare` run produced (also written to its results folder).
+pub struct Compared {
+    /// `summary.json`.
+    pub summary: CompareSummary,
+    /// `tables.md`.
+    pub tables: String,
+    pub out_dir: PathBuf,
+    /// Each variant's per-episode scores, in split order (`per_episode.csv`).
+    pub per_episode: Vec<(String, Vec<EpisodeScore>)>,
+}
+
 pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
+    let c = execute(ctx, &a)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&c.summary)?);
+    } else {
+        print!("{}", c.tables);
+    }
+    if a.profile {
+        for r in &c.summary.variants {
+            let cells: Vec<String> = r
+                .ms_per_step
+                .iter()
+                .enumerate()
+                .map(|(k, ms)| format!("t{k}: {ms:.1}"))
+                .collect();
+            eprintln!("{} ms/step: {}", r.variant, cells.join("  "));
+        }
+    }
+    tracing::info!("results in {}", c.out_dir.display());
+    Ok(())
+}
+
+/// Runs every variant (resuming from the journals), scores them and writes the results folder.
+pub fn execute(ctx: &Ctx, a: &CompareArgs) -> anyhow::Result<Compared> {
     if a.variants.is_empty() {
         bail!("--variants is empty");
     }
@@ -100,7 +135,7 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         shard: a.shard.map(|s| s.to_string()),
     };
     let full = a.limit.is_none() && a.shard.is_none();
-    let (summary, tables) = finish(
+    let f = finish(
         &meta,
         &session.episodes,
         &session.scans,
@@ -108,23 +143,10 @@ pub fn run(ctx: &Ctx, a: CompareArgs) -> anyhow::Result<()> {
         &out_dir,
         !full,
     )?;
-    if a.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print!("{tables}");
-    }
-    if a.profile {
-        for r in &summary.variants {
-            let cells: Vec<String> = r
-                .ms_per_step
-                .iter()
-                .enumerate()
-                .map(|(k, ms)| format!("t{k}: {ms:.1}"))
-                .collect();
-            eprintln!("{} ms/step: {}", r.variant, cells.join("  "));
-        }
-    }
-    tracing::info!("results in {}", out_dir.display());
-    Ok(())
+    Ok(Compared {
+        summary: f.summary,
+        tables: f.tables,
+        out_dir,
+        per_episode: f.per_episode,
+    })
 }
-

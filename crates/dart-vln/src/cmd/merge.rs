@@ -144,8 +144,8 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
         shard: None,
     };
     let partial = episodes.len() != all.iter().filter(|e| e.has_reference()).count();
-    let (_, tables) = finish(&meta, &episodes, &scans, &runs, &a.out, partial)?;
-    print!("{tables}");
+    let f = finish(&meta, &episodes, &scans, &runs, &a.out, partial)?;
+    print!("{}", f.tables);
     tracing::info!(
         "merged {} shards ({} episodes) into {}",
         a.shards.len(),

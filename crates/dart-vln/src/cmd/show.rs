@@ -8,6 +8,7 @@
 use crate::args::{DartArgs, ModelArgs};
 use vln_data::io::write_atomic;
 use crate::ctx::Ctx;
+use crate::svg::{esc, text_width, FONT};
 use anyhow::{bail, Context};
 use dart::Variant;
 use std::fmt::Write as _;
@@ -104,13 +105,6 @@ pub fn run(ctx: &Ctx, a: ShowArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-}
-
 /// The SVG text. The floor is the set of viewpoints within 1.5 m of the start's height, plus
 /// every viewpoint on a drawn path (paths that change floor stay whole).
 pub fn render(
@@ -167,8 +161,28 @@ pub fn render(
         y0 = y0.min(p.y - SUCCESS_RADIUS_M);
         y1 = y1.max(p.y + SUCCESS_RADIUS_M);
     }
+    // Legend labels first: the legend box is sized to the longest.
+    let mut labels = vec![format!("reference ({:.1} m)", path_len(scan, &reference))];
+    for ((v, _), path) in paths.iter().zip(&drawn) {
+        let ne = goals
+            .iter()
+            .map(|&g| scan.distance(*path.last().unwrap_or(&start), g))
+            .fold(f64::INFINITY, f64::min);
+        labels.push(format!("{v} ({:.1} m, NE {:.1} m)", path_len(scan, path), ne));
+    }
+    labels.extend([
+        "start".to_string(),
+        "goal".to_string(),
+        format!("{SUCCESS_RADIUS_M:.0} m success radius"),
+    ]);
+    // Swatch column (44 px) + the widest label + 12 px padding.
+    let legend_w = labels
+        .iter()
+        .map(|l| text_width(l, 13.0))
+        .fold(text_width("scale: 00 px = 1 m", 11.0), f64::max)
+        + 56.0;
     // Pixels per metre so that the map is ~800 px on its long side; north (+y) is up.
-    let (map_w, legend_w, margin, header) = (800.0, 230.0, 20.0, 60.0);
+    let (map_w, margin, header) = (800.0, 20.0, 60.0);
     let span = (x1 - x0).max(y1 - y0).max(1.0);
     let s = map_w / span;
     let width = margin * 3.0 + (x1 - x0) * s + legend_w;
@@ -179,7 +193,7 @@ pub fn render(
     let mut o = String::new();
     writeln!(
         o,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0}" height="{height:.0}" viewBox="0 0 {width:.1} {height:.1}" font-family="DejaVu Sans, Arial, Helvetica, sans-serif">"#
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0}" height="{height:.0}" viewBox="0 0 {width:.1} {height:.1}" font-family="{FONT}">"#
     )?;
     writeln!(o, r##"<rect width="100%" height="100%" fill="#ffffff"/>"##)?;
     let instr: String = ep.instruction.chars().take(110).collect();
@@ -312,7 +326,7 @@ pub fn render(
     let mut ly = header + margin;
     writeln!(
         o,
-        r##"<g id="legend" font-size="13"><rect x="{:.1}" y="{:.1}" width="{legend_w}" height="{:.1}" fill="#f7f7f7" stroke="#bbb"/>"##,
+        r##"<g id="legend" font-size="13"><rect x="{:.1}" y="{:.1}" width="{legend_w:.1}" height="{:.1}" fill="#f7f7f7" stroke="#bbb"/>"##,
         lx,
         ly,
         40.0 + 22.0 * (paths.len() as f64 + 4.0)
@@ -329,34 +343,19 @@ pub fn render(
             )
         })
     };
-    let mut rows: Vec<(Swatch, String)> = vec![(
-        line("#009E73", 7.0, r#" stroke-opacity="0.55""#),
-        format!("reference ({:.1} m)", path_len(scan, &reference)),
-    )];
-    for (k, ((v, _), path)) in paths.iter().zip(&drawn).enumerate() {
-        let ne = goals
-            .iter()
-            .map(|&g| scan.distance(*path.last().unwrap_or(&start), g))
-            .fold(f64::INFINITY, f64::min);
+    let mut swatches: Vec<Swatch> = vec![line("#009E73", 7.0, r#" stroke-opacity="0.55""#)];
+    for k in 0..paths.len() {
         let dash = if k % 2 == 1 {
             r#" stroke-dasharray="8 4""#
         } else {
             ""
         };
-        rows.push((
-            line(COLOURS[k % COLOURS.len()], 3.0, dash),
-            format!("{v} ({:.1} m, NE {:.1} m)", path_len(scan, path), ne),
-        ));
+        swatches.push(line(COLOURS[k % COLOURS.len()], 3.0, dash));
     }
-    rows.push((Box::new(move |y| format!(r##"<rect x="{:.1}" y="{:.1}" width="12" height="12" fill="#fff" stroke="#000" stroke-width="2"/>"##, lx + 17.0, y - 6.0)), "start".into()));
-    rows.push((
-        Box::new(move |y| format!(r##"<polygon points="{0:.1},{1:.1} {2:.1},{3:.1} {0:.1},{4:.1} {5:.1},{3:.1}" fill="#009E73" stroke="#000"/>"##, lx + 23.0, y - 8.0, lx + 31.0, y, y + 8.0, lx + 15.0)),
-        "goal".into(),
-    ));
-    rows.push((
-        Box::new(move |y| format!(r##"<circle cx="{:.1}" cy="{y:.1}" r="8" fill="#009E73" fill-opacity="0.08" stroke="#009E73" stroke-dasharray="3 2"/>"##, lx + 23.0)),
-        format!("{SUCCESS_RADIUS_M:.0} m success radius"),
-    ));
+    swatches.push(Box::new(move |y| format!(r##"<rect x="{:.1}" y="{:.1}" width="12" height="12" fill="#fff" stroke="#000" stroke-width="2"/>"##, lx + 17.0, y - 6.0)));
+    swatches.push(Box::new(move |y| format!(r##"<polygon points="{0:.1},{1:.1} {2:.1},{3:.1} {0:.1},{4:.1} {5:.1},{3:.1}" fill="#009E73" stroke="#000"/>"##, lx + 23.0, y - 8.0, lx + 31.0, y, y + 8.0, lx + 15.0)));
+    swatches.push(Box::new(move |y| format!(r##"<circle cx="{:.1}" cy="{y:.1}" r="8" fill="#009E73" fill-opacity="0.08" stroke="#009E73" stroke-dasharray="3 2"/>"##, lx + 23.0)));
+    let rows: Vec<(Swatch, String)> = swatches.into_iter().zip(labels).collect();
     for (swatch, label) in &rows {
         writeln!(o, "{}", swatch(ly))?;
         writeln!(
