@@ -90,9 +90,24 @@ enum Command {
     Bench(bench::BenchCmd),
 }
 
+/// Fixes the thread count for rayon and candle to the machine's parallelism when the user
+/// has not set `RAYON_NUM_THREADS`. Without it candle 0.11 finds its default thread count
+/// anew on every kernel call (`num_cpus::get_physical`, which reads `/proc/cpuinfo`), which
+/// made `compare` about 2x slower on 2 cores; the results do not depend on the count.
+fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+}
+
 /// The `dart-vln` command line on `args` (the program name first, as `std::env::args_os`).
 pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) -> ExitCode {
     let cli = Cli::parse_from(args);
+    // Training pins its own: one GEMM thread inside each episode thread (vln_train::train).
+    if !matches!(cli.command, Command::Train(_)) {
+        pin_thread_count();
+    }
     let level = if cli.quiet { "warn" } else { "info" };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
@@ -142,6 +157,7 @@ pub fn compare(flags: &[String], data: Option<PathBuf>, quiet: bool) -> anyhow::
         #[command(flatten)]
         a: compare::CompareArgs,
     }
+    pin_thread_count();
     let a = Flags::try_parse_from(flags)
         .map_err(|e| anyhow::anyhow!("{}", e.render().to_string().trim_end()))?
         .a;
