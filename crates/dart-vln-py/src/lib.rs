@@ -275,25 +275,35 @@ struct PyFloydGraph(dart::FloydGraph<String>);
 
 #[pymethods]
 impl PyFloydGraph {
+    /// An empty graph.
     #[new]
     fn new() -> Self {
         Self::default()
     }
+    /// Adds (or shortens) the directed edge `a → b` of length `distance` metres, as the agent
+    /// observes it; call for both directions of a navigable pair.
     fn add_edge(&mut self, a: String, b: String, distance: f64) {
         self.0.add_edge(&a, &b, distance)
     }
+    /// Relaxes every pair through `node` (the node just visited), as DUET/GridMM do after
+    /// each observation; marks it visited.
     fn update(&mut self, node: String) {
         self.0.update(&node)
     }
+    /// The nodes after `a` up to and including `b` on the best known path; `[]` when
+    /// `a == b`, `None` when `b` is unknown or unreachable.
     fn path(&self, a: String, b: String) -> Option<Vec<String>> {
         self.0.path(&a, &b)
     }
+    /// Length of the best known path `a → b` in metres, `None` when unknown.
     fn distance(&self, a: String, b: String) -> Option<f64> {
         self.0.distance(&a, &b)
     }
+    /// Whether `node` was passed to `update`.
     fn visited(&self, node: String) -> bool {
         self.0.visited(&node)
     }
+    /// Every node seen, in order of first appearance.
     #[getter]
     fn nodes(&self) -> Vec<String> {
         self.0.nodes().to_vec()

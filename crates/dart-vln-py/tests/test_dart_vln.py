@@ -243,3 +243,17 @@ def test_compare_flags_are_checked_by_the_command_parser(tmp_path):
         dv.compare(limit=1, out=tmp_path, decay_lambda="fast", data=DATA)
     with pytest.raises(dv.DartVlnError, match="no-such-variant"):
         dv.compare(variants=["no-such-variant"], limit=1, out=tmp_path, data=DATA)
+
+
+def test_the_readme_session_prints_what_it_says(capsys, monkeypatch):
+    """The README's Python session runs as written (from the checkout's root) and prints the
+    values its comments give."""
+    text = (REPO / "README.md").read_text()
+    start = text.index("```python\nimport dart_vln as dv\n") + len("```python\n")
+    code = text[start:text.index("```", start)]
+    monkeypatch.chdir(REPO)
+    monkeypatch.setenv("DART_VLN_DATA", str(DATA))
+    exec(compile(code, "README.md", "exec"), {})
+    printed = capsys.readouterr().out.splitlines()
+    want = [line.split("#")[-1].strip() for line in code.splitlines() if line.startswith("print(")]
+    assert [" ".join(p.split()) for p in printed] == [" ".join(w.split()) for w in want]
