@@ -27,11 +27,9 @@ fn count_colour(px: &resvg::tiny_skia::Pixmap, rgb: [u8; 3]) -> usize {
         .count()
 }
 
-#[test]
-fn show_draws_every_path_and_renders_to_png() {
-    let dir = tmp("show");
+/// `show` of R2R val unseen episode `instr` with baseline and decay+anti-loop into `dir/ep.svg`.
+fn show_two_variants(dir: &std::path::Path, instr: &str) -> std::path::PathBuf {
     let svg = dir.join("ep.svg");
-    let id = first_val_unseen_id();
     let (ok, _, err) = dart_vln(&[
         "show",
         "--task",
@@ -39,13 +37,20 @@ fn show_draws_every_path_and_renders_to_png() {
         "--split",
         "val_unseen",
         "--instr",
-        &id,
+        instr,
         "--variants",
         "baseline,decay+anti-loop",
         "--out",
         svg.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
+    svg
+}
+
+#[test]
+fn show_draws_every_path_and_renders_to_png() {
+    let dir = tmp("show");
+    let svg = show_two_variants(&dir, &first_val_unseen_id());
     let text = std::fs::read_to_string(&svg).unwrap();
     for id in [
         "id=\"reference\"",
@@ -115,22 +120,7 @@ fn show_names_an_unknown_instr_id_and_writes_nothing() {
 /// the box, and so inside the picture.
 #[test]
 fn show_legend_fits_its_text() {
-    let dir = tmp("show-legend");
-    let svg = dir.join("ep.svg");
-    let (ok, _, err) = dart_vln(&[
-        "show",
-        "--task",
-        "r2r",
-        "--split",
-        "val_unseen",
-        "--instr",
-        "4332_0",
-        "--variants",
-        "baseline,decay+anti-loop",
-        "--out",
-        svg.to_str().unwrap(),
-    ]);
-    assert!(ok, "{err}");
+    let svg = show_two_variants(&tmp("show-legend"), "4332_0");
     let (tree, _) = crate::compare::render_svg(&svg);
     let Some(resvg::usvg::Node::Group(legend)) = tree.node_by_id("legend") else {
         panic!("no legend group");

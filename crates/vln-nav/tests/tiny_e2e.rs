@@ -23,7 +23,18 @@ fn tiny_config(obj: bool) -> GridMMConfig {
     c
 }
 
-fn run_task(task: Task, n: usize) {
+/// Real episodes and scan graphs, the real tokenizer, a seeded tiny model and synthetic
+/// observations of its sizes.
+struct Setup {
+    tok: InstructionTokenizer,
+    episodes: Vec<vln_tasks::Episode>,
+    scans: Arc<ScanSet>,
+    model: gridmm::GridMM,
+    obs: SyntheticObservations,
+}
+
+/// Every `step`-th val-unseen episode of `task`, `n` of them.
+fn setup(task: Task, step: usize, n: usize) -> Setup {
     let data = DataDir::locate(None)
         .expect("benchmark data (../shared/data or DART_VLN_DATA) is required");
     let enc = vln_data::locate_text_encoder(None)
@@ -32,7 +43,7 @@ fn run_task(task: Task, n: usize) {
     let episodes: Vec<_> = vln_tasks::load_split(&data, task, "val_unseen")
         .unwrap()
         .into_iter()
-        .step_by(97)
+        .step_by(step)
         .take(n)
         .collect();
     let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
@@ -46,6 +57,23 @@ fn run_task(task: Task, n: usize) {
         obj_dim: (task == Task::Reverie).then_some(16),
         seed: 3,
     };
+    Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs,
+    }
+}
+
+fn run_task(task: Task, n: usize) {
+    let Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs,
+    } = setup(task, 97, n);
     let mut baseline_paths = None;
     let mut moved = 0.0;
     for v in Variant::ALL {
@@ -183,27 +211,13 @@ impl vln_nav::Policy for Record {
 /// slots to other cells and so changes the logits.
 #[test]
 fn grid_is_centred_on_the_observation_origin() {
-    let data = DataDir::locate(None)
-        .expect("benchmark data (../shared/data or DART_VLN_DATA) is required");
-    let enc = vln_data::locate_text_encoder(None)
-        .expect("text encoder (../shared/models/minilm-l6) is required");
-    let tok = InstructionTokenizer::from_file(&enc.join("tokenizer.json")).unwrap();
-    let episodes: Vec<_> = vln_tasks::load_split(&data, Task::R2r, "val_unseen")
-        .unwrap()
-        .into_iter()
-        .step_by(211)
-        .take(3)
-        .collect();
-    let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
-    let cfg = tiny_config(false);
-    let model = gridmm::bench::seeded_model(&cfg, &Device::Cpu, 5).unwrap();
-    let synth = SyntheticObservations {
-        scans: scans.clone(),
-        view_dim: cfg.image_feat_size,
-        grid_dim: cfg.grid_feat_size,
-        obj_dim: None,
-        seed: 3,
-    };
+    let Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs: synth,
+    } = setup(Task::R2r, 211, 3);
     let logits = |shift: Option<[f64; 3]>| -> Vec<Vec<f32>> {
         let obs = WithOrigin {
             inner: &synth,
