@@ -3,7 +3,7 @@
 //! model-loop time per decision step by step index (`ms_per_step.svg`). Plain SVG text, so a
 //! results folder needs no plotting stack to be looked at.
 
-use crate::report::CompareSummary;
+use crate::summary::{CompareSummary, VariantReport};
 use crate::svg::{esc, text_width, FONT};
 use std::fmt::Write as _;
 
@@ -57,7 +57,7 @@ fn tick_label(t: f64) -> String {
 /// `deltas.svg`: per metric, every non-reference variant's Δ (dot) and 95 % CI (bar) on an
 /// axis through zero; a filled dot and `*` mark an interval that excludes 0.
 pub fn deltas_svg(s: &CompareSummary) -> String {
-    let others: Vec<&crate::report::VariantReport> = s
+    let others: Vec<&VariantReport> = s
         .variants
         .iter()
         .filter(|v| v.variant != s.reference)

@@ -5,12 +5,13 @@
 //! embedders such as the Python package, the main job as a function ([`compare`]) that takes
 //! the same flags and returns what the command writes.
 //!
-//! Layout: `cmd/` has one module per subcommand and nothing else imports them. What commands
-//! share sits beside it: `session` (episodes + scans + navigator package + observations + text
-//! encoder, and the episode loop with journals), `report` (the results folder `compare` and
-//! `merge` write), `journal`, `args` (flag groups), `semantic_cache`, `ctx`, and the pictures: `svg` (escaping,
-//! label widths) and `figures` (the results folder's SVG figures). File reading and
-//! writing is `vln_data::io`, the navigator package `vln_nav::ModelPackage`.
+//! Layout: `cmd/` has one module per subcommand, and only this root (which dispatches to them)
+//! imports them. What commands share sits beside it: `session` (episodes + scans + navigator
+//! package + observations + text encoder, and the episode loop with journals), `report` (the
+//! results folder `compare` and `merge` write), `summary` (its summary.json), `journal`,
+//! `args` (flag groups), `semantic_cache`, `ctx`, and the pictures: `svg` (escaping, label
+//! widths) and `figures` (the results folder's SVG figures). File reading and writing is
+//! `vln_data::io`, the navigator package `vln_nav::ModelPackage`.
 
 mod args;
 mod cmd;
@@ -20,11 +21,11 @@ mod journal;
 mod report;
 mod semantic_cache;
 mod session;
+mod summary;
 mod svg;
 
 use cmd::{
-    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show,
-    train,
+    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show, train,
 };
 
 use clap::{Parser, Subcommand};
@@ -34,7 +35,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 pub use cmd::compare::Compared;
-pub use report::{CompareSummary, VariantReport};
+pub use summary::{CompareSummary, VariantReport};
 
 #[derive(Parser)]
 #[command(

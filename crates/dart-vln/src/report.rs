@@ -3,48 +3,16 @@
 //! `compare` and `merge` both end here, so a merged run is computed exactly as a single one;
 //! `eval` and `export` write the leaderboard format from here.
 
-use dart::{AntiLoopCounters, Variant};
-use serde::Serialize;
+use crate::summary::{CompareSummary, VariantReport};
+use dart::Variant;
 use serde_json::json;
 use std::fmt::Write as _;
 use std::path::Path;
 use vln_data::io::write_atomic;
 use vln_data::Task;
-use vln_metrics::bootstrap::{self, Delta};
+use vln_metrics::bootstrap;
 use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
 use vln_nav::EpisodeResult;
-
-#[derive(Serialize, serde::Deserialize)]
-pub struct VariantReport {
-    pub variant: String,
-    pub summary: serde_json::Value,
-    /// Wall time of the model loop over all episodes, text encoding excluded.
-    pub runtime_s: f64,
-    /// Sum of per-episode model-loop times (independent of threads; survives resumes).
-    pub episode_seconds_sum: f64,
-    /// Episodes taken from the journal of an interrupted run (their wall time is not in runtime_s).
-    pub resumed_episodes: usize,
-    pub anti_loop: AntiLoopCounters,
-    pub deltas: Vec<Delta>,
-    /// Mean ms per decision step, by 0-based step index.
-    pub ms_per_step: Vec<f64>,
-}
-
-#[derive(Serialize, serde::Deserialize)]
-pub struct CompareSummary {
-    pub task: String,
-    pub split: String,
-    pub episodes: usize,
-    pub observations: String,
-    pub model: String,
-    pub text_encoding_s: f64,
-    pub reference: String,
-    /// `K/N` when this folder holds one shard of a run.
-    #[serde(default)]
-    pub shard: Option<String>,
-    pub bootstrap: serde_json::Value,
-    pub variants: Vec<VariantReport>,
-}
 
 /// One variant's finished episodes, in split order.
 pub struct VariantRun {
@@ -365,4 +333,3 @@ pub fn leaderboard_json(results: &[EpisodeResult]) -> serde_json::Value {
             .collect(),
     )
 }
-

@@ -2,9 +2,10 @@
 //! bootstrap intervals of each variant's difference from the baseline.
 
 use crate::args::{DartArgs, ModelArgs};
-use crate::report::{finish, CompareSummary, RunMeta, VariantRun};
-use crate::session::Shard;
 use crate::ctx::Ctx;
+use crate::report::{finish, RunMeta, VariantRun};
+use crate::session::Shard;
+use crate::summary::CompareSummary;
 use anyhow::{bail, Context};
 use dart::Variant;
 use std::path::PathBuf;

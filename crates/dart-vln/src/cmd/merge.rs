@@ -1,8 +1,9 @@
 //! `dart-vln merge`: combine shard result folders of `compare --shard K/N` into the results of
 //! one run — the same scoring, bootstrap and tables code as `compare` (see `compare::finish`).
 
-use crate::report::{finish, CompareSummary, RunMeta, VariantRun};
 use crate::ctx::Ctx;
+use crate::report::{finish, RunMeta, VariantRun};
+use crate::summary::CompareSummary;
 use anyhow::{bail, Context};
 use dart::Variant;
 use std::collections::{HashMap, HashSet};

@@ -1,0 +1,39 @@
+//! `summary.json`: what a results folder says about its run and each variant (scores,
+//! bootstrap deltas, runtimes, anti-loop counters). Written by `report`, read by `merge`,
+//! drawn by `figures`, returned by [`crate::compare`].
+
+use dart::AntiLoopCounters;
+use serde::Serialize;
+use vln_metrics::bootstrap::Delta;
+
+#[derive(Serialize, serde::Deserialize)]
+pub struct VariantReport {
+    pub variant: String,
+    pub summary: serde_json::Value,
+    /// Wall time of the model loop over all episodes, text encoding excluded.
+    pub runtime_s: f64,
+    /// Sum of per-episode model-loop times (independent of threads; survives resumes).
+    pub episode_seconds_sum: f64,
+    /// Episodes taken from the journal of an interrupted run (their wall time is not in runtime_s).
+    pub resumed_episodes: usize,
+    pub anti_loop: AntiLoopCounters,
+    pub deltas: Vec<Delta>,
+    /// Mean ms per decision step, by 0-based step index.
+    pub ms_per_step: Vec<f64>,
+}
+
+#[derive(Serialize, serde::Deserialize)]
+pub struct CompareSummary {
+    pub task: String,
+    pub split: String,
+    pub episodes: usize,
+    pub observations: String,
+    pub model: String,
+    pub text_encoding_s: f64,
+    pub reference: String,
+    /// `K/N` when this folder holds one shard of a run.
+    #[serde(default)]
+    pub shard: Option<String>,
+    pub bootstrap: serde_json::Value,
+    pub variants: Vec<VariantReport>,
+}
