@@ -108,7 +108,11 @@ pub fn render_svg(path: &std::path::Path) -> (resvg::usvg::Tree, resvg::tiny_ski
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let size = tree.size().to_int_size();
     let mut px = resvg::tiny_skia::Pixmap::new(size.width(), size.height()).unwrap();
-    resvg::render(&tree, resvg::tiny_skia::Transform::default(), &mut px.as_mut());
+    resvg::render(
+        &tree,
+        resvg::tiny_skia::Transform::default(),
+        &mut px.as_mut(),
+    );
     (tree, px)
 }
 
@@ -172,7 +176,11 @@ fn compare_draws_the_deltas_and_the_time_per_step() {
     assert_eq!(svg.matches("class=\"zero\"").count(), 6);
     assert_eq!(svg.matches("class=\"ci\"").count(), 2 * 6);
     for v in ["decay-only", "decay+anti-loop"] {
-        assert_eq!(svg.matches(&format!("data-variant=\"{v}\"")).count(), 6, "{v}");
+        assert_eq!(
+            svg.matches(&format!("data-variant=\"{v}\"")).count(),
+            6,
+            "{v}"
+        );
         let sr = summary["variants"]
             .as_array()
             .unwrap()
@@ -193,8 +201,15 @@ fn compare_draws_the_deltas_and_the_time_per_step() {
     let (tree, px) = render_svg(&out.join("deltas.svg"));
     let (w, h) = (tree.size().width(), tree.size().height());
     assert!(texts_inside(tree.root(), w, h, "deltas.svg") > 30);
-    let dark = px.pixels().iter().filter(|p| p.red() < 100 && p.alpha() > 200).count();
-    assert!(dark > 500, "only {dark} dark pixels: text and zero lines not drawn");
+    let dark = px
+        .pixels()
+        .iter()
+        .filter(|p| p.red() < 100 && p.alpha() > 200)
+        .count();
+    assert!(
+        dark > 500,
+        "only {dark} dark pixels: text and zero lines not drawn"
+    );
 
     // Time per step: one line per variant, a legend naming each, axes labelled.
     let svg = std::fs::read_to_string(out.join("ms_per_step.svg")).unwrap();
@@ -211,5 +226,8 @@ fn compare_draws_the_deltas_and_the_time_per_step() {
         .iter()
         .filter(|p| p.blue() > 150 && p.red() < 60 && p.alpha() > 200)
         .count();
-    assert!(blue > 100, "the first variant's line is not visible ({blue} px)");
+    assert!(
+        blue > 100,
+        "the first variant's line is not visible ({blue} px)"
+    );
 }

@@ -1,8 +1,8 @@
 //! Flag groups that several commands share: the DART controls (every hyper-parameter and
 //! switch) and the navigator (model folder, observation setting, text encoder).
 
-use crate::session::{Session, SessionSpec, Shard};
 use crate::ctx::Ctx;
+use crate::session::{Session, SessionSpec, Shard};
 use dart::{DartConfig, Variant};
 use std::path::PathBuf;
 use vln_data::Task;

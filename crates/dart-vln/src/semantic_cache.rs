@@ -41,13 +41,8 @@ pub fn build(
 }
 
 /// Opens the semantic cache at `path` (default location if `None`), building it on first use.
-pub fn open(
-    ctx: &Ctx,
-    path: Option<&Path>,
-) -> anyhow::Result<vln_semantic::SemanticFeatures> {
-    let path = path
-        .map(Path::to_path_buf)
-        .unwrap_or_else(default_path);
+pub fn open(ctx: &Ctx, path: Option<&Path>) -> anyhow::Result<vln_semantic::SemanticFeatures> {
+    let path = path.map(Path::to_path_buf).unwrap_or_else(default_path);
     if !path.exists() {
         build(ctx, &path, None, None)?;
     }

@@ -857,11 +857,17 @@ fn a_state_from_counts_acts_like_the_stepped_one() {
     assert_eq!(given.prev(), stepped.prev());
     let al = AntiLoop::from_config(&DartConfig::for_variant(Variant::DecayAntiLoop));
     let probs = [0.20, 0.0, 0.0, 0.0, 0.35, 0.45];
-    let a = al.apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &stepped, 2).unwrap();
-    let b = al.apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &given, 2).unwrap();
+    let a = al
+        .apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &stepped, 2)
+        .unwrap();
+    let b = al
+        .apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &given, 2)
+        .unwrap();
     assert_eq!(a, b);
     // Two visits of B make the revisit penalty fire on both candidates routed through it.
     let twice = AntiLoopState::from_counts(Some("B"), [("B", 2)]);
-    let c = al.apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &twice, 2).unwrap();
+    let c = al
+        .apply(&probs, &SELECTABLE, &CANDS, &g, &"C", &twice, 2)
+        .unwrap();
     assert_eq!((c.backtrack_hits, c.revisit_hits), (1, 1));
 }

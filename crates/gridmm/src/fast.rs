@@ -50,10 +50,7 @@ pub fn with_composed<R>(f: impl FnOnce() -> R) -> R {
 /// True when `t` can take the fast path: f32 on the CPU, not on the autograd tape, and not
 /// inside [`with_composed`].
 fn eligible(t: &Tensor) -> bool {
-    !t.track_op()
-        && t.dtype() == DType::F32
-        && matches!(t.device(), Device::Cpu)
-        && !composed()
+    !t.track_op() && t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu) && !composed()
 }
 
 /// Runs `f` on the f32 storage of `t` (whole buffer) and its layout.

@@ -7,8 +7,8 @@
 //! thread count.
 
 use crate::EpisodeScore;
-use vln_data::Task;
 use serde::Serialize;
+use vln_data::Task;
 use vln_rng::Rng;
 
 /// A statistic of a set of episodes, evaluated on a resample (`idx` into the rows).

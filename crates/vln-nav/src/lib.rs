@@ -117,7 +117,6 @@ pub struct EncodedText {
     pub ctx: TextContext,
 }
 
-
 /// What a [`Policy`] sees at one decision step.
 pub struct StepView<'s> {
     /// 0-based decision step.

@@ -71,7 +71,8 @@ impl ModelPackage {
     /// Loads the model from `dir/model.safetensors` with this config.
     pub fn load_model(&self, dir: &Path, device: &Device) -> Result<GridMM, PackageError> {
         let path = Self::weights_path(dir);
-        GridMM::load(&self.model, &path, device).map_err(|source| PackageError::Weights { path, source })
+        GridMM::load(&self.model, &path, device)
+            .map_err(|source| PackageError::Weights { path, source })
     }
 
     /// The loop settings of this package with the given DART controls.
@@ -100,7 +101,10 @@ mod tests {
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
-        assert_eq!(serde_json::to_value(&back).unwrap(), serde_json::to_value(&p).unwrap());
+        assert_eq!(
+            serde_json::to_value(&back).unwrap(),
+            serde_json::to_value(&p).unwrap()
+        );
         // A package written before the dead `dynamic_memory_*` fields were dropped.
         let mut old = serde_json::to_value(&p).unwrap();
         old["model"]["dynamic_memory_enabled"] = false.into();
@@ -108,19 +112,31 @@ mod tests {
         old["model"]["dynamic_memory_decay_lambda"] = 0.12.into();
         std::fs::write(dir.join(CONFIG_FILE), serde_json::to_vec(&old).unwrap()).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
-        assert_eq!(serde_json::to_value(&back).unwrap(), serde_json::to_value(&p).unwrap());
+        assert_eq!(
+            serde_json::to_value(&back).unwrap(),
+            serde_json::to_value(&p).unwrap()
+        );
         // Defaults of a minimal config.
         std::fs::write(
             dir.join(CONFIG_FILE),
-            serde_json::to_vec(&serde_json::json!({"model": serde_json::to_value(&p.model).unwrap()})).unwrap(),
+            serde_json::to_vec(
+                &serde_json::json!({"model": serde_json::to_value(&p.model).unwrap()}),
+            )
+            .unwrap(),
         )
         .unwrap();
         let min = ModelPackage::open(&dir).unwrap();
-        assert_eq!((min.max_action_len, min.max_instr_len, min.features), (15, 200, None));
+        assert_eq!(
+            (min.max_action_len, min.max_instr_len, min.features),
+            (15, 200, None)
+        );
         // Malformed config names the file.
         std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();
         let e = ModelPackage::open(&dir).unwrap_err().to_string();
-        assert!(e.contains("config.json") && e.contains("malformed JSON"), "{e}");
+        assert!(
+            e.contains("config.json") && e.contains("malformed JSON"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -783,7 +783,10 @@ fn malformed_viewpoint_info_gives_line_and_column() {
     let err = UpstreamFeatures::open(dir.path(), UpstreamOptions::default()).unwrap_err();
     match &err {
         ObserveError::Scan(ScanError::File(vln_data::io::FileError::Json {
-            path, line, column, ..
+            path,
+            line,
+            column,
+            ..
         })) => {
             assert!(path.ends_with("viewpoint_info.json"));
             assert_eq!(*line, 3, "{err}");

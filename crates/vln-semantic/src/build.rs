@@ -40,7 +40,6 @@
 //! is rejected.
 
 use crate::arrays::CacheArrays;
-use vln_text::{MiniLm, MINILM_DIM};
 use crate::{SemanticError, CACHE_FILE, CACHE_VERSION, SETTING};
 use nalgebra::Point3;
 use safetensors::tensor::{Dtype, TensorView};
@@ -52,6 +51,7 @@ use vln_scans::geometry::{closest_view, heading_elevation, view_elevation, view_
 use vln_scans::{Scan, ScanSet};
 use vln_tasks::objects::ObjectView;
 use vln_tasks::ObjectAnnotations;
+use vln_text::{MiniLm, MINILM_DIM};
 
 /// Metadata key of the JSON index inside the safetensors header.
 pub const INDEX_KEY: &str = "dart_vln.semantic";
@@ -350,7 +350,8 @@ pub fn build_cache(
         "REVERIE object positions (objpos.json)",
     )?;
     let ann = ObjectAnnotations::load(&bbox_path)?;
-    let objpos: BTreeMap<String, BTreeMap<String, [f64; 3]>> = vln_data::io::read_json(&objpos_path).map_err(vln_tasks::TaskError::from)?;
+    let objpos: BTreeMap<String, BTreeMap<String, [f64; 3]>> =
+        vln_data::io::read_json(&objpos_path).map_err(vln_tasks::TaskError::from)?;
     let set = ScanSet::new(data.connectivity_dir());
     let mut scans = match &opts.scans {
         Some(s) => s.clone(),

@@ -67,8 +67,8 @@ pub mod source;
 use std::path::{Path, PathBuf};
 
 pub use build::{build_cache, BuildOptions, CacheReport};
-use vln_text::MINILM_DIM;
 pub use source::SemanticFeatures;
+use vln_text::MINILM_DIM;
 
 /// Distance scale of the view pooling weights `exp(−d/σ)`, metres.
 pub const SIGMA_M: f32 = 3.0;

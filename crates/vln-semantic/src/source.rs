@@ -5,13 +5,13 @@
 
 use crate::arrays::{bad, CacheArrays, Reader};
 use crate::build::{CacheIndex, CacheStats, INDEX_KEY};
-use vln_text::MINILM_DIM;
 use crate::{SemanticError, CACHE_VERSION, GRID_DIM, OBJ_DIM, SETTING, SIGMA_M, VIEW_DIM};
 use safetensors::SafeTensors;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use vln_observe::{Objects, Observation, ObservationSource, ObserveError, Patches};
 use vln_scans::{ScanError, NUM_VIEWS};
+use vln_text::MINILM_DIM;
 
 /// Semantic-perception observations read from a feature cache.
 pub struct SemanticFeatures {

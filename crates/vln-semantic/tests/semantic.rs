@@ -5,9 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 use vln_data::DataDir;
 use vln_observe::ObservationSource;
-use vln_semantic::{
-    build_cache, BuildOptions, SemanticFeatures, GRID_DIM, OBJ_DIM, VIEW_DIM,
-};
+use vln_semantic::{build_cache, BuildOptions, SemanticFeatures, GRID_DIM, OBJ_DIM, VIEW_DIM};
 
 const SCAN: &str = "17DRP5sb8fy";
 

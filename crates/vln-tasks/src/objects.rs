@@ -1,10 +1,10 @@
 //! REVERIE object annotations (`BBoxes.json`): which objects each viewpoint sees, and where.
 
 use crate::TaskError;
-use vln_data::io::read_json;
 use serde::Deserialize;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use vln_data::io::read_json;
 
 /// One annotated object as seen from one viewpoint.
 #[derive(Debug, Clone, Deserialize, PartialEq)]

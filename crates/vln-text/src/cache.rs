@@ -1,12 +1,12 @@
 //! [`MiniLmText`]: frozen MiniLM-L6 `last_hidden_state` features of instructions, computed once
 //! per (instruction, max_len) and cached in memory as f16 (optionally on disk).
 
+use crate::{MiniLm, TextError, TextFeatures};
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::Path;
 use std::sync::RwLock;
-use crate::{MiniLm, TextError, TextFeatures};
 
 /// A [`TextFeatures`] over the frozen MiniLM encoder with an in-memory cache keyed by
 /// instruction text and token limit. Ids are `[CLS] … [SEP]` cut to `max_len` (upstream's

@@ -92,4 +92,3 @@ fn missing_encoder_files_are_named() {
         .to_string();
     assert!(err.contains("/nonexistent/minilm/config.json"), "{err}");
 }
-

@@ -50,7 +50,10 @@ impl Trainer {
 pub(crate) fn keep_epoch(dir: &Path, epoch: usize) -> Result<()> {
     let kept = dir.join(format!("epoch-{epoch:02}"));
     std::fs::create_dir_all(&kept).map_err(|e| io_err(&kept, e))?;
-    for f in [vln_nav::package::CONFIG_FILE, vln_nav::package::WEIGHTS_FILE] {
+    for f in [
+        vln_nav::package::CONFIG_FILE,
+        vln_nav::package::WEIGHTS_FILE,
+    ] {
         let (from, to) = (dir.join(f), kept.join(f));
         std::fs::copy(&from, &to)
             .map_err(|e| io_err(&to, format!("copying {}: {e}", from.display())))?;

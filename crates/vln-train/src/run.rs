@@ -6,19 +6,18 @@ use crate::package::keep_epoch;
 use crate::progress::{batch_line, epoch_bar};
 use crate::stream::Stream;
 use crate::{
-    fixed_subset, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog, Hyper,
-    Result, TrainCtx, TrainError, TrainOptions, TrainReport, TrainState,
-    Trainer, ValScores,
+    fixed_subset, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog, Hyper, Result,
+    TrainCtx, TrainError, TrainOptions, TrainReport, TrainState, Trainer, ValScores,
 };
 use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
 use std::time::Instant;
 use vln_data::{DataDir, Task};
 use vln_nav::{ModelPackage, NavConfig};
-use vln_text::MiniLmText;
 use vln_scans::ScanSet;
 use vln_semantic::SemanticFeatures;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+use vln_text::MiniLmText;
 
 /// Where progress lines go.
 type Log<'l> = &'l mut (dyn FnMut(&str) + Send);
@@ -165,20 +164,18 @@ fn prepare_text(opts: &TrainOptions, inputs: &Inputs, log: Log<'_>) -> Result<f6
             .collect()
     };
     if let Some(p) = &opts.text_cache {
-        let n = text
-            .load_disk(p, &all_texts, max_len)?;
+        let n = text.load_disk(p, &all_texts, max_len)?;
         log(&format!(
             "text cache {}: {n} instructions loaded",
             p.display()
         ));
     }
     let total = texts.len();
-    let computed = text
-        .precompute(&texts, max_len, &|k| {
-            if k % 2000 == 0 {
-                tracing::info!("MiniLM: {k} instructions encoded");
-            }
-        })?;
+    let computed = text.precompute(&texts, max_len, &|k| {
+        if k % 2000 == 0 {
+            tracing::info!("MiniLM: {k} instructions encoded");
+        }
+    })?;
     if computed > 0 {
         if let Some(p) = &opts.text_cache {
             text.save_disk(p, max_len)?;
@@ -333,9 +330,7 @@ impl Run<'_> {
             keep_epoch(&opts.out_dir, self.state.epoch)?;
         }
         if let (Some(p), false) = (&opts.text_cache, opts.precompute_text) {
-            inputs
-                .text
-                .save_disk(p, inputs.max_len)?;
+            inputs.text.save_disk(p, inputs.max_len)?;
         }
         Ok(())
     }

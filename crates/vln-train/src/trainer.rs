@@ -9,11 +9,11 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::time::Instant;
 use vln_nav::{NavConfig, Navigator};
-use vln_text::TextFeatures;
 use vln_observe::ObservationSource;
 use vln_rng::Rng;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+use vln_text::TextFeatures;
 
 /// What the training rollouts need besides the model.
 pub struct TrainCtx<'a> {

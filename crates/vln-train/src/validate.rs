@@ -8,10 +8,10 @@ use serde::Serialize;
 use std::time::Instant;
 use vln_data::Task;
 use vln_nav::{NavConfig, NavError, Navigator};
-use vln_text::TextFeatures;
 use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
+use vln_text::TextFeatures;
 
 /// Validation scores of one epoch (val_unseen subset, baseline variant, argmax).
 #[derive(Debug, Clone, Serialize)]

@@ -5,13 +5,13 @@ use candle_core::{Device, Tensor};
 use gridmm::GridMMConfig;
 use std::sync::Arc;
 use vln_data::{DataDir, Task};
+use vln_nav::ModelPackage;
 use vln_nav::NavConfig;
-use vln_text::{TextError, TextFeatures};
 use vln_observe::synthetic::SyntheticObservations;
 use vln_rng::Rng;
 use vln_scans::ScanSet;
 use vln_tasks::Episode;
-use vln_nav::ModelPackage;
+use vln_text::{TextError, TextFeatures};
 use vln_train::{expert, zero_id_tokenizer, Hyper, TrainCtx, TrainState, Trainer};
 
 const TF: usize = 16;

@@ -17,8 +17,8 @@
 use anyhow::{bail, Context};
 use sha2::{Digest, Sha256};
 use std::io::Read;
-use vln_data::io::sha256_file;
 use std::path::{Path, PathBuf};
+use vln_data::io::sha256_file;
 
 /// The manifest shipped with dart-vln (checksums only; the data itself is never committed).
 pub const MANIFEST: &str = include_str!("../../../../data/SHA256SUMS");

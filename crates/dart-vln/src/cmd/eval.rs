@@ -1,9 +1,9 @@
 //! `dart-vln eval`: run one DART variant of a navigator over a split and write its trajectories.
 
 use crate::args::{DartArgs, ModelArgs};
+use crate::ctx::Ctx;
 use crate::report::leaderboard_json;
 use crate::session::Shard;
-use crate::ctx::Ctx;
 use dart::Variant;
 use std::path::PathBuf;
 use vln_data::Task;

@@ -4,9 +4,9 @@
 //! Headings are those the simulator would face on arrival at each viewpoint.
 
 use crate::report::leaderboard_json;
-use vln_data::io::write_atomic;
 use anyhow::{bail, Context};
 use std::path::PathBuf;
+use vln_data::io::write_atomic;
 
 #[derive(clap::Args)]
 pub struct ExportArgs {

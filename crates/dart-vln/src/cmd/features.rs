@@ -1,7 +1,7 @@
 //! `dart-vln features build`: the semantic-perception feature cache (derived, never committed).
 
-use crate::semantic_cache;
 use crate::ctx::Ctx;
+use crate::semantic_cache;
 use std::path::PathBuf;
 
 #[derive(clap::Subcommand)]

@@ -38,7 +38,7 @@ pub fn run(a: ParityArgs) -> anyhow::Result<()> {
             log_prior: &dart::log_prior,
         },
     )
-        .with_context(|| format!("parity check on {}", a.fixture.display()))?;
+    .with_context(|| format!("parity check on {}", a.fixture.display()))?;
     print!("{}", report.table());
     if !report.passed() {
         bail!(

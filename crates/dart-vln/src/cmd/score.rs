@@ -86,4 +86,3 @@ pub fn write_per_episode(
     };
     Ok(vln_data::io::write_atomic(path, text.as_bytes())?)
 }
-

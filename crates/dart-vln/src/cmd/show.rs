@@ -6,13 +6,13 @@
 //! always shows what a run actually did.
 
 use crate::args::{DartArgs, ModelArgs};
-use vln_data::io::write_atomic;
 use crate::ctx::Ctx;
 use crate::svg::{esc, text_width, FONT};
 use anyhow::{bail, Context};
 use dart::Variant;
 use std::fmt::Write as _;
 use std::path::PathBuf;
+use vln_data::io::write_atomic;
 use vln_data::Task;
 use vln_scans::Scan;
 
@@ -168,7 +168,11 @@ pub fn render(
             .iter()
             .map(|&g| scan.distance(*path.last().unwrap_or(&start), g))
             .fold(f64::INFINITY, f64::min);
-        labels.push(format!("{v} ({:.1} m, NE {:.1} m)", path_len(scan, path), ne));
+        labels.push(format!(
+            "{v} ({:.1} m, NE {:.1} m)",
+            path_len(scan, path),
+            ne
+        ));
     }
     labels.extend([
         "start".to_string(),

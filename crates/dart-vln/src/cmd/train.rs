@@ -1,7 +1,7 @@
 //! `dart-vln train`: imitation learning of the project's small GridMM on semantic observations.
 
-use crate::semantic_cache;
 use crate::ctx::Ctx;
+use crate::semantic_cache;
 use std::path::PathBuf;
 use vln_data::Task;
 

@@ -2,8 +2,8 @@
 //! candle once: model shapes and invariants, the upstream parity fixture, malformed
 //! checkpoints, the bench harness.
 
-mod common;
 mod bad_checkpoints;
 mod bench;
+mod common;
 mod model;
 mod parity;

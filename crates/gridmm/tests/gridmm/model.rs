@@ -140,10 +140,12 @@ fn forward_pass_is_differentiable() {
             ),
             cell_ids: vec![0, 0, 0, 5, 5, -1, 7, 7, 7, 7, 190, 3],
             log_priors: Some(
-                [0.9f32, 0.5, 0.35, 1.0, 0.6, 0.7, 0.4, 0.8, 0.9, 0.36, 0.5, 0.5]
-                    .iter()
-                    .map(|w| w.ln())
-                    .collect(),
+                [
+                    0.9f32, 0.5, 0.35, 1.0, 0.6, 0.7, 0.4, 0.8, 0.9, 0.36, 0.5, 0.5,
+                ]
+                .iter()
+                .map(|w| w.ln())
+                .collect(),
             ),
         }],
         gridmap_pos_fts: Tensor::randn(0f32, 1.0, (b, cfg.grid_cells, 5), &dev).unwrap(),
