@@ -3,7 +3,7 @@
 //! `compare` and `merge` both end here, so a merged run is computed exactly as a single one;
 //! `eval` and `export` write the leaderboard format from here.
 
-use crate::summary::{CompareSummary, VariantReport};
+use crate::summary::{CompareSummary, VariantReport, SUMMARY_FILE};
 use dart::Variant;
 use serde_json::json;
 use std::fmt::Write as _;
@@ -147,7 +147,7 @@ pub fn finish(
     let summaries: Vec<&Summary> = scored.iter().map(|e| &e.summary).collect();
     let tables = tables_md(&summary, &summaries);
     write_atomic(
-        &out_dir.join("summary.json"),
+        &out_dir.join(SUMMARY_FILE),
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )?;
     write_atomic(&out_dir.join("tables.md"), tables.as_bytes())?;

@@ -2,9 +2,14 @@
 //! bootstrap deltas, runtimes, anti-loop counters). Written by `report`, read by `merge`,
 //! drawn by `figures`, returned by [`crate::compare`].
 
+use anyhow::Context;
 use dart::AntiLoopCounters;
 use serde::Serialize;
+use std::path::Path;
 use vln_metrics::bootstrap::Delta;
+
+/// The file's name inside a results folder.
+pub const SUMMARY_FILE: &str = "summary.json";
 
 #[derive(Serialize, serde::Deserialize)]
 pub struct VariantReport {
@@ -36,4 +41,12 @@ pub struct CompareSummary {
     pub shard: Option<String>,
     pub bootstrap: serde_json::Value,
     pub variants: Vec<VariantReport>,
+}
+
+impl CompareSummary {
+    /// Reads `dir/summary.json` of a finished `compare` or `merge` folder.
+    pub fn read(dir: &Path) -> anyhow::Result<Self> {
+        vln_data::io::read_json(&dir.join(SUMMARY_FILE))
+            .with_context(|| format!("is {} a finished compare folder?", dir.display()))
+    }
 }

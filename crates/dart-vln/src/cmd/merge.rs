@@ -7,7 +7,7 @@ use crate::summary::CompareSummary;
 use anyhow::{bail, Context};
 use dart::Variant;
 use std::collections::{HashMap, HashSet};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use vln_data::Task;
 use vln_scans::ScanSet;
 
@@ -19,18 +19,6 @@ pub struct MergeArgs {
     /// Shard result folders (each written by `compare --shard K/N`).
     #[arg(required = true)]
     pub shards: Vec<PathBuf>,
-}
-
-fn read_summary(dir: &Path) -> anyhow::Result<CompareSummary> {
-    let p = dir.join("summary.json");
-    let text = std::fs::read_to_string(&p).with_context(|| {
-        format!(
-            "cannot read {} (is {} a finished compare folder?)",
-            p.display(),
-            dir.display()
-        )
-    })?;
-    serde_json::from_str(&text).with_context(|| format!("{}: malformed summary", p.display()))
 }
 
 /// The run id that every shard's journal of `variant` carries: shards of one run were made by
@@ -59,7 +47,7 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
     let sums: Vec<CompareSummary> = a
         .shards
         .iter()
-        .map(|d| read_summary(d))
+        .map(|d| CompareSummary::read(d))
         .collect::<anyhow::Result<_>>()?;
     let first = &sums[0];
     let variants: Vec<String> = first.variants.iter().map(|v| v.variant.clone()).collect();
