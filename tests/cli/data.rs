@@ -9,10 +9,18 @@ fn verify_names_missing_and_altered_files() {
         .root()
         .to_path_buf();
     let (ok, out, err) = dart_vln(&["data", "verify", data.to_str().unwrap()]);
-    assert!(ok && out.contains("all 192 files match"), "{out}\n{err}");
+    assert!(ok && out.contains("all 283 files match"), "{out}\n{err}");
     // A mirror of symlinks with one file gone and one changed.
     let d = tmp("verify");
-    for sub in ["R2R", "REVERIE", "connectivity", "objects", "trajectories"] {
+    for sub in [
+        "R2R",
+        "REVERIE",
+        "connectivity",
+        "objects",
+        "trajectories",
+        "captions",
+        "rooms",
+    ] {
         std::fs::create_dir_all(d.join(sub)).unwrap();
         for e in std::fs::read_dir(data.join(sub)).unwrap() {
             let e = e.unwrap();
@@ -32,7 +40,7 @@ fn verify_names_missing_and_altered_files() {
             && err.contains("altered: REVERIE/objpos.json"),
         "{err}"
     );
-    assert!(err.contains("1 missing and 1 altered of 192"), "{err}");
+    assert!(err.contains("1 missing and 1 altered of 283"), "{err}");
     let bad = d.join("bad.sums");
     std::fs::write(&bad, "nothex  a.json\n").unwrap();
     let (ok, _, err) = dart_vln(&[

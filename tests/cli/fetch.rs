@@ -405,6 +405,14 @@ fn every_manifest_file_has_a_source_rule() {
     assert!(out.contains("raw.githubusercontent.com/peteanderson80/Matterport3DSimulator/589d091b111333f9e9f9d6cfd021b2eb68435925/connectivity/scans.txt"), "{out}");
     assert!(out.contains("REVERIE/BBoxes.json\tmerged per viewpoint from https://raw.githubusercontent.com/YuankaiQi/REVERIE/0fe0955705c4c998729c33f59b1a4e965ab86e27/tasks/REVERIE/data/BBox/<scan>_<vp>.json"), "{out}");
     assert!(out.contains("REVERIE/REVERIE_train.json\tfrom the archive https://raw.githubusercontent.com/YuankaiQi/REVERIE/74793fbebaa685654e7cdfea97d578d54f89a0e9/data.zip"), "{out}");
+    // The image-derived text: per-view captions and room labels at their pinned commits.
+    assert!(out.contains("captions/17DRP5sb8fy.json\thttps://raw.githubusercontent.com/pbw-Berwin/LangNav/f2536e620a05cfba33083b16bc6140eed7213731/img_features/r2r_blip_DETR_vis2text/17DRP5sb8fy.json"), "{out}");
+    assert!(out.contains("rooms/vp2room_label.json\thttps://raw.githubusercontent.com/zehao-wang/LAD/0c421c6c1cbd25a25db35c65f6fb6d6c7e7109d1/dataset/REVERIE/annotations/vp2room_label.json"), "{out}");
+    assert_eq!(
+        out.lines().filter(|l| l.starts_with("captions/")).count(),
+        90,
+        "{out}"
+    );
     assert!(!out.contains("mirror only"), "{out}");
     assert_eq!(
         out.lines().filter(|l| l.contains("\tno rule")).count(),

@@ -133,3 +133,12 @@ impl ModelArgs {
         )
     }
 }
+
+/// A derived-perception setting (what `features build` and `train` build or train on).
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Setting {
+    /// REVERIE line-of-sight objects, geometry, MiniLM names.
+    Semantic,
+    /// Per-view captions, detections and room labels, on top of the semantic setting.
+    Captions,
+}

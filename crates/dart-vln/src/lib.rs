@@ -9,17 +9,17 @@
 //! imports them. What commands share sits beside it: `session` (episodes + scans + navigator
 //! package + observations + text encoder, and the episode loop with journals), `report` (the
 //! results folder `compare` and `merge` write), `summary` (its summary.json), `journal`,
-//! `args` (flag groups), `semantic_cache`, `ctx`, and the pictures: `svg` (escaping, label
+//! `args` (flag groups), `feature_cache`, `ctx`, and the pictures: `svg` (escaping, label
 //! widths) and `figures` (the results folder's SVG figures). File reading and writing is
 //! `vln_data::io`, the navigator package `vln_nav::ModelPackage`.
 
 mod args;
 mod cmd;
 mod ctx;
+mod feature_cache;
 mod figures;
 mod journal;
 mod report;
-mod semantic_cache;
 mod session;
 mod summary;
 mod svg;

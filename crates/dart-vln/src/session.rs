@@ -63,9 +63,13 @@ pub fn observations(
         }
         "semantic" => {
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            Ok(Box::new(crate::semantic_cache::open(ctx, path.as_deref())?))
+            Ok(Box::new(crate::feature_cache::open(ctx, path.as_deref())?))
         }
-        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], synthetic[:SEED] or upstream:DIR"),
+        "captions" => {
+            let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
+            Ok(Box::new(crate::feature_cache::open_captions(ctx, None, path.as_deref())?))
+        }
+        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], synthetic[:SEED] or upstream:DIR"),
     }
 }
 

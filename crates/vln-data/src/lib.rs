@@ -170,6 +170,16 @@ impl DataDir {
         self.root.join("objects").join(format!("{scan}.json"))
     }
 
+    /// Per-view BLIP captions and DETR detections of one scan (`captions/<scan>.json`).
+    pub fn captions_file(&self, scan: &str) -> PathBuf {
+        self.root.join("captions").join(format!("{scan}.json"))
+    }
+
+    /// Matterport3D region label of every viewpoint (`rooms/vp2room_label.json`).
+    pub fn rooms_file(&self) -> PathBuf {
+        self.root.join("rooms").join("vp2room_label.json")
+    }
+
     /// Returns `path` if it exists, else an error that names what was looked for.
     pub fn require(&self, path: PathBuf, what: &str) -> Result<PathBuf, DataError> {
         if path.exists() {

@@ -1,11 +1,17 @@
-//! # vln-semantic — observations without images ("semantic perception")
+//! # vln-semantic — observations without image features: the `semantic` and `captions` settings
 //!
 //! No image features exist for this project, so the agent perceives *what is where*: REVERIE's
 //! annotated objects placed at their world positions, the connectivity graph's geometry, and
 //! object names embedded by the frozen MiniLM-L6 text encoder ([`vln_text::MiniLm`]). This crate
 //!
 //! * [`build`] — [`build_cache`]: one deterministic safetensors file for all scans;
-//! * [`source`] — [`SemanticFeatures`], the [`vln_observe::ObservationSource`] over that file.
+//! * [`source`] — [`SemanticFeatures`], the [`vln_observe::ObservationSource`] over that file;
+//! * [`captions`] — the readers of the image-derived text files (per-view BLIP captions and
+//!   DETR detections, `captions/<scan>.json`; room labels, `rooms/vp2room_label.json`);
+//! * [`caption_cache`] — [`build_caption_cache`]: their records and one MiniLM embedding per
+//!   distinct sentence (207,750 in all), reused by a rebuild;
+//! * [`CaptionFeatures`] — the `captions` setting: the semantic setting plus what the images
+//!   say about every view (layout below).
 //!
 //! ## What is perceived at viewpoint `v`
 //!
@@ -52,6 +58,36 @@
 //! direction signal against the REVERIE objects of the same name under any tested convention
 //! (see [`build`] and [`BuildOptions::detections`]).
 //!
+//! ## The `captions` setting
+//!
+//! Everything of the semantic setting, plus per view the BLIP caption and the DETR detections
+//! (class, crop caption, box), per viewpoint its Matterport3D room label, and per navigable
+//! candidate the room it leads into. Room labels and REVERIE objects are scene annotations,
+//! not image features.
+//!
+//! **Views** `36 × CAPTION_VIEW_DIM` ([`CAPTION_VIEW_DIM`] = 1,685):
+//!
+//! | cols | meaning |
+//! |---|---|
+//! | `0..776` | the semantic view feature above |
+//! | `776..1160` | `e(caption)` of the view |
+//! | `1160..1544` | confidence-weighted mean of `e(crop caption)` over the view's detections (0 if none) |
+//! | `1544..1624` | COCO class bag: the best confidence of each of the 80 classes in the view |
+//! | `1624..1654` | room label of this viewpoint, one-hot (0s if unlabelled) |
+//! | `1654..1684` | room label of the nearest navigable neighbour in the view, one-hot (0s if none) |
+//! | 1684 | `ln(1 + n)`, n detections in the view |
+//!
+//! **Grid slots** ([`CAPTION_GRID_DIM`] = 390: the 386 columns of a semantic slot, a kind
+//! one-hot — REVERIE object, detection, view caption — and a confidence): the semantic setting's
+//! object slots; the [`DETECTION_SLOTS`] (48) most confident detections, `e(crop caption)`,
+//! placed in the world from the box (direction of its centre, distance from its bottom edge on
+//! the floor, see [`caption_cache`]); and one slot per horizontal view (row 1) for its
+//! caption, along the view's heading at the confidence-weighted mean distance of its detections
+//! (2.5 m without any). So a place seen from several viewpoints is held by several slots that
+//! differ, which gives read-side decay something to choose between.
+//!
+//! **Objects**: those of the semantic setting (REVERIE).
+//!
 //! ## Full build (90 scans, 10,567 viewpoints; 2 CPU cores)
 //!
 //! ~20 s (of which ~19 s embed the 1,322 distinct names), 13.8 MB, byte-identical across
@@ -62,11 +98,16 @@
 
 mod arrays;
 pub mod build;
+pub mod caption_cache;
+mod caption_source;
+pub mod captions;
 pub mod source;
 
 use std::path::{Path, PathBuf};
 
 pub use build::{build_cache, BuildOptions, CacheReport};
+pub use caption_cache::{build_caption_cache, CaptionReport, CaptionStats, CAPTION_CACHE_FILE};
+pub use caption_source::CaptionFeatures;
 pub use source::SemanticFeatures;
 use vln_text::MINILM_DIM;
 
@@ -78,6 +119,19 @@ pub const VIEW_DIM: usize = 2 * MINILM_DIM + 8;
 pub const GRID_DIM: usize = MINILM_DIM + 2;
 /// Width of a REVERIE object-candidate feature.
 pub const OBJ_DIM: usize = MINILM_DIM + 2;
+/// Width of a view feature in the caption setting: the semantic view feature, then the
+/// caption, the detections, the class bag, the two room one-hots and the detection count.
+pub const CAPTION_VIEW_DIM: usize =
+    VIEW_DIM + 2 * MINILM_DIM + captions::COCO_CLASSES.len() + 2 * captions::NUM_ROOMS + 1;
+/// Width of a grid slot in the caption setting: the semantic slot, a kind one-hot (REVERIE
+/// object, detection, view caption) and a confidence.
+pub const CAPTION_GRID_DIM: usize = GRID_DIM + 4;
+/// Most detections per viewpoint that become grid slots (the most confident).
+pub const DETECTION_SLOTS: usize = 48;
+/// Caption cache format version, checked on open.
+pub const CAPTION_CACHE_VERSION: u32 = 1;
+/// The caption observation setting, printed in every output.
+pub const CAPTION_SETTING: &str = "caption perception (per-view BLIP captions and DETR detections with crop captions, Matterport3D room labels, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). Room labels and REVERIE objects are scene annotations, not image features";
 /// Cache file name used by [`build_cache`] when given a directory.
 pub const CACHE_FILE: &str = "semantic-features.safetensors";
 /// Cache format version, checked on open.

@@ -215,4 +215,64 @@ impl MiniLm {
         }
         Ok(out)
     }
+
+    /// Sentence embeddings of many texts, computed in batches of equal token length (so no
+    /// padding enters any row) and returned in input order. `progress(done)` is called after
+    /// every batch. Equal to [`Self::sentence_embeddings`] up to GEMM summation order (tested
+    /// ≤ 1e-5); deterministic for a given input list. This is what makes embedding the
+    /// ~200 k caption sentences a matter of minutes rather than an hour.
+    pub fn sentence_embeddings_batched(
+        &self,
+        texts: &[&str],
+        max_batch: usize,
+        progress: &mut dyn FnMut(usize),
+    ) -> Result<Vec<Vec<f32>>, TextError> {
+        let mut ids = Vec::with_capacity(texts.len());
+        for t in texts {
+            let mut v = self.tokenize(t)?;
+            if v.len() > self.max_pos {
+                // Keep [CLS] … and the final [SEP], as HF truncation does.
+                let sep = *v.last().expect("non-empty");
+                v.truncate(self.max_pos - 1);
+                v.push(sep);
+            }
+            ids.push(v);
+        }
+        let mut order: Vec<usize> = (0..texts.len()).collect();
+        order.sort_by_key(|&i| (ids[i].len(), i));
+        let mut out = vec![Vec::new(); texts.len()];
+        let mut done = 0;
+        let mut at = 0;
+        while at < order.len() {
+            let n = ids[order[at]].len();
+            let mut end = at;
+            while end < order.len() && end - at < max_batch.max(1) && ids[order[end]].len() == n {
+                end += 1;
+            }
+            let group = &order[at..end];
+            let b = group.len();
+            let e = |e: candle_core::Error| {
+                TextError::Encode(format!("{:?} (+{} more): {e}", texts[group[0]], b - 1))
+            };
+            let flat: Vec<u32> = group.iter().flat_map(|&i| ids[i].iter().copied()).collect();
+            let idt = Tensor::from_vec(flat, (b, n), &self.device).map_err(e)?;
+            let mask = Tensor::ones((b, n), DType::F32, &self.device).map_err(e)?;
+            let h = self.encode(&idt, &mask)?;
+            let v = Self::mean_pool_normalize(&h, &mask)?;
+            let rows: Vec<Vec<f32>> = v.to_vec2().map_err(e)?;
+            for (&i, row) in group.iter().zip(rows) {
+                if row.iter().any(|x| !x.is_finite()) {
+                    return Err(TextError::Encode(format!(
+                        "non-finite embedding for {:?}",
+                        texts[i]
+                    )));
+                }
+                out[i] = row;
+            }
+            done += b;
+            progress(done);
+            at = end;
+        }
+        Ok(out)
+    }
 }

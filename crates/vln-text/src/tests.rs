@@ -82,6 +82,21 @@ fn minilm_matches_the_pytorch_reference() {
     assert!(max_h <= 1e-4, "last_hidden_state max |Δ| {max_h}");
     assert!(max_p <= 1e-4, "mean_pooled_normalized max |Δ| {max_p}");
     assert!(max_s <= 1e-4, "sentence_embeddings max |Δ| {max_s}");
+    // Batched by equal length (with the sentences twice, so groups have several rows), in
+    // input order, against the one-by-one embeddings.
+    let twice: Vec<&str> = sents.iter().chain(sents.iter()).copied().collect();
+    let mut calls = 0;
+    let batched = m
+        .sentence_embeddings_batched(&twice, 3, &mut |_| calls += 1)
+        .unwrap();
+    assert_eq!(batched.len(), twice.len());
+    assert!(calls >= twice.len().div_ceil(3));
+    let max_b = batched
+        .iter()
+        .zip(single.iter().chain(single.iter()))
+        .flat_map(|(a, b)| a.iter().zip(b).map(|(x, y)| (x - y).abs()))
+        .fold(0f32, f32::max);
+    assert!(max_b <= 1e-5, "batched vs one by one max |Δ| {max_b}");
 }
 
 #[test]

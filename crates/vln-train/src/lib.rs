@@ -34,7 +34,7 @@ mod validate;
 
 pub use error::{Result, TrainError};
 pub use hyper::Hyper;
-pub use options::{small_config, TrainOptions};
+pub use options::{small_config, Features, TrainOptions};
 pub use package::TrainState;
 pub use policy::TrainPolicy;
 pub use report::{EpochLog, TrainReport};

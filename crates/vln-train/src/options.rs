@@ -6,18 +6,62 @@ use serde::Serialize;
 use std::path::PathBuf;
 use vln_data::Task;
 
-/// The shipped small config: semantic observations (views 776, grid slots 386), MiniLM text
-/// features (384), hidden 128, 1 text / 1 panorama / 2 cross layers.
-pub fn small_config(task: Task) -> GridMMConfig {
+/// The observation setting a run trains on, with the caches it reads (both must exist).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+#[serde(tag = "setting", rename_all = "lowercase")]
+pub enum Features {
+    /// `vln_semantic::SemanticFeatures` over this cache.
+    Semantic { cache: PathBuf },
+    /// `vln_semantic::CaptionFeatures` over these two caches.
+    Captions {
+        semantic: PathBuf,
+        captions: PathBuf,
+    },
+}
+
+impl Features {
+    /// The setting's name as a navigator package records it (`features` in config.json).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Features::Semantic { .. } => "semantic",
+            Features::Captions { .. } => "captions",
+        }
+    }
+
+    /// View and grid-slot feature widths.
+    pub fn dims(&self) -> (usize, usize) {
+        match self {
+            Features::Semantic { .. } => (vln_semantic::VIEW_DIM, vln_semantic::GRID_DIM),
+            Features::Captions { .. } => (
+                vln_semantic::CAPTION_VIEW_DIM,
+                vln_semantic::CAPTION_GRID_DIM,
+            ),
+        }
+    }
+
+    pub(crate) fn open(&self) -> crate::Result<Box<dyn vln_observe::ObservationSource>> {
+        Ok(match self {
+            Features::Semantic { cache } => Box::new(vln_semantic::SemanticFeatures::open(cache)?),
+            Features::Captions { semantic, captions } => {
+                Box::new(vln_semantic::CaptionFeatures::open(semantic, captions)?)
+            }
+        })
+    }
+}
+
+/// The small config: MiniLM text features (384), hidden 128, 1 text / 1 panorama / 2 cross
+/// layers, view and slot widths of the observation setting (semantic: views 776, slots 386).
+pub fn small_config(task: Task, features: &Features) -> GridMMConfig {
+    let (view_dim, grid_dim) = features.dims();
     GridMMConfig {
         hidden_size: 128,
         num_attention_heads: 4,
         intermediate_size: 512,
         vocab_size: 1,
         max_position_embeddings: 128,
-        grid_feat_size: vln_semantic::GRID_DIM,
+        grid_feat_size: grid_dim,
         max_action_steps: 20,
-        image_feat_size: vln_semantic::VIEW_DIM,
+        image_feat_size: view_dim,
         obj_feat_size: if task == Task::Reverie {
             vln_semantic::OBJ_DIM
         } else {
@@ -62,8 +106,8 @@ pub struct TrainOptions {
     pub val_episodes: usize,
     pub out_dir: PathBuf,
     pub resume: bool,
-    /// Semantic feature cache (default: `$DART_VLN_CACHE/semantic-features.safetensors`, built if missing... not here: must exist).
-    pub features: PathBuf,
+    /// The observation setting and its caches.
+    pub features: Features,
     /// Text-encoder folder (default: the located MiniLM-L6).
     pub text_encoder: Option<PathBuf>,
     /// Disk cache of the instruction features (f16); written after first encoding.
@@ -91,7 +135,7 @@ pub struct TrainOptions {
 }
 
 impl TrainOptions {
-    pub fn new(task: Task, out_dir: PathBuf, features: PathBuf) -> Self {
+    pub fn new(task: Task, out_dir: PathBuf, features: Features) -> Self {
         TrainOptions {
             task,
             epochs: 3,

@@ -14,8 +14,8 @@ use gridmm::GridMMConfig;
 use std::time::Instant;
 use vln_data::{DataDir, Task};
 use vln_nav::{ModelPackage, NavConfig};
+use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
-use vln_semantic::SemanticFeatures;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 use vln_text::MiniLmText;
 
@@ -62,7 +62,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         model: run.trainer.cfg.clone(),
         max_action_len: opts.max_action_len,
         max_instr_len: opts.max_instr_len,
-        features: Some("semantic".into()),
+        features: Some(opts.features.name().into()),
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -99,7 +99,7 @@ struct Inputs {
     /// The fixed val_unseen subset validated after every epoch.
     val_eps: Vec<Episode>,
     scans: ScanSet,
-    obs: SemanticFeatures,
+    obs: Box<dyn ObservationSource>,
     tok: InstructionTokenizer,
     text: MiniLmText,
     cfg: GridMMConfig,
@@ -119,14 +119,14 @@ impl Inputs {
         let val_all = vln_tasks::load_split(&data, opts.task, "val_unseen")?;
         let val_eps = fixed_subset(&val_all, opts.val_episodes);
         let scans = ScanSet::new(data.connectivity_dir());
-        let obs = SemanticFeatures::open(&opts.features)?;
+        let obs = opts.features.open()?;
         let tok = zero_id_tokenizer()?;
         let enc_dir = vln_data::locate_text_encoder(opts.text_encoder.as_deref())?;
         let text = MiniLmText::load(&enc_dir)?;
         let cfg = opts
             .model
             .clone()
-            .unwrap_or_else(|| small_config(opts.task));
+            .unwrap_or_else(|| small_config(opts.task, &opts.features));
         let max_len = opts.max_instr_len.min(cfg.max_position_embeddings);
         Ok(Inputs {
             train_eps,
@@ -232,7 +232,7 @@ fn start_or_resume(
 fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
     TrainCtx {
         scans: &inputs.scans,
-        observations: &inputs.obs,
+        observations: inputs.obs.as_ref(),
         tokenizer: &inputs.tok,
         text: &inputs.text,
         nav: NavConfig {
@@ -311,7 +311,7 @@ impl Run<'_> {
         Ok(Some(validate(
             &self.trainer.model,
             &inputs.scans,
-            &inputs.obs,
+            inputs.obs.as_ref(),
             &inputs.tok,
             &inputs.text,
             self.opts.task,

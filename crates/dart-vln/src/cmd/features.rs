@@ -1,17 +1,23 @@
-//! `dart-vln features build`: the semantic-perception feature cache (derived, never committed).
+//! `dart-vln features build`: the derived perception caches of the `semantic` and `captions`
+//! settings (never committed).
 
+use crate::args::Setting;
 use crate::ctx::Ctx;
-use crate::semantic_cache;
+use crate::feature_cache;
 use std::path::PathBuf;
 
 #[derive(clap::Subcommand)]
 pub enum FeaturesCmd {
-    /// Build the semantic feature cache (REVERIE line-of-sight objects, geometry, MiniLM names) for all scans.
+    /// Build a feature cache for all scans: `semantic` (REVERIE line-of-sight objects, geometry,
+    /// MiniLM names) or `captions` (per-view captions, detections and room labels).
     Build(BuildArgs),
 }
 
 #[derive(clap::Args)]
 pub struct BuildArgs {
+    /// Which cache: semantic, or captions (the caption setting also reads the semantic cache).
+    #[arg(long, value_enum, default_value = "semantic")]
+    pub setting: Setting,
     /// Output file (default: the cache folder, see README).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -25,9 +31,26 @@ pub struct BuildArgs {
 
 pub fn run(ctx: &Ctx, cmd: FeaturesCmd) -> anyhow::Result<()> {
     match cmd {
+        FeaturesCmd::Build(a) if a.setting == Setting::Captions => {
+            let out = a.out.unwrap_or_else(feature_cache::default_caption_path);
+            let r = feature_cache::build_captions(ctx, &out, a.scans, a.text_encoder.as_deref())?;
+            println!(
+                "{}: {} scans, {} viewpoints, {} distinct sentences ({} reused from the previous cache), {} detections, {:.1} MB in {:.1} s (embedding {:.1} s)",
+                r.path.display(),
+                r.stats.scans,
+                r.stats.viewpoints,
+                r.stats.sentences,
+                r.reused,
+                r.stats.detections,
+                r.bytes as f64 / 1e6,
+                r.build_secs,
+                r.embed_secs
+            );
+            Ok(())
+        }
         FeaturesCmd::Build(a) => {
-            let out = a.out.unwrap_or_else(semantic_cache::default_path);
-            let r = semantic_cache::build(ctx, &out, a.scans, a.text_encoder.as_deref())?;
+            let out = a.out.unwrap_or_else(feature_cache::default_path);
+            let r = feature_cache::build(ctx, &out, a.scans, a.text_encoder.as_deref())?;
             println!(
                 "{}: {} scans, {} viewpoints, {:.1} MB in {:.1} s ({})",
                 r.path.display(),

@@ -1,5 +1,5 @@
 //! One module per subcommand. Each serves its own command only: what two commands share lives
-//! beside this folder (`session`, `report`, `journal`, `args`, `semantic_cache`) or in a crate.
+//! beside this folder (`session`, `report`, `journal`, `args`, `feature_cache`) or in a crate.
 
 pub mod bench;
 pub mod compare;

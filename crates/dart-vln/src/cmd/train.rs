@@ -1,7 +1,9 @@
-//! `dart-vln train`: imitation learning of the project's small GridMM on semantic observations.
+//! `dart-vln train`: imitation learning of the project's small GridMM on the semantic or the
+//! caption observation setting.
 
+use crate::args::Setting;
 use crate::ctx::Ctx;
-use crate::semantic_cache;
+use crate::feature_cache;
 use std::path::PathBuf;
 use vln_data::Task;
 
@@ -62,9 +64,15 @@ pub struct TrainArgs {
     /// Also keep every epoch's weights in --out/epoch-NN/ (a model folder for `eval --model`).
     #[arg(long)]
     pub keep_checkpoints: bool,
+    /// Observation setting: semantic, or captions (per-view captions, detections, rooms).
+    #[arg(long, value_enum, default_value = "semantic")]
+    pub setting: Setting,
     /// Semantic feature cache (default: the cache folder; built if missing).
     #[arg(long, value_name = "FILE")]
     pub features: Option<PathBuf>,
+    /// Caption feature cache of `--setting captions` (default: the cache folder; built if missing).
+    #[arg(long, value_name = "FILE")]
+    pub caption_features: Option<PathBuf>,
     /// Only the first N training episodes.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -79,17 +87,33 @@ pub enum Schedule {
 }
 
 pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
-    let features = match a.features {
+    let semantic = match a.features {
         Some(f) => f,
         None => {
-            let p = semantic_cache::default_path();
+            let p = feature_cache::default_path();
             if !p.exists() {
-                semantic_cache::build(ctx, &p, None, None)?;
+                feature_cache::build(ctx, &p, None, None)?;
             }
             p
         }
     };
-    let mut o = vln_train::TrainOptions::new(a.task, a.out, features);
+    let features = match a.setting {
+        Setting::Semantic => vln_train::Features::Semantic { cache: semantic },
+        Setting::Captions => {
+            let captions = match a.caption_features {
+                Some(f) => f,
+                None => {
+                    let p = feature_cache::default_caption_path();
+                    if !p.exists() {
+                        feature_cache::build_captions(ctx, &p, None, None)?;
+                    }
+                    p
+                }
+            };
+            vln_train::Features::Captions { semantic, captions }
+        }
+    };
+    let mut o = vln_train::TrainOptions::new(a.task, a.out, features.clone());
     o.epochs = a.epochs;
     o.epoch_size = a.epoch_size;
     o.lr = a.lr;
@@ -103,7 +127,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     if a.task == Task::Reverie && !a.og_text_match {
         o.model = Some(gridmm::GridMMConfig {
             og_text_match: false,
-            ..vln_train::small_config(a.task)
+            ..vln_train::small_config(a.task, &features)
         });
     }
     o.text_cache = Some(a.text_cache.unwrap_or_else(|| {

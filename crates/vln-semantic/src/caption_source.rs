@@ -1,0 +1,203 @@
+//! [`CaptionFeatures`]: the "captions" observation setting — the semantic setting's REVERIE
+//! objects and geometry, plus what the images say about every view (BLIP caption, DETR
+//! detections with crop captions) and the Matterport3D room labels. Feature layout in the
+//! crate docs.
+
+use crate::caption_cache::{CaptionCache, DET_GEO, NO_ROOM};
+use crate::captions::{COCO_CLASSES, NUM_ROOMS};
+use crate::{
+    SemanticError, SemanticFeatures, CAPTION_GRID_DIM, CAPTION_SETTING, CAPTION_VIEW_DIM,
+    DETECTION_SLOTS, GRID_DIM, OBJ_DIM, VIEW_DIM,
+};
+use std::path::Path;
+use vln_observe::{Observation, ObservationSource, ObserveError, Patches};
+use vln_scans::{ScanError, NUM_VIEWS};
+use vln_text::MINILM_DIM;
+
+/// Offsets of the caption columns inside a view row (after the semantic view feature).
+const CAP: usize = VIEW_DIM;
+const DET: usize = CAP + MINILM_DIM;
+const CLS: usize = DET + MINILM_DIM;
+const ROOM_HERE: usize = CLS + COCO_CLASSES.len();
+const ROOM_NEXT: usize = ROOM_HERE + NUM_ROOMS;
+const NDET: usize = ROOM_NEXT + NUM_ROOMS;
+const _: () = assert!(NDET + 1 == CAPTION_VIEW_DIM);
+const _: () = assert!(GRID_DIM + 4 == CAPTION_GRID_DIM);
+
+/// Distance at which a view's caption slot is placed when the view has no detection, m.
+const VIEW_SLOT_DIST_M: f32 = 2.5;
+
+/// Caption-setting observations: a semantic cache and a caption cache over the same scans.
+pub struct CaptionFeatures {
+    semantic: SemanticFeatures,
+    caps: CaptionCache,
+}
+
+impl CaptionFeatures {
+    /// Opens both caches; every viewpoint of the caption cache must be in the semantic one.
+    pub fn open(semantic: &Path, captions: &Path) -> Result<Self, SemanticError> {
+        let semantic = SemanticFeatures::open(semantic)?;
+        let caps = CaptionCache::open(captions)?;
+        for (scan, vps) in &caps.rows {
+            for vp in vps.keys() {
+                semantic.camera_position(scan, vp).map_err(|_| SemanticError::Malformed {
+                    path: caps.path.clone(),
+                    msg: format!(
+                        "scan {scan}, viewpoint {vp} is not in the semantic cache {}: build both over the same scans",
+                        semantic.path().display()
+                    ),
+                })?;
+            }
+        }
+        Ok(CaptionFeatures { semantic, caps })
+    }
+
+    /// Build statistics of the caption cache.
+    pub fn caption_stats(&self) -> &crate::caption_cache::CaptionStats {
+        &self.caps.index.stats
+    }
+
+    fn row(&self, scan: &str, vp: &str) -> Result<usize, ObserveError> {
+        let m = self
+            .caps
+            .rows
+            .get(scan)
+            .ok_or_else(|| ScanError::UnknownScan {
+                scan: scan.to_string(),
+                path: self.caps.path.clone(),
+            })?;
+        Ok(*m.get(vp).ok_or_else(|| ScanError::UnknownViewpoint {
+            scan: scan.to_string(),
+            viewpoint: vp.to_string(),
+        })?)
+    }
+
+    fn assemble(&self, sem: Observation, r: usize, pos: [f32; 3]) -> Observation {
+        let a = &self.caps.a;
+        let mut views = vec![0f32; NUM_VIEWS * CAPTION_VIEW_DIM];
+        for ix in 0..NUM_VIEWS {
+            let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
+            row[..VIEW_DIM].copy_from_slice(&sem.views[ix * VIEW_DIM..(ix + 1) * VIEW_DIM]);
+            let s = a.view_sent[r * NUM_VIEWS + ix] as usize;
+            self.caps.add_embedding(s, 1.0, &mut row[CAP..DET]);
+            if a.vp_room[r] != NO_ROOM {
+                row[ROOM_HERE + a.vp_room[r] as usize] = 1.0;
+            }
+            let next = a.view_next_room[r * NUM_VIEWS + ix];
+            if next != NO_ROOM {
+                row[ROOM_NEXT + next as usize] = 1.0;
+            }
+        }
+        let (d0, d1) = (a.det_off[r] as usize, a.det_off[r + 1] as usize);
+        let mut conf_sum = [0f32; NUM_VIEWS];
+        let mut dist_sum = [0f32; NUM_VIEWS];
+        for j in d0..d1 {
+            let ix = a.det_view[j] as usize;
+            let g = &a.det_geo[DET_GEO * j..DET_GEO * (j + 1)];
+            let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
+            self.caps
+                .add_embedding(a.det_sent[j] as usize, g[0], &mut row[DET..CLS]);
+            let c = &mut row[CLS + a.det_class[j] as usize];
+            *c = c.max(g[0]);
+            row[NDET] += 1.0;
+            conf_sum[ix] += g[0];
+            dist_sum[ix] += g[0] * g[3];
+        }
+        for ix in 0..NUM_VIEWS {
+            let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
+            if conf_sum[ix] > 0.0 {
+                row[DET..CLS].iter_mut().for_each(|x| *x /= conf_sum[ix]);
+            }
+            row[NDET] = row[NDET].ln_1p();
+        }
+
+        // Grid slots: the semantic setting's objects, the most confident detections, and one
+        // slot per horizontal view for its caption.
+        let n_sem = sem.patches.len();
+        let mut dets: Vec<usize> = (d0..d1).collect();
+        dets.sort_by(|&x, &y| {
+            a.det_geo[DET_GEO * y]
+                .total_cmp(&a.det_geo[DET_GEO * x])
+                .then(x.cmp(&y))
+        });
+        dets.truncate(DETECTION_SLOTS);
+        let n = n_sem + dets.len() + 12;
+        let mut p = Patches {
+            feats: Vec::with_capacity(n * CAPTION_GRID_DIM),
+            dim: CAPTION_GRID_DIM,
+            xy: Vec::with_capacity(n),
+            valid: Vec::with_capacity(n),
+        };
+        for k in 0..n_sem {
+            p.feats
+                .extend_from_slice(&sem.patches.feats[k * GRID_DIM..(k + 1) * GRID_DIM]);
+            p.feats.extend([1.0, 0.0, 0.0, 1.0]);
+        }
+        p.xy.extend_from_slice(&sem.patches.xy);
+        p.valid.extend_from_slice(&sem.patches.valid);
+        let mut slot = |sent: usize, heading: f32, dist: f32, dz: f32, kind: usize, conf: f32| {
+            let at = p.feats.len();
+            p.feats.resize(at + CAPTION_GRID_DIM, 0.0);
+            let f = &mut p.feats[at..];
+            self.caps.add_embedding(sent, 1.0, &mut f[..MINILM_DIM]);
+            f[MINILM_DIM] = dz;
+            f[MINILM_DIM + 1] = dist;
+            f[MINILM_DIM + 2 + kind] = 1.0;
+            f[MINILM_DIM + 5] = conf;
+            p.xy.push([pos[0] + dist * heading.sin(), pos[1] + dist * heading.cos()]);
+            p.valid.push(true);
+        };
+        for &j in &dets {
+            let g = &a.det_geo[DET_GEO * j..DET_GEO * (j + 1)];
+            slot(a.det_sent[j] as usize, g[1], g[3], g[4], 1, g[0]);
+        }
+        for ix in 12..24 {
+            let dist = if conf_sum[ix] > 0.0 {
+                dist_sum[ix] / conf_sum[ix]
+            } else {
+                VIEW_SLOT_DIST_M
+            };
+            let heading = vln_scans::geometry::view_heading(ix) as f32;
+            slot(
+                a.view_sent[r * NUM_VIEWS + ix] as usize,
+                heading,
+                dist,
+                0.0,
+                2,
+                1.0,
+            );
+        }
+        Observation {
+            views,
+            view_dim: CAPTION_VIEW_DIM,
+            patches: p,
+            objects: sem.objects,
+            origin: None,
+        }
+    }
+}
+
+impl ObservationSource for CaptionFeatures {
+    fn setting(&self) -> String {
+        CAPTION_SETTING.to_string()
+    }
+
+    fn view_dim(&self) -> usize {
+        CAPTION_VIEW_DIM
+    }
+
+    fn grid_dim(&self) -> usize {
+        CAPTION_GRID_DIM
+    }
+
+    fn obj_dim(&self) -> Option<usize> {
+        Some(OBJ_DIM)
+    }
+
+    fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
+        let r = self.row(scan, vp)?;
+        let pos = self.semantic.camera_position(scan, vp)?;
+        let sem = self.semantic.observe(scan, vp)?;
+        Ok(self.assemble(sem, r, pos))
+    }
+}
