@@ -1,7 +1,7 @@
-//! `dart-vln eval` with a tiny random GridMM on real scan graphs and synthetic features:
-//! every variant's trajectories must be accepted by `dart-vln score`.
+//! `dart-vln eval` with a tiny random GridMM on real scan graphs and synthetic features (every
+//! variant's trajectories must be accepted by `dart-vln score`), and the text cache of the shipped model.
 
-use crate::common::{dart_vln, tiny_model, tmp};
+use crate::common::{dart_vln, dart_vln_env, tiny_model, tmp};
 
 fn every_variant_scores(task: &str) {
     let d = tmp(task);
@@ -115,4 +115,61 @@ fn bad_variant_and_model_are_named() {
         "{err}"
     );
     assert!(!out.exists(), "no output on a refused configuration");
+}
+
+/// The instruction features of a split are cached on disk, keyed by task, split and encoder
+/// weights: a second run encodes nothing and gives the same trajectories.
+#[test]
+fn a_second_eval_encodes_no_instruction() {
+    let d = tmp("text-cache");
+    let cache = d.join("cache");
+    std::fs::create_dir_all(&cache).unwrap();
+    // Reuse the default semantic cache where there is one (else this run builds it).
+    let sem = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
+    if sem.is_file() {
+        std::os::unix::fs::symlink(&sem, cache.join(vln_semantic::CACHE_FILE)).unwrap();
+    }
+    let env = [("DART_VLN_CACHE", cache.to_str().unwrap())];
+    let run = |out: &str| {
+        let out = d.join(out);
+        let (ok, _, err) = dart_vln_env(
+            &[
+                "eval",
+                "--task",
+                "r2r",
+                "--split",
+                "val_unseen",
+                "--variant",
+                "baseline",
+                "--limit",
+                "12",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            &env,
+        );
+        assert!(ok, "{err}");
+        (std::fs::read(out).unwrap(), err)
+    };
+    let (first, err) = run("a.json");
+    assert!(
+        err.contains("0 of 12 instructions found")
+            && err.contains("12 instructions encoded and saved"),
+        "{err}"
+    );
+    let files: Vec<String> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("text-r2r-val_unseen-"))
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let (second, err) = run("b.json");
+    assert!(
+        err.contains("12 of 12 instructions found") && !err.contains("encoded and saved"),
+        "{err}"
+    );
+    assert!(
+        first == second,
+        "the cached features changed the trajectories"
+    );
 }

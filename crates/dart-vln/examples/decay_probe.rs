@@ -11,7 +11,11 @@
 //! relative change ‖Σ w̃ F − F̄‖ / ‖F̄‖ of the cell feature between uniform and decay weights
 //! (relevance 0: the model-free size of what decay can do).
 //!
-//! `cargo run --release -p dart-vln --example decay_probe -- [EPISODES=300]`
+//! With the caption setting a cell also holds detections and view captions, placed from the
+//! view direction, so re-observations of a place from other viewpoints differ.
+//!
+//! `cargo run --release -p dart-vln --example decay_probe -- [EPISODES=300] [semantic|captions]`
+//! (the caches at their default places, `dart-vln features build [--setting captions]`)
 
 use dart::{memory_weight, DartConfig, Variant};
 use std::collections::{BTreeMap, HashSet};
@@ -27,9 +31,15 @@ fn main() -> anyhow::Result<()> {
     let data = DataDir::locate(None)?;
     let eps = vln_tasks::load_split(&data, Task::R2r, "val_unseen")?;
     let scans = vln_scans::ScanSet::new(data.connectivity_dir());
-    let obs = vln_semantic::SemanticFeatures::open(
-        &vln_data::cache_dir().join("semantic-features.safetensors"),
-    )?;
+    let sem_path = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
+    let obs: Box<dyn ObservationSource> = match std::env::args().nth(2).as_deref() {
+        None | Some("semantic") => Box::new(vln_semantic::SemanticFeatures::open(&sem_path)?),
+        Some("captions") => Box::new(vln_semantic::CaptionFeatures::open(
+            &sem_path,
+            &vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE),
+        )?),
+        Some(other) => anyhow::bail!("unknown setting {other:?}: semantic or captions"),
+    };
     let cfg = DartConfig::for_variant(Variant::DecayOnly);
     let name_dim = vln_text::MINILM_DIM;
     let (mut readouts, mut kept, mut multi, mut one_object, mut slots_in_multi) =
@@ -102,6 +112,7 @@ fn main() -> anyhow::Result<()> {
             .copied()
             .unwrap_or(0.0)
     };
+    println!("setting: {}", obs.setting());
     println!(
         "episodes {n}, readouts {readouts}, kept cells {kept} ({:.1} per readout)",
         kept as f64 / readouts.max(1) as f64
@@ -112,7 +123,7 @@ fn main() -> anyhow::Result<()> {
         slots_in_multi as f64 / multi.max(1) as f64
     );
     println!(
-        "  of these, holding copies of one object only: {:.1} %",
+        "  of these, holding copies of one object (or sentence) only: {:.1} %",
         100.0 * one_object as f64 / multi.max(1) as f64
     );
     println!("  relative change of the cell feature, decay vs uniform: median {:.4}, p90 {:.4}, max {:.4}", q(0.5), q(0.9), q(1.0));

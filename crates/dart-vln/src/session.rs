@@ -129,6 +129,9 @@ pub struct Session {
     pub tokenizer: InstructionTokenizer,
     /// The frozen MiniLM encoder, for models that take text features.
     pub text_features: Option<vln_text::MiniLmText>,
+    /// Disk cache of this split's instruction features, named by task, split and encoder
+    /// weights (`<cache>/text-<task>-<split>-<sha256 prefix>.safetensors`).
+    text_cache: Option<PathBuf>,
     /// SHA-256 of `model.safetensors`, read once (part of every variant's run id).
     weights_sha256: String,
 }
@@ -167,14 +170,20 @@ impl Session {
         let observations = observations(ctx, &setting, &scans, &package.model)?;
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
-        let text_features = if package.model.text_feature_size > 0 {
-            Some(vln_text::MiniLmText::load(&enc)?)
+        let (text_features, text_cache) = if package.model.text_feature_size > 0 {
+            let sha = vln_data::io::sha256_file(&enc.join("model.safetensors"))?;
+            let file = format!("text-{}-{split}-{}.safetensors", task.name(), &sha[..12]);
+            (
+                Some(vln_text::MiniLmText::load(&enc)?),
+                Some(vln_data::cache_dir().join(file)),
+            )
         } else {
-            None
+            (None, None)
         };
         let weights_sha256 = vln_data::io::sha256_file(&ModelPackage::weights_path(model_dir))?;
         Ok(Session {
             text_features,
+            text_cache,
             episodes,
             scans,
             model,
@@ -216,8 +225,46 @@ impl Session {
             .collect())
     }
 
-    /// Encodes every instruction once (in parallel), in split order.
+    /// Encodes every instruction once (in parallel), in split order. Features of a text
+    /// encoder come from the split's disk cache where it has them; the ones it lacks are
+    /// encoded and the cache saved, so a second run encodes nothing. The cache holds exactly
+    /// what the encoder gives (f16, as kept in memory), so results do not depend on it.
     pub fn encode_all(&self, nav: &Navigator<'_>) -> anyhow::Result<Vec<EncodedText>> {
+        let disk = self.text_features.as_ref().zip(self.text_cache.as_ref());
+        let max_len = nav
+            .cfg
+            .max_instr_len
+            .min(self.model.config().max_position_embeddings);
+        if let Some((text, path)) = disk {
+            let texts: Vec<&str> = self
+                .episodes
+                .iter()
+                .map(|e| e.instruction.as_str())
+                .collect();
+            let before = text.cached();
+            let hits = text
+                .load_disk(path, &texts, max_len)
+                .with_context(|| format!("reading the text cache {}", path.display()))?;
+            tracing::info!(
+                "text cache {}: {hits} of {} instructions found",
+                path.display(),
+                texts.len()
+            );
+            let encoded = self.encode_episodes(nav)?;
+            if text.cached() > before + hits {
+                text.save_disk(path, max_len)
+                    .with_context(|| format!("writing the text cache {}", path.display()))?;
+                tracing::info!(
+                    "text cache: {} instructions encoded and saved",
+                    text.cached() - before - hits
+                );
+            }
+            return Ok(encoded);
+        }
+        self.encode_episodes(nav)
+    }
+
+    fn encode_episodes(&self, nav: &Navigator<'_>) -> anyhow::Result<Vec<EncodedText>> {
         Ok(self
             .episodes
             .par_iter()
