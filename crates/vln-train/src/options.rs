@@ -102,8 +102,11 @@ pub struct TrainOptions {
     /// Share of teacher-forced episodes (the rest are sampled rollouts, expert-supervised).
     pub teacher_ratio: f64,
     pub batch_size: usize,
-    /// Fixed val_unseen subset for the per-epoch validation (evenly spaced episodes); 0 = none.
+    /// Fixed subset of `val_split` for the per-epoch validation (evenly spaced episodes); 0 = none.
     pub val_episodes: usize,
+    /// Split the per-epoch validation reads (`val_seen` keeps val unseen for reporting only;
+    /// the shipped semantic models were monitored on `val_unseen`).
+    pub val_split: String,
     pub out_dir: PathBuf,
     pub resume: bool,
     /// The observation setting and its caches.
@@ -147,6 +150,7 @@ impl TrainOptions {
             teacher_ratio: 0.5,
             batch_size: 8,
             val_episodes: 200,
+            val_split: "val_seen".into(),
             out_dir,
             resume: false,
             features,

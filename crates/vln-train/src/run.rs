@@ -96,7 +96,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
 struct Inputs {
     /// The training split (its first `--limit` episodes).
     train_eps: Vec<Episode>,
-    /// The fixed val_unseen subset validated after every epoch.
+    /// The fixed validation subset scored after every epoch.
     val_eps: Vec<Episode>,
     scans: ScanSet,
     obs: Box<dyn ObservationSource>,
@@ -116,7 +116,7 @@ impl Inputs {
         if let Some(n) = opts.limit {
             train_eps.truncate(n);
         }
-        let val_all = vln_tasks::load_split(&data, opts.task, "val_unseen")?;
+        let val_all = vln_tasks::load_split(&data, opts.task, &opts.val_split)?;
         let val_eps = fixed_subset(&val_all, opts.val_episodes);
         let scans = ScanSet::new(data.connectivity_dir());
         let obs = opts.features.open()?;

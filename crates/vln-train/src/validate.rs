@@ -1,4 +1,4 @@
-//! Per-epoch validation: argmax navigation of a fixed val_unseen subset, scored.
+//! Per-epoch validation: argmax navigation of a fixed validation subset, scored.
 
 use crate::Result;
 use dart::{DartConfig, Variant};
@@ -13,7 +13,7 @@ use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 use vln_text::TextFeatures;
 
-/// Validation scores of one epoch (val_unseen subset, baseline variant, argmax).
+/// Validation scores of one epoch (validation subset, baseline variant, argmax).
 #[derive(Debug, Clone, Serialize)]
 pub struct ValScores {
     pub episodes: usize,

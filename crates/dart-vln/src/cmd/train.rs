@@ -55,9 +55,12 @@ pub struct TrainArgs {
     pub teacher_ratio: f64,
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
-    /// Fixed val_unseen subset scored after every epoch.
+    /// Fixed validation subset (evenly spaced episodes of --val-split) scored after every epoch.
     #[arg(long, default_value_t = 200)]
     pub val_episodes: usize,
+    /// Split of the per-epoch validation (val_seen: val unseen stays for reporting only).
+    #[arg(long, default_value = "val_seen")]
+    pub val_split: String,
     /// Continue from the last checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
@@ -137,6 +140,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.teacher_ratio = a.teacher_ratio;
     o.batch_size = a.batch_size;
     o.val_episodes = a.val_episodes;
+    o.val_split = a.val_split;
     o.resume = a.resume;
     o.keep_checkpoints = a.keep_checkpoints;
     o.limit = a.limit;
