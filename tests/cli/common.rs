@@ -33,7 +33,17 @@ pub fn dart_vln_env(args: &[&str], env: &[(&str, &str)]) -> (bool, String, Strin
 
 /// Writes a navigator folder with random tiny weights and synthetic observations.
 pub fn tiny_model(dir: &Path, reverie: bool) {
+    let cfg = gridmm::GridMMConfig::tiny();
+    let (v, g) = (cfg.image_feat_size, cfg.grid_feat_size);
+    tiny_model_on(dir, reverie, v, g, "synthetic:11");
+}
+
+/// A navigator folder with random tiny weights for the observation setting `features`, whose
+/// views and grid slots are `view_dim` and `grid_dim` wide.
+pub fn tiny_model_on(dir: &Path, reverie: bool, view_dim: usize, grid_dim: usize, features: &str) {
     let mut cfg = gridmm::GridMMConfig::tiny();
+    cfg.image_feat_size = view_dim;
+    cfg.grid_feat_size = grid_dim;
     cfg.vocab_size = 30522;
     cfg.max_position_embeddings = 128;
     if reverie {
@@ -46,7 +56,7 @@ pub fn tiny_model(dir: &Path, reverie: bool) {
         model: cfg,
         max_action_len: 15,
         max_instr_len: 200,
-        features: Some("synthetic:11".into()),
+        features: Some(features.into()),
     }
     .write_config(dir)
     .unwrap();

@@ -1,7 +1,7 @@
 //! `dart-vln eval` with a tiny random GridMM on real scan graphs and synthetic features (every
 //! variant's trajectories must be accepted by `dart-vln score`), and the text cache of the shipped model.
 
-use crate::common::{dart_vln, dart_vln_env, tiny_model, tmp};
+use crate::common::{dart_vln, dart_vln_env, tiny_model, tiny_model_on, tmp};
 
 fn every_variant_scores(task: &str) {
     let d = tmp(task);
@@ -172,4 +172,67 @@ fn a_second_eval_encodes_no_instruction() {
         first == second,
         "the cached features changed the trajectories"
     );
+}
+
+/// The caption setting builds its cache on first use for the scans a run visits only, and a
+/// second run over them builds nothing.
+#[test]
+fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
+    let d = tmp("captions-on-demand");
+    let cache = d.join("cache");
+    std::fs::create_dir_all(&cache).unwrap();
+    let sem = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
+    if sem.is_file() {
+        std::os::unix::fs::symlink(&sem, cache.join(vln_semantic::CACHE_FILE)).unwrap();
+    }
+    let model = d.join("model");
+    std::fs::create_dir_all(&model).unwrap();
+    tiny_model_on(
+        &model,
+        false,
+        vln_semantic::CAPTION_VIEW_DIM,
+        vln_semantic::CAPTION_GRID_DIM,
+        "captions",
+    );
+    let env = [("DART_VLN_CACHE", cache.to_str().unwrap())];
+    let run = |out: &str| {
+        let out = d.join(out);
+        let (ok, _, err) = dart_vln_env(
+            &[
+                "eval",
+                "--task",
+                "r2r",
+                "--split",
+                "val_unseen",
+                "--variant",
+                "decay-only",
+                "--limit",
+                "2",
+                "--model",
+                model.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ],
+            &env,
+        );
+        assert!(ok, "{err}");
+        (std::fs::read(out).unwrap(), err)
+    };
+    let (first, err) = run("a.json");
+    assert!(err.contains("building caption features"), "{err}");
+    let data = vln_data::DataDir::locate(None).unwrap();
+    let mut want: Vec<String> = vln_tasks::load_split(&data, vln_data::Task::R2r, "val_unseen")
+        .unwrap()
+        .into_iter()
+        .take(2)
+        .map(|e| e.scan)
+        .collect();
+    want.sort();
+    want.dedup();
+    let got =
+        vln_semantic::caption_cache_scans(&cache.join(vln_semantic::CAPTION_CACHE_FILE)).unwrap();
+    assert_eq!(got, want);
+    let (second, err) = run("b.json");
+    assert!(!err.contains("building caption features"), "{err}");
+    assert!(first == second);
 }

@@ -99,11 +99,15 @@ pub fn build_captions(
 }
 
 /// Opens the caption setting (semantic cache + caption cache, default locations if `None`),
-/// building either on first use.
+/// building the semantic cache on first use. The caption cache is (re)built when it lacks
+/// any scan of `needed` (every scan of the data folder if `None`), for those scans and the ones
+/// it has: a short run builds only what it reads (embedding the sentences takes most of the
+/// time), and a rebuild embeds only the new sentences.
 pub fn open_captions(
     ctx: &Ctx,
     semantic: Option<&Path>,
     captions: Option<&Path>,
+    needed: Option<&[String]>,
 ) -> anyhow::Result<vln_semantic::CaptionFeatures> {
     let sem = semantic.map(Path::to_path_buf).unwrap_or_else(default_path);
     if !sem.exists() {
@@ -112,8 +116,17 @@ pub fn open_captions(
     let cap = captions
         .map(Path::to_path_buf)
         .unwrap_or_else(default_caption_path);
-    if !cap.exists() {
-        build_captions(ctx, &cap, None, None)?;
+    let have = vln_semantic::caption_cache_scans(&cap).unwrap_or_default();
+    let needed: Vec<String> = match needed {
+        Some(n) => n.to_vec(),
+        None => vln_scans::ScanSet::new(ctx.data_dir()?.connectivity_dir()).list()?,
+    };
+    if needed.iter().any(|s| !have.contains(s)) {
+        let mut scans = have;
+        scans.extend(needed);
+        scans.sort();
+        scans.dedup();
+        build_captions(ctx, &cap, Some(scans), None)?;
     }
     vln_semantic::CaptionFeatures::open(&sem, &cap)
         .with_context(|| format!("opening caption features {}", cap.display()))

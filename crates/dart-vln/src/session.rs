@@ -29,11 +29,13 @@ pub fn default_model(task: Task) -> PathBuf {
         .join(name)
 }
 
-/// Builds the observation source named by `spec`.
+/// Builds the observation source named by `spec`; `needed` are the scans the run will visit
+/// (a cache built on demand covers those).
 pub fn observations(
     ctx: &Ctx,
     spec: &str,
     scans: &Arc<ScanSet>,
+    needed: &[String],
     cfg: &GridMMConfig,
 ) -> anyhow::Result<Box<dyn ObservationSource>> {
     let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
@@ -67,7 +69,12 @@ pub fn observations(
         }
         "captions" => {
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            Ok(Box::new(crate::feature_cache::open_captions(ctx, None, path.as_deref())?))
+            Ok(Box::new(crate::feature_cache::open_captions(
+                ctx,
+                None,
+                path.as_deref(),
+                Some(needed),
+            )?))
         }
         other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], synthetic[:SEED] or upstream:DIR"),
     }
@@ -167,7 +174,10 @@ impl Session {
             .map(String::from)
             .or_else(|| package.features.clone())
             .unwrap_or_else(|| "synthetic".into());
-        let observations = observations(ctx, &setting, &scans, &package.model)?;
+        let mut needed: Vec<String> = episodes.iter().map(|e| e.scan.clone()).collect();
+        needed.sort();
+        needed.dedup();
+        let observations = observations(ctx, &setting, &scans, &needed, &package.model)?;
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
         let (text_features, text_cache) = if package.model.text_feature_size > 0 {

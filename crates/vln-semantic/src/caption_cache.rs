@@ -363,6 +363,25 @@ fn serialize(a: &Arrays, emb_f16: Vec<u8>, index: &CaptionIndex) -> Result<Vec<u
     safetensors::serialize(views, Some(info)).map_err(|e| e.to_string())
 }
 
+/// The scans a caption cache at `path` holds, from its header alone (`None` if there is no
+/// readable caption cache there).
+pub fn caption_cache_scans(path: &Path) -> Option<Vec<String>> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut n = [0u8; 8];
+    f.read_exact(&mut n).ok()?;
+    let n = u64::from_le_bytes(n);
+    if n > 200 << 20 {
+        return None;
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).ok()?;
+    let h: serde_json::Value = serde_json::from_slice(&header).ok()?;
+    let index: CaptionIndex =
+        serde_json::from_str(h.get("__metadata__")?.get(CAPTION_INDEX_KEY)?.as_str()?).ok()?;
+    (index.version == CAPTION_CACHE_VERSION).then(|| index.scans.into_iter().map(|s| s.0).collect())
+}
+
 /// A caption cache read into memory and validated.
 pub(crate) struct CaptionCache {
     pub path: PathBuf,

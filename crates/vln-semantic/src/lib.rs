@@ -106,7 +106,9 @@ pub mod source;
 use std::path::{Path, PathBuf};
 
 pub use build::{build_cache, BuildOptions, CacheReport};
-pub use caption_cache::{build_caption_cache, CaptionReport, CaptionStats, CAPTION_CACHE_FILE};
+pub use caption_cache::{
+    build_caption_cache, caption_cache_scans, CaptionReport, CaptionStats, CAPTION_CACHE_FILE,
+};
 pub use caption_source::CaptionFeatures;
 pub use source::SemanticFeatures;
 use vln_text::MINILM_DIM;
