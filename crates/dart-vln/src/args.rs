@@ -141,4 +141,6 @@ pub enum Setting {
     Semantic,
     /// Per-view captions, detections and room labels, on top of the semantic setting.
     Captions,
+    /// The caption setting without room labels (an ablation).
+    CaptionsNorooms,
 }

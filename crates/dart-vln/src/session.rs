@@ -67,16 +67,12 @@ pub fn observations(
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
             Ok(Box::new(crate::feature_cache::open(ctx, path.as_deref())?))
         }
-        "captions" => {
+        "captions" | "captions-norooms" => {
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            Ok(Box::new(crate::feature_cache::open_captions(
-                ctx,
-                None,
-                path.as_deref(),
-                Some(needed),
-            )?))
+            let f = crate::feature_cache::open_captions(ctx, None, path.as_deref(), Some(needed))?;
+            Ok(Box::new(if kind == "captions" { f } else { f.without_rooms() }))
         }
-        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], synthetic[:SEED] or upstream:DIR"),
+        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], captions-norooms[:FILE], synthetic[:SEED] or upstream:DIR"),
     }
 }
 

@@ -31,6 +31,8 @@ const VIEW_SLOT_DIST_M: f32 = 2.5;
 pub struct CaptionFeatures {
     semantic: SemanticFeatures,
     caps: CaptionCache,
+    /// False for the ablation without room labels (their columns stay 0).
+    rooms: bool,
 }
 
 impl CaptionFeatures {
@@ -49,7 +51,20 @@ impl CaptionFeatures {
                 })?;
             }
         }
-        Ok(CaptionFeatures { semantic, caps })
+        Ok(CaptionFeatures {
+            semantic,
+            caps,
+            rooms: true,
+        })
+    }
+
+    /// The same observations without the room labels (both room one-hots 0): the ablation
+    /// "captions and detections, no rooms". Same widths, so the same model config.
+    pub fn without_rooms(self) -> Self {
+        CaptionFeatures {
+            rooms: false,
+            ..self
+        }
     }
 
     /// Build statistics of the caption cache.
@@ -80,11 +95,11 @@ impl CaptionFeatures {
             row[..VIEW_DIM].copy_from_slice(&sem.views[ix * VIEW_DIM..(ix + 1) * VIEW_DIM]);
             let s = a.view_sent[r * NUM_VIEWS + ix] as usize;
             self.caps.add_embedding(s, 1.0, &mut row[CAP..DET]);
-            if a.vp_room[r] != NO_ROOM {
+            if self.rooms && a.vp_room[r] != NO_ROOM {
                 row[ROOM_HERE + a.vp_room[r] as usize] = 1.0;
             }
             let next = a.view_next_room[r * NUM_VIEWS + ix];
-            if next != NO_ROOM {
+            if self.rooms && next != NO_ROOM {
                 row[ROOM_NEXT + next as usize] = 1.0;
             }
         }
@@ -179,7 +194,11 @@ impl CaptionFeatures {
 
 impl ObservationSource for CaptionFeatures {
     fn setting(&self) -> String {
-        CAPTION_SETTING.to_string()
+        if self.rooms {
+            CAPTION_SETTING.to_string()
+        } else {
+            crate::CAPTION_SETTING_NO_ROOMS.to_string()
+        }
     }
 
     fn view_dim(&self) -> usize {

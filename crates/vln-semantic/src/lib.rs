@@ -134,6 +134,8 @@ pub const DETECTION_SLOTS: usize = 48;
 pub const CAPTION_CACHE_VERSION: u32 = 1;
 /// The caption observation setting, printed in every output.
 pub const CAPTION_SETTING: &str = "caption perception (per-view BLIP captions and DETR detections with crop captions, Matterport3D room labels, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). Room labels and REVERIE objects are scene annotations, not image features";
+/// The caption setting without room labels (the ablation), printed in every output.
+pub const CAPTION_SETTING_NO_ROOMS: &str = "caption perception without room labels (per-view BLIP captions and DETR detections with crop captions, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). REVERIE objects are scene annotations, not image features";
 /// Cache file name used by [`build_cache`] when given a directory.
 pub const CACHE_FILE: &str = "semantic-features.safetensors";
 /// Cache format version, checked on open.

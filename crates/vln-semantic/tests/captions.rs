@@ -302,3 +302,36 @@ fn a_semantic_cache_missing_a_viewpoint_is_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn without_rooms_only_the_room_columns_are_zero() {
+    let (_, sem, cap) = caches();
+    let with = CaptionFeatures::open(sem, cap).unwrap();
+    let without = CaptionFeatures::open(sem, cap).unwrap().without_rooms();
+    assert_ne!(with.setting(), without.setting());
+    let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
+    let rooms0 = VIEW_DIM + 2 * MINILM_DIM + COCO_CLASSES.len();
+    let mut nonzero = 0;
+    for i in 0..scan.len() {
+        let vp = &scan.viewpoint(i).id;
+        let (a, b) = (
+            with.observe(SCAN, vp).unwrap(),
+            without.observe(SCAN, vp).unwrap(),
+        );
+        assert_eq!(a.patches, b.patches);
+        for ix in 0..36 {
+            let (ra, rb) = (
+                &a.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+                &b.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+            );
+            assert_eq!(ra[..rooms0], rb[..rooms0]);
+            assert_eq!(ra[rooms0 + 2 * NUM_ROOMS..], rb[rooms0 + 2 * NUM_ROOMS..]);
+            assert!(rb[rooms0..rooms0 + 2 * NUM_ROOMS].iter().all(|&x| x == 0.0));
+            nonzero += ra[rooms0..rooms0 + 2 * NUM_ROOMS]
+                .iter()
+                .filter(|&&x| x != 0.0)
+                .count();
+        }
+    }
+    assert!(nonzero > 0);
+}

@@ -12,10 +12,12 @@ use vln_data::Task;
 pub enum Features {
     /// `vln_semantic::SemanticFeatures` over this cache.
     Semantic { cache: PathBuf },
-    /// `vln_semantic::CaptionFeatures` over these two caches.
+    /// `vln_semantic::CaptionFeatures` over these two caches (`rooms: false`: the ablation
+    /// without room labels).
     Captions {
         semantic: PathBuf,
         captions: PathBuf,
+        rooms: bool,
     },
 }
 
@@ -24,7 +26,8 @@ impl Features {
     pub fn name(&self) -> &'static str {
         match self {
             Features::Semantic { .. } => "semantic",
-            Features::Captions { .. } => "captions",
+            Features::Captions { rooms: true, .. } => "captions",
+            Features::Captions { rooms: false, .. } => "captions-norooms",
         }
     }
 
@@ -42,8 +45,13 @@ impl Features {
     pub(crate) fn open(&self) -> crate::Result<Box<dyn vln_observe::ObservationSource>> {
         Ok(match self {
             Features::Semantic { cache } => Box::new(vln_semantic::SemanticFeatures::open(cache)?),
-            Features::Captions { semantic, captions } => {
-                Box::new(vln_semantic::CaptionFeatures::open(semantic, captions)?)
+            Features::Captions {
+                semantic,
+                captions,
+                rooms,
+            } => {
+                let f = vln_semantic::CaptionFeatures::open(semantic, captions)?;
+                Box::new(if *rooms { f } else { f.without_rooms() })
             }
         })
     }

@@ -31,7 +31,7 @@ pub struct BuildArgs {
 
 pub fn run(ctx: &Ctx, cmd: FeaturesCmd) -> anyhow::Result<()> {
     match cmd {
-        FeaturesCmd::Build(a) if a.setting == Setting::Captions => {
+        FeaturesCmd::Build(a) if a.setting != Setting::Semantic => {
             let out = a.out.unwrap_or_else(feature_cache::default_caption_path);
             let r = feature_cache::build_captions(ctx, &out, a.scans, a.text_encoder.as_deref())?;
             println!(

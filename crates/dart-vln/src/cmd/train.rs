@@ -102,7 +102,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     };
     let features = match a.setting {
         Setting::Semantic => vln_train::Features::Semantic { cache: semantic },
-        Setting::Captions => {
+        Setting::Captions | Setting::CaptionsNorooms => {
             let captions = match a.caption_features {
                 Some(f) => f,
                 None => {
@@ -113,7 +113,11 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
                     p
                 }
             };
-            vln_train::Features::Captions { semantic, captions }
+            vln_train::Features::Captions {
+                semantic,
+                captions,
+                rooms: a.setting == Setting::Captions,
+            }
         }
     };
     let mut o = vln_train::TrainOptions::new(a.task, a.out, features.clone());
