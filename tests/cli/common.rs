@@ -61,3 +61,10 @@ pub fn tiny_model_on(dir: &Path, reverie: bool, view_dim: usize, grid_dim: usize
     .write_config(dir)
     .unwrap();
 }
+
+/// Whether `dir` holds a temporary file of an atomic write (`*.tmp`).
+pub fn has_temp_file(dir: &Path) -> bool {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .any(|e| e.unwrap().file_name().to_string_lossy().ends_with(".tmp"))
+}

@@ -1,8 +1,8 @@
 //! Bad input of every kind the CLI reads: a clear message naming the item, exit ≠ 0, no panic,
 //! no partial output left behind.
 
-use crate::common::{dart_vln, tiny_model, tmp};
-use std::path::{Path, PathBuf};
+use crate::common::{dart_vln, has_temp_file, tiny_model, tmp};
+use std::path::PathBuf;
 
 fn real_data() -> PathBuf {
     vln_data::DataDir::locate(None)
@@ -171,7 +171,7 @@ fn bad_model_folders_are_named_and_leave_no_output() {
         &["model.safetensors"],
     );
     assert!(
-        !out.exists() && !Path::new(&format!("{o}.tmp")).exists(),
+        !out.exists() && !has_temp_file(out.parent().unwrap()),
         "no partial output"
     );
 }

@@ -105,7 +105,7 @@ fn convert_refuses_a_non_checkpoint_with_a_clear_message() {
     assert!(!ok && err.contains("notes.pt"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
     assert!(
-        !out.exists() && !out.with_extension("safetensors.tmp").exists(),
+        !out.exists() && !crate::common::has_temp_file(&d),
         "no partial output is left behind"
     );
 }

@@ -67,14 +67,18 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(
 
 /// The temporary file beside `path` that [`write_atomic`] and [`write_atomic_with`] write first:
 /// `<path>.<ext>.tmp`.
+/// `<path>.<pid>-<n>.tmp`: unique per process and call, so processes writing the same file at
+/// once (test runs, shards sharing a cache) never write into each other's temporary file, and
+/// the last complete rename wins.
 fn tmp_path(path: &Path) -> PathBuf {
-    path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ))
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}-{n}.tmp", std::process::id()));
+    path.with_file_name(name)
 }
 
-/// Writes `bytes` to `path` through `<path>.<ext>.tmp` and a rename, so a reader (or a run
+/// Writes `bytes` to `path` through a temporary file beside it and a rename, so a reader (or a run
 /// killed half-way) never sees a partial file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
     write_atomic_with(path, |tmp| {
@@ -139,6 +143,41 @@ mod tests {
         assert_eq!(e.path(), Path::new("x/a.json"));
     }
 
+    fn temp_files(dir: &Path) -> usize {
+        std::fs::read_dir(dir)
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .file_name()
+                    .to_string_lossy()
+                    .ends_with(".tmp")
+            })
+            .count()
+    }
+
+    #[test]
+    fn concurrent_writers_of_one_file_leave_a_complete_one() {
+        let dir = std::env::temp_dir().join(format!("vln-data-io-race-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("shared.json");
+        std::thread::scope(|s| {
+            for k in 0..8u32 {
+                let p = &p;
+                s.spawn(move || {
+                    let body = serde_json::to_vec(&vec![k; 50_000]).unwrap();
+                    for _ in 0..5 {
+                        write_atomic(p, &body).unwrap();
+                    }
+                });
+            }
+        });
+        let v: Vec<u32> = read_json(&p).unwrap();
+        assert!(v.len() == 50_000 && v.iter().all(|&x| x == v[0]));
+        assert_eq!(temp_files(&dir), 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn atomic_write_replaces_and_leaves_no_temp_file() {
         let dir = std::env::temp_dir().join(format!("vln-data-io-{}", std::process::id()));
@@ -147,7 +186,7 @@ mod tests {
         write_atomic(&p, b"[1]").unwrap();
         write_atomic(&p, b"[2]").unwrap();
         assert_eq!(read_json::<Vec<u32>>(&p).unwrap(), vec![2]);
-        assert!(!dir.join("out.json.tmp").exists());
+        assert_eq!(temp_files(&dir), 0);
         // sha256("[2]")
         assert_eq!(
             sha256_file(&p).unwrap(),
@@ -165,7 +204,12 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("w.safetensors");
         write_atomic_with::<FileError>(&p, |tmp| {
-            assert_eq!(tmp, dir.join("w.safetensors.tmp"));
+            let name = tmp.file_name().unwrap().to_string_lossy().into_owned();
+            assert!(
+                name.starts_with("w.safetensors.") && name.ends_with(".tmp"),
+                "{name}"
+            );
+            assert_eq!(tmp.parent(), Some(dir.as_path()));
             write_atomic(tmp, b"ok")
         })
         .unwrap();
@@ -180,7 +224,7 @@ mod tests {
         })
         .unwrap_err();
         assert!(e.to_string().contains("disk full"), "{e}");
-        assert!(!q.exists() && !dir.join("bad.safetensors.tmp").exists());
+        assert!(!q.exists() && temp_files(&dir) == 0);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
