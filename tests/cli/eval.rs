@@ -2,6 +2,7 @@
 //! variant's trajectories must be accepted by `dart-vln score`), and the text cache of the shipped model.
 
 use crate::common::{dart_vln, dart_vln_env, tiny_model, tiny_model_on, tmp};
+use std::path::{Path, PathBuf};
 
 fn every_variant_scores(task: &str) {
     let d = tmp(task);
@@ -117,39 +118,41 @@ fn bad_variant_and_model_are_named() {
     assert!(!out.exists(), "no output on a refused configuration");
 }
 
+/// A cache folder of its own under `d` (for `DART_VLN_CACHE`), with the default semantic cache
+/// linked in where there is one (else the run builds it).
+fn isolated_cache(d: &Path) -> PathBuf {
+    let cache = d.join("cache");
+    std::fs::create_dir_all(&cache).unwrap();
+    let sem = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
+    if sem.is_file() {
+        std::os::unix::fs::symlink(&sem, cache.join(vln_semantic::CACHE_FILE)).unwrap();
+    }
+    cache
+}
+
+/// `dart-vln eval --task r2r --split val_unseen ARGS --out OUT` with `DART_VLN_CACHE=cache`;
+/// returns the trajectory file and stderr.
+fn eval_with_cache(cache: &Path, out: &Path, args: &[&str]) -> (Vec<u8>, String) {
+    let mut a = vec!["eval", "--task", "r2r", "--split", "val_unseen"];
+    a.extend_from_slice(args);
+    a.extend(["--out", out.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln_env(&a, &[("DART_VLN_CACHE", cache.to_str().unwrap())]);
+    assert!(ok, "{err}");
+    (std::fs::read(out).unwrap(), err)
+}
+
 /// The instruction features of a split are cached on disk, keyed by task, split and encoder
 /// weights: a second run encodes nothing and gives the same trajectories.
 #[test]
 fn a_second_eval_encodes_no_instruction() {
     let d = tmp("text-cache");
-    let cache = d.join("cache");
-    std::fs::create_dir_all(&cache).unwrap();
-    // Reuse the default semantic cache where there is one (else this run builds it).
-    let sem = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
-    if sem.is_file() {
-        std::os::unix::fs::symlink(&sem, cache.join(vln_semantic::CACHE_FILE)).unwrap();
-    }
-    let env = [("DART_VLN_CACHE", cache.to_str().unwrap())];
+    let cache = isolated_cache(&d);
     let run = |out: &str| {
-        let out = d.join(out);
-        let (ok, _, err) = dart_vln_env(
-            &[
-                "eval",
-                "--task",
-                "r2r",
-                "--split",
-                "val_unseen",
-                "--variant",
-                "baseline",
-                "--limit",
-                "12",
-                "--out",
-                out.to_str().unwrap(),
-            ],
-            &env,
-        );
-        assert!(ok, "{err}");
-        (std::fs::read(out).unwrap(), err)
+        eval_with_cache(
+            &cache,
+            &d.join(out),
+            &["--variant", "baseline", "--limit", "12"],
+        )
     };
     let (first, err) = run("a.json");
     assert!(
@@ -179,12 +182,7 @@ fn a_second_eval_encodes_no_instruction() {
 #[test]
 fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
     let d = tmp("captions-on-demand");
-    let cache = d.join("cache");
-    std::fs::create_dir_all(&cache).unwrap();
-    let sem = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
-    if sem.is_file() {
-        std::os::unix::fs::symlink(&sem, cache.join(vln_semantic::CACHE_FILE)).unwrap();
-    }
+    let cache = isolated_cache(&d);
     let model = d.join("model");
     std::fs::create_dir_all(&model).unwrap();
     tiny_model_on(
@@ -194,29 +192,13 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
         vln_semantic::CAPTION_GRID_DIM,
         "captions",
     );
-    let env = [("DART_VLN_CACHE", cache.to_str().unwrap())];
+    let m = model.to_str().unwrap();
     let run = |out: &str| {
-        let out = d.join(out);
-        let (ok, _, err) = dart_vln_env(
-            &[
-                "eval",
-                "--task",
-                "r2r",
-                "--split",
-                "val_unseen",
-                "--variant",
-                "decay-only",
-                "--limit",
-                "2",
-                "--model",
-                model.to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-            ],
-            &env,
-        );
-        assert!(ok, "{err}");
-        (std::fs::read(out).unwrap(), err)
+        eval_with_cache(
+            &cache,
+            &d.join(out),
+            &["--variant", "decay-only", "--limit", "2", "--model", m],
+        )
     };
     let (first, err) = run("a.json");
     assert!(err.contains("building caption features"), "{err}");

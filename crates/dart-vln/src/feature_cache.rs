@@ -11,7 +11,8 @@ pub fn default_path() -> PathBuf {
     vln_data::cache_dir().join("semantic-features.safetensors")
 }
 
-/// Builds the cache at `out` (through a temporary file, so a failed build leaves nothing).
+/// Builds the semantic cache at `out` (the builder writes it atomically, so a failed build
+/// leaves nothing).
 pub fn build(
     ctx: &Ctx,
     out: &Path,
@@ -20,25 +21,13 @@ pub fn build(
 ) -> anyhow::Result<vln_semantic::CacheReport> {
     let data = ctx.data_dir()?;
     let enc = vln_data::locate_text_encoder(text_encoder)?;
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    let tmp = out.with_extension("safetensors.tmp");
     let opts = vln_semantic::BuildOptions {
         scans,
         ..Default::default()
     };
     tracing::info!("building semantic features into {} ...", out.display());
-    let mut r = match vln_semantic::build_cache(&data, &enc, &tmp, &opts) {
-        Ok(r) => r,
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e).context("building the semantic feature cache");
-        }
-    };
-    std::fs::rename(&tmp, out).with_context(|| format!("cannot write {}", out.display()))?;
-    r.path = out.to_path_buf();
-    Ok(r)
+    vln_semantic::build_cache(&data, &enc, out, &opts)
+        .context("building the semantic feature cache")
 }
 
 /// Opens the semantic cache at `path` (default location if `None`), building it on first use.
@@ -56,7 +45,9 @@ pub fn default_caption_path() -> PathBuf {
     vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE)
 }
 
-/// Builds the caption cache at `out`, with a progress bar over the sentence embedding.
+/// Builds the caption cache at `out`, with a progress bar over the sentence embedding. Given
+/// `scans`, it covers those and the scans the cache at `out` already holds: a build never drops
+/// scans that a later run would have to embed again (the embeddings of those it has are reused).
 pub fn build_captions(
     ctx: &Ctx,
     out: &Path,
@@ -65,9 +56,12 @@ pub fn build_captions(
 ) -> anyhow::Result<vln_semantic::CaptionReport> {
     let data = ctx.data_dir()?;
     let enc = vln_data::locate_text_encoder(text_encoder)?;
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
+    let scans = scans.map(|mut s| {
+        s.extend(vln_semantic::caption_cache_scans(out).unwrap_or_default());
+        s.sort();
+        s.dedup();
+        s
+    });
     tracing::info!(
         "building caption features into {} (one MiniLM embedding per distinct sentence) ...",
         out.display()
@@ -98,18 +92,16 @@ pub fn build_captions(
     Ok(r)
 }
 
-/// Opens the caption setting (semantic cache + caption cache, default locations if `None`),
-/// building the semantic cache on first use. The caption cache is (re)built when it lacks
-/// any scan of `needed` (every scan of the data folder if `None`), for those scans and the ones
-/// it has: a short run builds only what it reads (embedding the sentences takes most of the
-/// time), and a rebuild embeds only the new sentences.
+/// Opens the caption setting (the default semantic cache, built on first use, and the caption
+/// cache at `captions`, default location if `None`). The caption cache is built when it lacks
+/// a scan of `needed`, so a short run builds only what it reads (embedding the sentences takes
+/// most of the time).
 pub fn open_captions(
     ctx: &Ctx,
-    semantic: Option<&Path>,
     captions: Option<&Path>,
-    needed: Option<&[String]>,
+    needed: &[String],
 ) -> anyhow::Result<vln_semantic::CaptionFeatures> {
-    let sem = semantic.map(Path::to_path_buf).unwrap_or_else(default_path);
+    let sem = default_path();
     if !sem.exists() {
         build(ctx, &sem, None, None)?;
     }
@@ -117,16 +109,8 @@ pub fn open_captions(
         .map(Path::to_path_buf)
         .unwrap_or_else(default_caption_path);
     let have = vln_semantic::caption_cache_scans(&cap).unwrap_or_default();
-    let needed: Vec<String> = match needed {
-        Some(n) => n.to_vec(),
-        None => vln_scans::ScanSet::new(ctx.data_dir()?.connectivity_dir()).list()?,
-    };
     if needed.iter().any(|s| !have.contains(s)) {
-        let mut scans = have;
-        scans.extend(needed);
-        scans.sort();
-        scans.dedup();
-        build_captions(ctx, &cap, Some(scans), None)?;
+        build_captions(ctx, &cap, Some(needed.to_vec()), None)?;
     }
     vln_semantic::CaptionFeatures::open(&sem, &cap)
         .with_context(|| format!("opening caption features {}", cap.display()))

@@ -69,7 +69,7 @@ pub fn observations(
         }
         "captions" | "captions-norooms" => {
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            let f = crate::feature_cache::open_captions(ctx, None, path.as_deref(), Some(needed))?;
+            let f = crate::feature_cache::open_captions(ctx, path.as_deref(), needed)?;
             Ok(Box::new(if kind == "captions" { f } else { f.without_rooms() }))
         }
         other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], captions-norooms[:FILE], synthetic[:SEED] or upstream:DIR"),

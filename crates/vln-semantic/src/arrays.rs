@@ -1,14 +1,153 @@
 //! The flat record arrays of a feature cache, shared by the writer ([`crate::build`]) and the
-//! reader ([`crate::source`]), so that each tensor's name, dtype and shape is written down once.
+//! reader ([`crate::source`]), so that each tensor's name, dtype and shape is written down once;
+//! and the file handling both caches (semantic, caption) share: the safetensors file with a
+//! JSON index in its metadata, its version check and its scan → viewpoint → row map.
 //!
 //! Records are CSR-style: `*.off` holds `nv + 1` offsets into the per-record arrays of one kind
 //! (`los` line-of-sight objects, `cand` navigable candidates, `obj` REVERIE object candidates).
 
 use crate::SemanticError;
-use safetensors::tensor::Dtype;
+use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
-use std::path::Path;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 use vln_scans::NUM_VIEWS;
+use vln_text::MINILM_DIM;
+
+/// One tensor of a cache file: name, dtype, shape, little-endian bytes.
+pub(crate) type Entry<'n> = (&'n str, Dtype, Vec<usize>, Vec<u8>);
+
+/// The bytes of a cache file holding `tensors` and `index` (JSON) under metadata `key`.
+pub(crate) fn serialize_cache(
+    tensors: &[Entry<'_>],
+    key: &str,
+    index: &impl serde::Serialize,
+) -> Result<Vec<u8>, String> {
+    let views = tensors
+        .iter()
+        .map(|(n, dt, shape, data)| {
+            TensorView::new(*dt, shape.clone(), data)
+                .map(|v| (*n, v))
+                .map_err(|e| format!("{n}: {e}"))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    let meta = serde_json::to_string(index).map_err(|e| e.to_string())?;
+    let info = HashMap::from([(key.to_string(), meta)]);
+    safetensors::serialize(views, Some(info)).map_err(|e| e.to_string())
+}
+
+/// The file at `path` (or `path/file` for a directory) and its bytes; `what` names the cache
+/// and how to build it when the file is missing.
+pub(crate) fn read_cache_file(
+    path: &Path,
+    file: &str,
+    what: &str,
+) -> Result<(PathBuf, Vec<u8>), SemanticError> {
+    let path = if path.is_dir() {
+        path.join(file)
+    } else {
+        path.to_path_buf()
+    };
+    if !path.is_file() {
+        return Err(SemanticError::Missing {
+            what: what.into(),
+            path,
+        });
+    }
+    let bytes = std::fs::read(&path).map_err(|e| SemanticError::io(&path, e))?;
+    Ok((path, bytes))
+}
+
+/// The tensors of a cache's `bytes` and its JSON index under metadata `key` (`kind` names the
+/// cache in the error when the key is absent).
+pub(crate) fn parse_cache<'b, T: serde::de::DeserializeOwned>(
+    bytes: &'b [u8],
+    path: &Path,
+    key: &str,
+    kind: &str,
+) -> Result<(SafeTensors<'b>, T), SemanticError> {
+    let not_st =
+        |e: safetensors::SafeTensorError| bad(path, format!("not a safetensors file: {e}"));
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(not_st)?;
+    let st = SafeTensors::deserialize(bytes).map_err(not_st)?;
+    let text = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(key))
+        .ok_or_else(|| bad(path, format!("no {key:?} metadata: not a {kind}")))?;
+    let index = serde_json::from_str(text).map_err(|e| bad(path, format!("index: {e}")))?;
+    Ok((st, index))
+}
+
+/// Refuses a cache of another format version or embedding width.
+pub(crate) fn check_version(
+    path: &Path,
+    version: u32,
+    dim: usize,
+    want: u32,
+) -> Result<(), SemanticError> {
+    if version != want || dim != MINILM_DIM {
+        return Err(bad(
+            path,
+            format!("cache version {version} / dim {dim} (this build reads version {want} / dim {MINILM_DIM}): rebuild it"),
+        ));
+    }
+    Ok(())
+}
+
+/// scan → viewpoint id → row of a cache.
+pub(crate) type Rows = HashMap<String, HashMap<String, usize>>;
+
+/// The row of `vp` of `scan` in `rows` (of the cache at `path`), or an error naming the unknown
+/// scan or viewpoint.
+pub(crate) fn lookup_row(
+    rows: &Rows,
+    path: &Path,
+    scan: &str,
+    vp: &str,
+) -> Result<usize, vln_observe::ObserveError> {
+    let m = rows
+        .get(scan)
+        .ok_or_else(|| vln_scans::ScanError::UnknownScan {
+            scan: scan.to_string(),
+            path: path.to_path_buf(),
+        })?;
+    Ok(*m
+        .get(vp)
+        .ok_or_else(|| vln_scans::ScanError::UnknownViewpoint {
+            scan: scan.to_string(),
+            viewpoint: vp.to_string(),
+        })?)
+}
+
+/// scan → viewpoint id → row, from the index's `(scan, count)` list and viewpoint list.
+pub(crate) fn viewpoint_rows(
+    path: &Path,
+    scans: &[(String, usize)],
+    viewpoints: &[String],
+) -> Result<Rows, SemanticError> {
+    if scans.iter().map(|s| s.1).sum::<usize>() != viewpoints.len() {
+        return Err(bad(
+            path,
+            "index: scan viewpoint counts do not add up to the viewpoint list",
+        ));
+    }
+    let mut rows = Rows::new();
+    let mut at = 0;
+    for (scan, n) in scans {
+        let mut m = HashMap::with_capacity(*n);
+        for vp in &viewpoints[at..at + n] {
+            if m.insert(vp.clone(), m.len() + at).is_some() {
+                return Err(bad(path, format!("scan {scan}: duplicate viewpoint {vp}")));
+            }
+        }
+        at += n;
+        if rows.insert(scan.clone(), m).is_some() {
+            return Err(bad(path, format!("duplicate scan {scan}")));
+        }
+    }
+    Ok(rows)
+}
 
 /// The cache's record arrays (the name embeddings and the JSON index travel beside them).
 #[derive(Default)]
@@ -47,7 +186,7 @@ fn le_bytes<T: Copy, const N: usize>(v: &[T], f: impl Fn(T) -> [u8; N]) -> Vec<u
 impl CacheArrays {
     /// The arrays as safetensors entries (name, dtype, shape, little-endian bytes) for `nv`
     /// viewpoints.
-    pub fn to_tensors(&self, nv: usize) -> Vec<(&'static str, Dtype, Vec<usize>, Vec<u8>)> {
+    pub fn to_tensors(&self, nv: usize) -> Vec<Entry<'static>> {
         let f32b = |v: &[f32]| le_bytes(v, f32::to_le_bytes);
         let u32b = |v: &[u32]| le_bytes(v, u32::to_le_bytes);
         let (m, c, k) = (

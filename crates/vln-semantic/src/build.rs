@@ -39,10 +39,10 @@
 //! signal. [`BuildOptions::detections`] is kept so the cache records the choice; setting it
 //! is rejected.
 
-use crate::arrays::CacheArrays;
+use crate::arrays::{serialize_cache, CacheArrays};
 use crate::{SemanticError, CACHE_FILE, CACHE_VERSION, SETTING};
 use nalgebra::Point3;
-use safetensors::tensor::{Dtype, TensorView};
+use safetensors::tensor::Dtype;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -495,7 +495,11 @@ pub fn build_cache(
     if let Some(dir) = out_path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| SemanticError::io(dir, e))?;
     }
-    std::fs::write(&out_path, &bytes).map_err(|e| SemanticError::io(&out_path, e))?;
+    // Through a temporary file and a rename: a failed or concurrent build leaves no partial cache.
+    vln_data::io::write_atomic(&out_path, &bytes).map_err(|e| SemanticError::Malformed {
+        path: out_path.clone(),
+        msg: e.to_string(),
+    })?;
     Ok(CacheReport {
         path: out_path,
         bytes: bytes.len() as u64,
@@ -511,17 +515,7 @@ fn serialize(a: &CacheArrays, emb: &[f32], index: &CacheIndex) -> Result<Vec<u8>
     let emb_bytes: Vec<u8> = emb.iter().flat_map(|x| x.to_le_bytes()).collect();
     let mut tensors = vec![("names.emb", Dtype::F32, vec![nn, MINILM_DIM], emb_bytes)];
     tensors.extend(a.to_tensors(index.viewpoints.len()));
-    let views = tensors
-        .iter()
-        .map(|(n, dt, shape, data)| {
-            TensorView::new(*dt, shape.clone(), data)
-                .map(|v| (*n, v))
-                .map_err(|e| format!("{n}: {e}"))
-        })
-        .collect::<Result<Vec<_>, String>>()?;
-    let meta = serde_json::to_string(index).map_err(|e| e.to_string())?;
-    let info = std::collections::HashMap::from([(INDEX_KEY.to_string(), meta)]);
-    safetensors::serialize(views, Some(info)).map_err(|e| e.to_string())
+    serialize_cache(&tensors, INDEX_KEY, index)
 }
 
 #[cfg(test)]

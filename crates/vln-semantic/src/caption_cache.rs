@@ -28,11 +28,13 @@
 //! ceiling objects are placed at their floor foot-point, which is the right direction and a
 //! rough distance.
 
-use crate::arrays::{bad, Reader};
+use crate::arrays::{
+    bad, check_version, parse_cache, read_cache_file, serialize_cache, viewpoint_rows, Entry,
+    Reader,
+};
 use crate::captions::{RoomLabels, ScanCaptions};
 use crate::{SemanticError, CAPTION_CACHE_VERSION, CAPTION_SETTING};
-use safetensors::tensor::{Dtype, TensorView};
-use safetensors::SafeTensors;
+use safetensors::tensor::Dtype;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -277,6 +279,9 @@ pub fn build_caption_cache(
         a.sent_off.push(a.sent_text.len() as u32);
     }
     let bytes = serialize(&a, emb_f16, &index).map_err(|msg| bad(&out_path, msg))?;
+    if let Some(dir) = out_path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| SemanticError::io(dir, e))?;
+    }
     vln_data::io::write_atomic(&out_path, &bytes).map_err(|e| bad(&out_path, e.to_string()))?;
     Ok(CaptionReport {
         path: out_path,
@@ -307,7 +312,7 @@ fn serialize(a: &Arrays, emb_f16: Vec<u8>, index: &CaptionIndex) -> Result<Vec<u
     let nv = index.viewpoints.len();
     let nd = a.det_view.len();
     let u32b = |v: &[u32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let tensors: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+    let tensors: Vec<Entry<'_>> = vec![
         (
             "sent.emb",
             Dtype::F16,
@@ -350,17 +355,7 @@ fn serialize(a: &Arrays, emb_f16: Vec<u8>, index: &CaptionIndex) -> Result<Vec<u
             a.det_geo.iter().flat_map(|x| x.to_le_bytes()).collect(),
         ),
     ];
-    let views = tensors
-        .iter()
-        .map(|(n, dt, shape, data)| {
-            TensorView::new(*dt, shape.clone(), data)
-                .map(|v| (*n, v))
-                .map_err(|e| format!("{n}: {e}"))
-        })
-        .collect::<Result<Vec<_>, String>>()?;
-    let meta = serde_json::to_string(index).map_err(|e| e.to_string())?;
-    let info = HashMap::from([(CAPTION_INDEX_KEY.to_string(), meta)]);
-    safetensors::serialize(views, Some(info)).map_err(|e| e.to_string())
+    serialize_cache(&tensors, CAPTION_INDEX_KEY, index)
 }
 
 /// The scans a caption cache at `path` holds, from its header alone (`None` if there is no
@@ -390,55 +385,26 @@ pub(crate) struct CaptionCache {
     pub emb: Vec<u16>,
     pub a: Arrays,
     /// scan → viewpoint id → row
-    pub rows: HashMap<String, HashMap<String, usize>>,
+    pub rows: crate::arrays::Rows,
 }
 
 impl CaptionCache {
     pub fn open(path: &Path) -> Result<Self, SemanticError> {
-        let path = if path.is_dir() {
-            path.join(CAPTION_CACHE_FILE)
-        } else {
-            path.to_path_buf()
-        };
-        if !path.is_file() {
-            return Err(SemanticError::Missing {
-                what: "caption feature cache (build it with `dart-vln features build --setting captions`)".into(),
-                path,
-            });
-        }
-        let bytes = std::fs::read(&path).map_err(|e| SemanticError::io(&path, e))?;
-        let not_st =
-            |e: safetensors::SafeTensorError| bad(&path, format!("not a safetensors file: {e}"));
-        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(not_st)?;
-        let st = SafeTensors::deserialize(&bytes).map_err(not_st)?;
-        let text = meta
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(CAPTION_INDEX_KEY))
-            .ok_or_else(|| {
-                bad(
-                    &path,
-                    format!("no {CAPTION_INDEX_KEY:?} metadata: not a caption feature cache"),
-                )
-            })?;
-        let index: CaptionIndex =
-            serde_json::from_str(text).map_err(|e| bad(&path, format!("index: {e}")))?;
-        if index.version != CAPTION_CACHE_VERSION || index.minilm_dim != MINILM_DIM {
-            return Err(bad(
-                &path,
-                format!(
-                    "cache version {} / dim {} (this build reads version {CAPTION_CACHE_VERSION} / dim {MINILM_DIM}): rebuild it",
-                    index.version, index.minilm_dim
-                ),
-            ));
-        }
+        let (path, bytes) = read_cache_file(
+            path,
+            CAPTION_CACHE_FILE,
+            "caption feature cache (build it with `dart-vln features build --setting captions`)",
+        )?;
+        let (st, index): (_, CaptionIndex) =
+            parse_cache(&bytes, &path, CAPTION_INDEX_KEY, "caption feature cache")?;
+        check_version(
+            &path,
+            index.version,
+            index.minilm_dim,
+            CAPTION_CACHE_VERSION,
+        )?;
+        let rows = viewpoint_rows(&path, &index.scans, &index.viewpoints)?;
         let nv = index.viewpoints.len();
-        if index.scans.iter().map(|s| s.1).sum::<usize>() != nv {
-            return Err(bad(
-                &path,
-                "index: scan viewpoint counts do not add up to the viewpoint list",
-            ));
-        }
         let r = Reader {
             st: &st,
             path: &path,
@@ -502,22 +468,6 @@ impl CaptionCache {
                 .any(|&c| c as usize >= crate::captions::COCO_CLASSES.len())
         {
             return Err(bad(&path, "room, view or class index out of range"));
-        }
-        let mut rows: HashMap<String, HashMap<String, usize>> = HashMap::new();
-        let mut at = 0;
-        for (scan, n) in &index.scans {
-            let m: HashMap<String, usize> = index.viewpoints[at..at + n]
-                .iter()
-                .enumerate()
-                .map(|(j, vp)| (vp.clone(), at + j))
-                .collect();
-            if m.len() != *n {
-                return Err(bad(&path, format!("scan {scan}: duplicate viewpoint")));
-            }
-            at += n;
-            if rows.insert(scan.clone(), m).is_some() {
-                return Err(bad(&path, format!("duplicate scan {scan}")));
-            }
         }
         Ok(CaptionCache {
             path,

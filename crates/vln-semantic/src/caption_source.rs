@@ -3,6 +3,7 @@
 //! detections with crop captions) and the Matterport3D room labels. Feature layout in the
 //! crate docs.
 
+use crate::arrays::lookup_row;
 use crate::caption_cache::{CaptionCache, DET_GEO, NO_ROOM};
 use crate::captions::{COCO_CLASSES, NUM_ROOMS};
 use crate::{
@@ -11,7 +12,7 @@ use crate::{
 };
 use std::path::Path;
 use vln_observe::{Observation, ObservationSource, ObserveError, Patches};
-use vln_scans::{ScanError, NUM_VIEWS};
+use vln_scans::NUM_VIEWS;
 use vln_text::MINILM_DIM;
 
 /// Offsets of the caption columns inside a view row (after the semantic view feature).
@@ -73,18 +74,7 @@ impl CaptionFeatures {
     }
 
     fn row(&self, scan: &str, vp: &str) -> Result<usize, ObserveError> {
-        let m = self
-            .caps
-            .rows
-            .get(scan)
-            .ok_or_else(|| ScanError::UnknownScan {
-                scan: scan.to_string(),
-                path: self.caps.path.clone(),
-            })?;
-        Ok(*m.get(vp).ok_or_else(|| ScanError::UnknownViewpoint {
-            scan: scan.to_string(),
-            viewpoint: vp.to_string(),
-        })?)
+        lookup_row(&self.caps.rows, &self.caps.path, scan, vp)
     }
 
     fn assemble(&self, sem: Observation, r: usize, pos: [f32; 3]) -> Observation {

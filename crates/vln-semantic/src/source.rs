@@ -3,14 +3,15 @@
 //! (offsets, index ranges, finiteness); `observe` assembles the feature
 //! layout of the crate docs from the stored records.
 
-use crate::arrays::{bad, CacheArrays, Reader};
+use crate::arrays::{
+    check_version, lookup_row, parse_cache, read_cache_file, viewpoint_rows, CacheArrays, Reader,
+    Rows,
+};
 use crate::build::{CacheIndex, CacheStats, INDEX_KEY};
 use crate::{SemanticError, CACHE_VERSION, GRID_DIM, OBJ_DIM, SETTING, SIGMA_M, VIEW_DIM};
-use safetensors::SafeTensors;
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use vln_observe::{Objects, Observation, ObservationSource, ObserveError, Patches};
-use vln_scans::{ScanError, NUM_VIEWS};
+use vln_scans::NUM_VIEWS;
 use vln_text::MINILM_DIM;
 
 /// Semantic-perception observations read from a feature cache.
@@ -18,7 +19,7 @@ pub struct SemanticFeatures {
     path: PathBuf,
     index: CacheIndex,
     /// scan → (first viewpoint row, viewpoint id → row)
-    rows: HashMap<String, HashMap<String, usize>>,
+    rows: Rows,
     emb: Vec<f32>,
     arrays: CacheArrays,
 }
@@ -26,47 +27,16 @@ pub struct SemanticFeatures {
 impl SemanticFeatures {
     /// Opens and validates a cache file (or a directory holding [`crate::CACHE_FILE`]).
     pub fn open(path: &Path) -> Result<Self, SemanticError> {
-        let path = if path.is_dir() {
-            path.join(crate::CACHE_FILE)
-        } else {
-            path.to_path_buf()
-        };
-        if !path.is_file() {
-            return Err(SemanticError::Missing {
-                what: "semantic feature cache (build it with `dart-vln features build`)".into(),
-                path,
-            });
-        }
-        let bytes = std::fs::read(&path).map_err(|e| SemanticError::io(&path, e))?;
-        let (_, meta) = SafeTensors::read_metadata(&bytes)
-            .map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
-        let st = SafeTensors::deserialize(&bytes)
-            .map_err(|e| bad(&path, format!("not a safetensors file: {e}")))?;
-        let text = meta
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(INDEX_KEY))
-            .ok_or_else(|| {
-                bad(
-                    &path,
-                    format!("no {INDEX_KEY:?} metadata: not a semantic feature cache"),
-                )
-            })?;
-        let index: CacheIndex =
-            serde_json::from_str(text).map_err(|e| bad(&path, format!("index: {e}")))?;
-        if index.version != CACHE_VERSION || index.minilm_dim != MINILM_DIM {
-            return Err(bad(
-                &path,
-                format!("cache version {} / dim {} (this build reads version {CACHE_VERSION} / dim {MINILM_DIM}): rebuild it", index.version, index.minilm_dim),
-            ));
-        }
+        let (path, bytes) = read_cache_file(
+            path,
+            crate::CACHE_FILE,
+            "semantic feature cache (build it with `dart-vln features build`)",
+        )?;
+        let (st, index): (_, CacheIndex) =
+            parse_cache(&bytes, &path, INDEX_KEY, "semantic feature cache")?;
+        check_version(&path, index.version, index.minilm_dim, CACHE_VERSION)?;
+        let rows = viewpoint_rows(&path, &index.scans, &index.viewpoints)?;
         let nv = index.viewpoints.len();
-        if index.scans.iter().map(|s| s.1).sum::<usize>() != nv {
-            return Err(bad(
-                &path,
-                "index: scan viewpoint counts do not add up to the viewpoint list",
-            ));
-        }
         let r = Reader {
             st: &st,
             path: &path,
@@ -74,20 +44,6 @@ impl SemanticFeatures {
         let nn = index.names.len();
         let emb = r.f32("names.emb", nn, MINILM_DIM)?;
         let arrays = CacheArrays::read(&r, nv, nn, index.obj_ids.len())?;
-        let mut rows: HashMap<String, HashMap<String, usize>> = HashMap::new();
-        let mut at = 0;
-        for (scan, n) in &index.scans {
-            let mut m = HashMap::with_capacity(*n);
-            for vp in &index.viewpoints[at..at + n] {
-                if m.insert(vp.clone(), m.len() + at).is_some() {
-                    return Err(bad(&path, format!("scan {scan}: duplicate viewpoint {vp}")));
-                }
-            }
-            at += n;
-            if rows.insert(scan.clone(), m).is_some() {
-                return Err(bad(&path, format!("duplicate scan {scan}")));
-            }
-        }
         Ok(SemanticFeatures {
             path,
             index,
@@ -144,14 +100,7 @@ impl SemanticFeatures {
     }
 
     fn row(&self, scan: &str, vp: &str) -> Result<usize, ObserveError> {
-        let m = self.rows.get(scan).ok_or_else(|| ScanError::UnknownScan {
-            scan: scan.to_string(),
-            path: self.path.clone(),
-        })?;
-        Ok(*m.get(vp).ok_or_else(|| ScanError::UnknownViewpoint {
-            scan: scan.to_string(),
-            viewpoint: vp.to_string(),
-        })?)
+        lookup_row(&self.rows, &self.path, scan, vp)
     }
 
     fn assemble(&self, r: usize) -> Observation {

@@ -15,14 +15,8 @@ use vln_text::{MiniLm, MINILM_DIM};
 
 const SCAN: &str = "17DRP5sb8fy";
 
-fn data() -> DataDir {
-    DataDir::locate(None).expect("benchmark data (../shared/data) is required for this test")
-}
-
-fn encoder_dir() -> PathBuf {
-    vln_data::locate_text_encoder(None)
-        .expect("text encoder (../shared/models/minilm-l6) is required for this test")
-}
+mod common;
+use common::{data, encoder_dir};
 
 /// Semantic and caption caches of the test scan, built once per test binary.
 fn caches() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {

@@ -3,20 +3,13 @@
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
-use vln_data::DataDir;
 use vln_observe::ObservationSource;
 use vln_semantic::{build_cache, BuildOptions, SemanticFeatures, GRID_DIM, OBJ_DIM, VIEW_DIM};
 
 const SCAN: &str = "17DRP5sb8fy";
 
-fn data() -> DataDir {
-    DataDir::locate(None).expect("benchmark data (../shared/data) is required for this test")
-}
-
-fn encoder_dir() -> PathBuf {
-    vln_data::locate_text_encoder(None)
-        .expect("text encoder (../shared/models/minilm-l6) is required for this test")
-}
+mod common;
+use common::{data, encoder_dir};
 
 fn opts() -> BuildOptions {
     BuildOptions {

@@ -34,15 +34,7 @@ pub fn run(ctx: &Ctx, cmd: FeaturesCmd) -> anyhow::Result<()> {
     match cmd {
         FeaturesCmd::Build(a) if a.setting != Setting::Semantic => {
             let out = a.out.unwrap_or_else(feature_cache::default_caption_path);
-            // --scans adds to what the cache at --out holds: it never drops scans that a later
-            // run would have to embed again.
-            let scans = a.scans.map(|mut s| {
-                s.extend(vln_semantic::caption_cache_scans(&out).unwrap_or_default());
-                s.sort();
-                s.dedup();
-                s
-            });
-            let r = feature_cache::build_captions(ctx, &out, scans, a.text_encoder.as_deref())?;
+            let r = feature_cache::build_captions(ctx, &out, a.scans, a.text_encoder.as_deref())?;
             println!(
                 "{}: {} scans, {} viewpoints, {} distinct sentences ({} reused from the previous cache), {} detections, {:.1} MB in {:.1} s (embedding {:.1} s)",
                 r.path.display(),
