@@ -9,7 +9,8 @@
 //! * [`captions`] — the readers of the image-derived text files (per-view BLIP captions and
 //!   DETR detections, `captions/<scan>.json`; room labels, `rooms/vp2room_label.json`);
 //! * [`caption_cache`] — [`build_caption_cache`]: their records and one MiniLM embedding per
-//!   distinct sentence (207,750 in all), reused by a rebuild;
+//!   distinct sentence (207,750 in all: `dart-vln features build --setting captions`, 193 MB,
+//!   27 min on 2 cores), reused by a rebuild;
 //! * [`CaptionFeatures`] — the `captions` setting: the semantic setting plus what the images
 //!   say about every view (layout below).
 //!
