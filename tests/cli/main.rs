@@ -15,3 +15,4 @@ mod setup;
 mod shard_merge;
 mod shipped_model;
 mod show;
+mod sweep;

@@ -9,82 +9,175 @@ use vln_data::Task;
 
 /// DART controls: a named variant, then any hyper-parameter or switch overridden by flag.
 /// Defaults are the paper's values (β_rev 0.06; the upstream code default is 0.0).
+///
+/// Every flag takes a comma-separated list: `eval` and `compare` accept one value per flag,
+/// `sweep` runs the grid of all combinations ([`DartArgs::grid`]).
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct DartArgs {
     /// λ of the read-side decay exp(−λ·age) [0.12].
-    #[arg(long)]
-    pub decay_lambda: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub decay_lambda: Vec<f64>,
     /// α of the read-side repeat factor 1 − α·c/(c+1) [0.15].
-    #[arg(long)]
-    pub repeat_weight: Option<f64>,
-    /// Lower clamp of memory weights, wmin [0.35].
-    #[arg(long)]
-    pub min_mem_weight: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub repeat_weight: Vec<f64>,
+    /// Lower clamp of memory weights, wmin [0.35] (also the floor at which `decay-prune` drops a slot).
+    #[arg(long, value_delimiter = ',')]
+    pub min_mem_weight: Vec<f64>,
     /// Upper clamp of memory weights, wmax [1.0].
-    #[arg(long)]
-    pub max_mem_weight: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub max_mem_weight: Vec<f64>,
     /// β_back: penalty when a candidate's first hop is the node just left [0.22].
-    #[arg(long)]
-    pub backtrack_penalty: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub backtrack_penalty: Vec<f64>,
     /// β_rev: penalty when the first hop was visited ≥ k times [0.06; upstream code: 0.0].
-    #[arg(long)]
-    pub revisit_penalty: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub revisit_penalty: Vec<f64>,
     /// k of the revisit penalty [2].
-    #[arg(long)]
-    pub revisit_thresh: Option<u32>,
+    #[arg(long, value_delimiter = ',')]
+    pub revisit_thresh: Vec<u32>,
     /// First decision step (0-based) at which anti-loop applies [1].
-    #[arg(long)]
-    pub anti_loop_min_step: Option<usize>,
+    #[arg(long, value_delimiter = ',')]
+    pub anti_loop_min_step: Vec<usize>,
     /// Write gate g0 [0.15].
-    #[arg(long)]
-    pub base_gate: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub base_gate: Vec<f64>,
     /// Write gate λn (novelty) [0.35].
-    #[arg(long)]
-    pub novelty_weight: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub novelty_weight: Vec<f64>,
     /// Write gate λa (age) [0.20].
-    #[arg(long)]
-    pub age_weight: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub age_weight: Vec<f64>,
     /// Write gate λc (repeats) [0.15].
-    #[arg(long)]
-    pub gate_repeat_weight: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub gate_repeat_weight: Vec<f64>,
     /// Write gate gmin [0.05].
-    #[arg(long)]
-    pub min_gate: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub min_gate: Vec<f64>,
     /// Write gate gmax [0.85].
-    #[arg(long)]
-    pub max_gate: Option<f64>,
+    #[arg(long, value_delimiter = ',')]
+    pub max_gate: Vec<f64>,
     /// Write gate T_max in steps [20].
-    #[arg(long)]
-    pub gate_age_horizon: Option<u32>,
+    #[arg(long, value_delimiter = ',')]
+    pub gate_age_horizon: Vec<u32>,
     /// Write gate r_match in metres [0.75].
-    #[arg(long)]
-    pub match_radius: Option<f32>,
+    #[arg(long, value_delimiter = ',')]
+    pub match_radius: Vec<f32>,
     /// Force the write-side update gate on or off (overrides the variant).
-    #[arg(long)]
-    pub write_update: Option<bool>,
+    #[arg(long, value_delimiter = ',')]
+    pub write_update: Vec<bool>,
     /// Force the read-side decay on or off (overrides the variant).
-    #[arg(long)]
-    pub read_decay: Option<bool>,
+    #[arg(long, value_delimiter = ',')]
+    pub read_decay: Vec<bool>,
     /// Force anti-loop on or off (overrides the variant).
-    #[arg(long)]
-    pub anti_loop: Option<bool>,
+    #[arg(long, value_delimiter = ',')]
+    pub anti_loop: Vec<bool>,
+    /// Force pruning of floored slots from the readout on or off (overrides the variant).
+    #[arg(long, value_delimiter = ',')]
+    pub read_prune: Vec<bool>,
+}
+
+/// One flag of [`DartArgs`] that was given: its values, and how each sets a [`DartConfig`].
+struct Axis {
+    flag: String,
+    values: Vec<(String, Box<dyn Fn(&mut DartConfig)>)>,
+}
+
+/// One setting of a [`DartArgs::grid`]: the flag values that make it, and its configuration.
+#[derive(Debug, Clone)]
+pub struct GridPoint {
+    /// `(flag, value)` of every flag with more than one value, in flag order.
+    pub varied: Vec<(String, String)>,
+    pub config: DartConfig,
+}
+
+impl GridPoint {
+    /// `--decay-lambda 0.05 --backtrack-penalty 0.4` (or "defaults" for a grid of one).
+    pub fn label(&self) -> String {
+        if self.varied.is_empty() {
+            return "defaults".into();
+        }
+        let parts: Vec<String> = self
+            .varied
+            .iter()
+            .map(|(f, v)| format!("{f} {v}"))
+            .collect();
+        parts.join(" ")
+    }
 }
 
 impl DartArgs {
-    /// The configuration for `variant` with every given flag applied on top.
-    pub fn config(&self, variant: Variant) -> anyhow::Result<DartConfig> {
-        let mut c = DartConfig::for_variant(variant);
-        macro_rules! set {
-            ($($field:ident => $target:ident),* $(,)?) => { $( if let Some(v) = self.$field { c.$target = v; } )* };
+    /// The given flags in declaration order (the one list of DART flags and their fields).
+    fn axes(&self) -> Vec<Axis> {
+        let mut out = Vec::new();
+        macro_rules! axes {
+            ($($field:ident => $target:ident),* $(,)?) => { $(
+                if !self.$field.is_empty() {
+                    out.push(Axis {
+                        flag: format!("--{}", stringify!($field).replace('_', "-")),
+                        values: self.$field.iter().map(|&v| {
+                            let set: Box<dyn Fn(&mut DartConfig)> =
+                                Box::new(move |c: &mut DartConfig| c.$target = v);
+                            (v.to_string(), set)
+                        }).collect(),
+                    });
+                }
+            )* };
         }
-        set!(decay_lambda => decay_lambda, repeat_weight => repeat_weight, min_mem_weight => min_mem_weight,
+        axes!(decay_lambda => decay_lambda, repeat_weight => repeat_weight, min_mem_weight => min_mem_weight,
              max_mem_weight => max_mem_weight, backtrack_penalty => backtrack_penalty, revisit_penalty => revisit_penalty,
              revisit_thresh => revisit_thresh, anti_loop_min_step => min_step, base_gate => base_gate,
              novelty_weight => novelty_weight, age_weight => age_weight, gate_repeat_weight => gate_repeat_weight,
              min_gate => min_gate, max_gate => max_gate, gate_age_horizon => gate_age_horizon, match_radius => match_radius,
-             write_update => write_update, read_decay => read_decay, anti_loop => anti_loop);
+             write_update => write_update, read_decay => read_decay, anti_loop => anti_loop, read_prune => read_prune);
+        out
+    }
+
+    /// The configuration for `variant` with every given flag applied on top; a flag with more
+    /// than one value is an error here (a grid is `sweep`'s).
+    pub fn config(&self, variant: Variant) -> anyhow::Result<DartConfig> {
+        let mut c = DartConfig::for_variant(variant);
+        for axis in self.axes() {
+            if axis.values.len() > 1 {
+                anyhow::bail!(
+                    "{} has {} values; a grid of settings is run by `dart-vln sweep`",
+                    axis.flag,
+                    axis.values.len()
+                );
+            }
+            (axis.values[0].1)(&mut c);
+        }
         c.validate()?;
         Ok(c)
+    }
+
+    /// Every combination of the given values on top of `variant`, the last flag varying
+    /// fastest. Each is validated; an invalid one is an error naming its flags.
+    pub fn grid(&self, variant: Variant) -> anyhow::Result<Vec<GridPoint>> {
+        let axes = self.axes();
+        let mut points = vec![GridPoint {
+            varied: Vec::new(),
+            config: DartConfig::for_variant(variant),
+        }];
+        for axis in &axes {
+            let mut next = Vec::with_capacity(points.len() * axis.values.len());
+            for p in &points {
+                for (label, set) in &axis.values {
+                    let mut q = p.clone();
+                    set(&mut q.config);
+                    if axis.values.len() > 1 {
+                        q.varied.push((axis.flag.clone(), label.clone()));
+                    }
+                    next.push(q);
+                }
+            }
+            points = next;
+        }
+        for p in &points {
+            p.config
+                .validate()
+                .map_err(|e| anyhow::anyhow!("sweep setting {}: {e}", p.label()))?;
+        }
+        Ok(points)
     }
 }
 

@@ -326,3 +326,103 @@ mod tests {
         assert_eq!(tick_label(0.0), "0");
     }
 }
+
+/// `sweep.svg`: one horizontal bar per setting of a sweep (its `metric` on the tuning split),
+/// the chosen one filled, the paper's defaults as a dashed line, each bar labelled with its
+/// setting and value.
+pub fn sweep_svg(
+    title: &str,
+    metric: &str,
+    bars: &[(String, f64)],
+    chosen: usize,
+    defaults: f64,
+) -> String {
+    let label_w = bars
+        .iter()
+        .map(|(l, _)| text_width(l, 12.0))
+        .fold(80.0, f64::max)
+        + 16.0;
+    let (plot_w, row_h, pad, header) = (360.0, 24.0, 16.0, 70.0);
+    let value_w = 70.0;
+    let width = pad + label_w + plot_w + value_w + pad;
+    let height = header + row_h * bars.len().max(1) as f64 + 44.0;
+    let finite = bars
+        .iter()
+        .map(|b| b.1)
+        .chain([defaults])
+        .filter(|v| v.is_finite());
+    let hi = finite.clone().fold(0.0f64, f64::max);
+    let lo = finite.fold(0.0f64, f64::min);
+    let (lo, hi) = if hi > lo {
+        (lo, hi * 1.05)
+    } else {
+        (lo, lo + 1.0)
+    };
+    let x0 = pad + label_w;
+    let x = |v: f64| x0 + (v - lo) / (hi - lo) * plot_w;
+    let (top, bottom) = (header, header + row_h * bars.len().max(1) as f64);
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        r##"<svg xmlns="http://www.w3.org/2000/svg" width="{width:.0}" height="{height:.0}" viewBox="0 0 {width:.1} {height:.1}" font-family="{FONT}">
+<rect width="100%" height="100%" fill="#ffffff"/>
+<text x="{pad}" y="26" font-size="16" font-weight="bold">{}</text>
+<text x="{pad}" y="48" font-size="12" fill="#333">filled bar = chosen setting; dashed line = the paper's defaults ({})</text>"##,
+        esc(title),
+        if defaults.is_finite() {
+            format!("{defaults:.2}")
+        } else {
+            "not run".into()
+        }
+    );
+    for t in ticks(lo, hi) {
+        let _ = writeln!(
+            o,
+            r##"<line x1="{0:.1}" y1="{top:.1}" x2="{0:.1}" y2="{bottom:.1}" stroke="#e2e2e2"/><text x="{0:.1}" y="{1:.1}" font-size="11" fill="#444" text-anchor="middle">{2}</text>"##,
+            x(t),
+            bottom + 15.0,
+            tick_label(t).trim_start_matches('+')
+        );
+    }
+    for (i, (label, v)) in bars.iter().enumerate() {
+        let y = top + row_h * i as f64;
+        let c = COLOURS[0];
+        let fill = if i == chosen { c } else { "#ffffff" };
+        let _ = writeln!(
+            o,
+            r#"<text x="{:.1}" y="{:.1}" font-size="12" text-anchor="end">{}</text>"#,
+            x0 - 8.0,
+            y + row_h * 0.5 + 4.0,
+            esc(label)
+        );
+        if v.is_finite() {
+            let _ = writeln!(
+                o,
+                r##"<rect class="bar" data-setting="{}" x="{x0:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="{fill}" stroke="{c}" stroke-width="1.5"/><text x="{:.1}" y="{:.1}" font-size="11" fill="#222">{v:.2}</text>"##,
+                i + 1,
+                y + 4.0,
+                (x(*v) - x0).max(0.0),
+                row_h - 8.0,
+                x(*v) + 6.0,
+                y + row_h * 0.5 + 4.0
+            );
+        }
+    }
+    if defaults.is_finite() {
+        let _ = writeln!(
+            o,
+            r##"<line class="defaults" x1="{0:.1}" y1="{1:.1}" x2="{0:.1}" y2="{bottom:.1}" stroke="#D55E00" stroke-width="2" stroke-dasharray="6 4"/>"##,
+            x(defaults),
+            top - 6.0
+        );
+    }
+    let _ = writeln!(
+        o,
+        r##"<text x="{:.1}" y="{:.1}" font-size="12" fill="#333" text-anchor="middle">{}</text>
+</svg>"##,
+        x0 + plot_w / 2.0,
+        bottom + 34.0,
+        esc(metric)
+    );
+    o
+}

@@ -25,7 +25,8 @@ mod summary;
 mod svg;
 
 use cmd::{
-    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show, train,
+    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show,
+    sweep, train,
 };
 
 use clap::{Parser, Subcommand};
@@ -64,6 +65,9 @@ enum Command {
     Score(score::ScoreArgs),
     /// The main job: every DART variant on a split, the paper's tables and bootstrap CIs.
     Compare(compare::CompareArgs),
+    /// A grid over DART hyper-parameters: chosen on val seen, reported on val unseen against
+    /// the paper's defaults with paired-bootstrap CIs (table, CSV, SVG; resumable).
+    Sweep(sweep::SweepArgs),
     /// Write a leaderboard submission (R2R triples; REVERIE with predObjId) from a variant's journal.
     Export(export::ExportArgs),
     /// Combine the result folders of `compare --shard K/N` runs into one run's results.
@@ -126,6 +130,7 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
     let result = match cli.command {
         Command::Score(a) => score::run(&ctx, a),
         Command::Compare(a) => compare::run(&ctx, a),
+        Command::Sweep(a) => sweep::run(&ctx, a),
         Command::Eval(a) => eval::run(&ctx, a),
         Command::Train(a) => train::run(&ctx, a),
         Command::Show(a) => show::run(&ctx, a),

@@ -74,6 +74,11 @@ pub struct DartConfig {
     pub read_decay: bool,
     /// Next-hop penalty on the action probabilities.
     pub anti_loop: bool,
+    /// Leave slots whose read weight sits at its floor (`min_mem_weight`) out of the readout
+    /// altogether, instead of only down-weighting them: this project's rule for the paper's
+    /// "distilled set of informative slots", the one form of decay that removes work. Not in
+    /// the upstream code.
+    pub read_prune: bool,
 }
 
 impl Default for DartConfig {
@@ -99,6 +104,7 @@ impl Default for DartConfig {
             write_update: false,
             read_decay: false,
             anti_loop: false,
+            read_prune: false,
         }
     }
 }
@@ -121,10 +127,11 @@ impl DartConfig {
         self.write_update = s.write_update;
         self.read_decay = s.read_decay;
         self.anti_loop = s.anti_loop;
+        self.read_prune = s.read_prune;
     }
 
     /// The named variant these switches correspond to; `None` for a
-    /// combination the paper does not name (update + anti-loop, all three).
+    /// combination no variant names (update + anti-loop, all three, …).
     pub fn variant(&self) -> Option<Variant> {
         Variant::ALL
             .iter()
@@ -138,6 +145,7 @@ impl DartConfig {
             write_update: self.write_update,
             read_decay: self.read_decay,
             anti_loop: self.anti_loop,
+            read_prune: self.read_prune,
         }
     }
 
@@ -202,12 +210,13 @@ impl DartConfig {
     }
 }
 
-/// The three on/off switches of a variant.
+/// The on/off switches of a variant.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 pub struct Switches {
     pub write_update: bool,
     pub read_decay: bool,
     pub anti_loop: bool,
+    pub read_prune: bool,
 }
 
 /// A named ablation. Printed and parsed with the names used in reports; the
@@ -226,17 +235,21 @@ pub enum Variant {
     DecayAntiLoop,
     #[serde(rename = "anti-loop")]
     AntiLoop,
+    /// Read decay whose floored slots leave the readout (`read_prune`; not in the paper).
+    #[serde(rename = "decay-prune")]
+    DecayPrune,
 }
 
 impl Variant {
     /// Every named variant.
-    pub const ALL: [Variant; 6] = [
+    pub const ALL: [Variant; 7] = [
         Variant::Baseline,
         Variant::UpdateOnly,
         Variant::DecayOnly,
         Variant::FullMode,
         Variant::DecayAntiLoop,
         Variant::AntiLoop,
+        Variant::DecayPrune,
     ];
 
     /// The five variants compared in the paper, in its order.
@@ -259,23 +272,26 @@ impl Variant {
             Variant::FullMode => "full-mode",
             Variant::DecayAntiLoop => "decay+anti-loop",
             Variant::AntiLoop => "anti-loop",
+            Variant::DecayPrune => "decay-prune",
         }
     }
 
     /// Which mechanisms the variant turns on.
     pub fn switches(self) -> Switches {
-        let (write_update, read_decay, anti_loop) = match self {
-            Variant::Baseline => (false, false, false),
-            Variant::UpdateOnly => (true, false, false),
-            Variant::DecayOnly => (false, true, false),
-            Variant::FullMode => (true, true, false),
-            Variant::DecayAntiLoop => (false, true, true),
-            Variant::AntiLoop => (false, false, true),
+        let (write_update, read_decay, anti_loop, read_prune) = match self {
+            Variant::Baseline => (false, false, false, false),
+            Variant::UpdateOnly => (true, false, false, false),
+            Variant::DecayOnly => (false, true, false, false),
+            Variant::FullMode => (true, true, false, false),
+            Variant::DecayAntiLoop => (false, true, true, false),
+            Variant::AntiLoop => (false, false, true, false),
+            Variant::DecayPrune => (false, true, false, true),
         };
         Switches {
             write_update,
             read_decay,
             anti_loop,
+            read_prune,
         }
     }
 
@@ -305,6 +321,7 @@ impl FromStr for Variant {
             "full-mode" | "full" => Variant::FullMode,
             "decay+anti-loop" => Variant::DecayAntiLoop,
             "anti-loop" => Variant::AntiLoop,
+            "decay-prune" => Variant::DecayPrune,
             other => {
                 return Err(DartError::UnknownVariant {
                     name: other.to_string(),

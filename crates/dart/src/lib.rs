@@ -4,10 +4,11 @@
 //! This crate owns:
 //! - [`DartConfig`] / [`Variant`]: every hyper-parameter and the named
 //!   ablations (`baseline`, `update-only`, `decay-only`, `full-mode`,
-//!   `decay+anti-loop`, `anti-loop`);
+//!   `decay+anti-loop`, `anti-loop`, and `decay-prune`, this project's variant whose
+//!   floored slots leave the readout);
 //! - [`SlotMemory`]: the per-episode patch memory with slot metadata (age,
 //!   visit count, novelty EMA), the append-only and the gated write paths, the
-//!   read-side decay weights, and an incremental view for per-slot caches;
+//!   read-side decay weights and prune mask, and an incremental view for per-slot caches;
 //! - [`AntiLoop`]: the next-hop backtrack/revisit penalty on action
 //!   probabilities, with [`FloydGraph`] as a reference explored graph.
 //!

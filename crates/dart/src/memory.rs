@@ -432,6 +432,23 @@ impl SlotMemory {
             .collect()
     }
 
+    /// Slots the readout leaves out under `read_prune`: those whose read weight has reached
+    /// the floor `min_mem_weight` (an old, unsurprising slot whose weight can only stay there
+    /// or be re-raised by a merge). `None` when pruning is off. A cell whose slots are all
+    /// pruned drops out of the readout, which is where the work is saved.
+    pub fn read_pruned(&self) -> Option<Vec<bool>> {
+        if !self.cfg.read_prune {
+            return None;
+        }
+        let floor = self.cfg.min_mem_weight as f32;
+        Some(
+            self.decay_weights()
+                .into_iter()
+                .map(|w| w <= floor)
+                .collect(),
+        )
+    }
+
     /// Per-slot [`log_prior`] of the decay weights to add to the intra-cell
     /// softmax logits, or `None` when read decay is off (add nothing).
     pub fn read_log_priors(&self) -> Option<Vec<f32>> {

@@ -49,6 +49,11 @@ fn variant_names_round_trip_and_switches() {
     assert_eq!(sw(Variant::FullMode), (true, true, false));
     assert_eq!(sw(Variant::DecayAntiLoop), (false, true, true));
     assert_eq!(sw(Variant::AntiLoop), (false, false, true));
+    assert_eq!(sw(Variant::DecayPrune), (false, true, false));
+    assert!(Variant::DecayPrune.switches().read_prune);
+    assert!(Variant::ALL
+        .iter()
+        .all(|&v| v.switches().read_prune == (v == Variant::DecayPrune)));
     assert_eq!(
         Variant::all_default(),
         vec![
@@ -95,6 +100,7 @@ fn variant_aliases_and_error_message() {
         "full-mode",
         "decay+anti-loop",
         "anti-loop",
+        "decay-prune",
     ] {
         assert!(err.contains(name), "{err}");
     }
@@ -409,6 +415,42 @@ fn gated_merge_matches_hand_computation() {
     assert_eq!(m.visit_counts()[0], 3);
     // Weight reflects c = 3, n = 0.5, age 0.
     assert!(close(m.decay_weights()[0], 0.665625, 1e-6));
+}
+
+#[test]
+fn prune_marks_exactly_the_slots_at_the_weight_floor() {
+    // Append-only, novelty 1, c = 1: w = 0.925·exp(−0.12·age), at the 0.35 floor from age 9
+    // (0.925·e^−0.96 = 0.354 at age 8, 0.314 at age 9).
+    let cfg = DartConfig::for_variant(Variant::DecayPrune);
+    let mut m = SlotMemory::new(1, &cfg).unwrap();
+    m.observe(&[1.0], &[[0.0, 0.0]], &[true]).unwrap();
+    for k in 1..=8 {
+        m.observe(&[1.0], &[[k as f32, 0.0]], &[true]).unwrap();
+    }
+    // Step 9: slot 0 is 8 steps old.
+    assert_eq!(m.ages()[0], 8);
+    assert_eq!(m.read_pruned().unwrap(), vec![false; 9]);
+    m.observe(&[1.0], &[[9.0, 0.0]], &[true]).unwrap();
+    let pruned = m.read_pruned().unwrap();
+    assert!(pruned[0], "age 9 reaches the floor");
+    assert!(pruned[1..].iter().all(|&p| !p));
+    assert!(close(m.decay_weights()[0], 0.35, 1e-6));
+    // The log-priors are those of decay-only: pruning only removes slots.
+    let decay = DartConfig::for_variant(Variant::DecayOnly);
+    let mut d = SlotMemory::new(1, &decay).unwrap();
+    for k in 0..=9 {
+        d.observe(&[1.0], &[[k as f32, 0.0]], &[true]).unwrap();
+    }
+    assert_eq!(d.read_pruned(), None);
+    assert_eq!(d.read_log_priors(), m.read_log_priors());
+    // A higher floor prunes earlier; the knob is the same `min_mem_weight`.
+    let mut high = cfg.clone();
+    high.min_mem_weight = 0.9;
+    let mut h = SlotMemory::new(1, &high).unwrap();
+    h.observe(&[1.0], &[[0.0, 0.0]], &[true]).unwrap();
+    h.observe(&[1.0], &[[1.0, 0.0]], &[true]).unwrap();
+    // Age 1: 0.925·e^−0.12 = 0.82 < 0.9; age 0: 0.925.
+    assert_eq!(h.read_pruned().unwrap(), vec![true, false]);
 }
 
 #[test]

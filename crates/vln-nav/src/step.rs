@@ -441,9 +441,21 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         }
         let centre = self.grid_centre(obs);
         let half = self.extent.half_len(centre);
+        // A pruned slot is read like a patch without depth: it lies in no cell.
+        let readable: std::borrow::Cow<'_, [bool]> = match self.memory.read_pruned() {
+            Some(pruned) => self
+                .memory
+                .valid()
+                .iter()
+                .zip(&pruned)
+                .map(|(&v, &p)| v && !p)
+                .collect::<Vec<bool>>()
+                .into(),
+            None => self.memory.valid().into(),
+        };
         let cell_ids = env::grid_cells(
             self.memory.positions(),
-            self.memory.valid(),
+            &readable,
             centre,
             self.heading,
             half,

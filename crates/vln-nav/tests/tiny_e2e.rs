@@ -249,3 +249,98 @@ fn grid_is_centred_on_the_observation_origin() {
     let shifted = logits(Some([2.5, -1.5, 0.0]));
     assert_ne!(shifted, pose, "a shifted origin must move the grid");
 }
+
+/// `decay-prune` leaves floored slots out of the readout and changes nothing else: with a
+/// floor no weight reaches (0) it is decay-only step for step; with a floor above every
+/// weight (0.99 > 0.925, the largest weight of a fresh slot) it reads no slot at all, which
+/// is the same as an empty grid memory.
+#[test]
+fn prune_removes_floored_slots_from_the_readout_only() {
+    let Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs,
+    } = setup(Task::R2r, 211, 3);
+    let logits = |dart: DartConfig| -> Vec<Vec<f32>> {
+        let nav = Navigator {
+            model: &model,
+            scans: &scans,
+            observations: &obs,
+            tokenizer: &tok,
+            text_features: None,
+            cfg: NavConfig {
+                dart,
+                ..NavConfig::default()
+            },
+        };
+        let mut rec = Record::default();
+        for ep in &episodes {
+            let text = nav.encode_text(ep).unwrap();
+            nav.run_with(ep, &text, Some(&mut rec)).unwrap();
+        }
+        rec.0
+    };
+    let with_floor = |v: Variant, floor: f64| {
+        let mut c = DartConfig::for_variant(v);
+        c.min_mem_weight = floor;
+        logits(c)
+    };
+    let decay = with_floor(Variant::DecayOnly, 0.0);
+    assert!(!decay.is_empty());
+    assert_eq!(with_floor(Variant::DecayPrune, 0.0), decay);
+    let all_pruned = with_floor(Variant::DecayPrune, 0.99);
+    assert_ne!(
+        all_pruned, decay,
+        "pruning every slot must change the readout"
+    );
+    // No slot read is no slot written: synthetic observations without patches.
+    let empty = NoPatches(&obs);
+    let nav = Navigator {
+        model: &model,
+        scans: &scans,
+        observations: &empty,
+        tokenizer: &tok,
+        text_features: None,
+        cfg: NavConfig {
+            dart: DartConfig::for_variant(Variant::DecayOnly),
+            ..NavConfig::default()
+        },
+    };
+    let mut rec = Record::default();
+    for ep in &episodes {
+        let text = nav.encode_text(ep).unwrap();
+        nav.run_with(ep, &text, Some(&mut rec)).unwrap();
+    }
+    assert_eq!(all_pruned, rec.0);
+}
+
+/// Synthetic observations with every grid patch removed.
+struct NoPatches<'a>(&'a SyntheticObservations);
+
+impl vln_observe::ObservationSource for NoPatches<'_> {
+    fn setting(&self) -> String {
+        self.0.setting()
+    }
+    fn view_dim(&self) -> usize {
+        self.0.view_dim()
+    }
+    fn grid_dim(&self) -> usize {
+        self.0.grid_dim()
+    }
+    fn obj_dim(&self) -> Option<usize> {
+        self.0.obj_dim()
+    }
+    fn observe(
+        &self,
+        scan: &str,
+        vp: &str,
+    ) -> Result<vln_observe::Observation, vln_observe::ObserveError> {
+        let mut obs = self.0.observe(scan, vp)?;
+        obs.patches.feats.clear();
+        obs.patches.xy.clear();
+        obs.patches.valid.clear();
+        Ok(obs)
+    }
+}

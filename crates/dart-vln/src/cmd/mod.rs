@@ -13,4 +13,5 @@ pub mod parity;
 pub mod score;
 pub mod setup;
 pub mod show;
+pub mod sweep;
 pub mod train;
