@@ -2,6 +2,7 @@
 //! binary for all commands so CI links it once. They find the data as the CLI does and fail
 //! (not skip) without it.
 
+mod bench;
 mod common;
 mod compare;
 mod data;

@@ -14,6 +14,9 @@
 //! With the caption setting a cell also holds detections and view captions, placed from the
 //! view direction, so re-observations of a place from other viewpoints differ.
 //!
+//! It also counts what the `decay-prune` variant would leave out of these readouts: slots whose
+//! weight is at the floor `min_mem_weight`, and cells all of whose slots are.
+//!
 //! `cargo run --release -p dart-vln --example decay_probe -- [EPISODES=300] [semantic|captions]`
 //! (the caches at their default places, `dart-vln features build [--setting captions]`)
 
@@ -45,6 +48,8 @@ fn main() -> anyhow::Result<()> {
     let (mut readouts, mut kept, mut multi, mut one_object, mut slots_in_multi) =
         (0usize, 0usize, 0usize, 0usize, 0usize);
     let mut changes: Vec<f64> = Vec::new();
+    let floor = cfg.min_mem_weight as f32;
+    let (mut slots_read, mut slots_floored, mut cells_floored) = (0usize, 0usize, 0usize);
     for ep in eps.iter().step_by((eps.len() / n.max(1)).max(1)).take(n) {
         let scan = scans.get(&ep.scan)?;
         let (mut feats, mut xys, mut valid, mut born): (
@@ -75,6 +80,15 @@ fn main() -> anyhow::Result<()> {
                 }
             }
             kept += by_cell.len();
+            for members in by_cell.values() {
+                let floored = members
+                    .iter()
+                    .filter(|&&i| memory_weight(t as u32 - born[i], 1, 1.0, &cfg) <= floor)
+                    .count();
+                slots_read += members.len();
+                slots_floored += floored;
+                cells_floored += (floored == members.len()) as usize;
+            }
             for members in by_cell.values().filter(|m| m.len() >= 2) {
                 multi += 1;
                 slots_in_multi += members.len();
@@ -127,5 +141,10 @@ fn main() -> anyhow::Result<()> {
         100.0 * one_object as f64 / multi.max(1) as f64
     );
     println!("  relative change of the cell feature, decay vs uniform: median {:.4}, p90 {:.4}, max {:.4}", q(0.5), q(0.9), q(1.0));
+    println!(
+        "decay-prune would leave out {slots_floored} of {slots_read} slots read ({:.2} %) and {cells_floored} of {kept} cells ({:.2} %)",
+        100.0 * slots_floored as f64 / slots_read.max(1) as f64,
+        100.0 * cells_floored as f64 / kept.max(1) as f64
+    );
     Ok(())
 }

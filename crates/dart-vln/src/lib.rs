@@ -141,7 +141,7 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
         Command::Data(c) => data::run(&ctx, c),
         Command::Parity(a) => parity::run(a),
         Command::Convert(a) => convert::run(a),
-        Command::Bench(c) => bench::run(c),
+        Command::Bench(c) => bench::run(&ctx, c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
