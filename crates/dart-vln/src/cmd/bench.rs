@@ -15,7 +15,9 @@ pub enum BenchCmd {
     Model(BenchModelArgs),
     /// Wall time of whole episodes per DART variant: the full-size GridMM (seeded random
     /// weights) on synthetic features in the upstream layout (588 grid patches per viewpoint),
-    /// over real episodes and scan graphs, one episode at a time.
+    /// over real episodes and scan graphs, one episode at a time. Random weights would stop at
+    /// once, so the agent never takes STOP: every episode runs the full 15 decisions and the
+    /// memory grows as in a long episode.
     Episodes(BenchEpisodesArgs),
 }
 
@@ -76,6 +78,27 @@ pub fn run(ctx: &Ctx, cmd: BenchCmd) -> anyhow::Result<()> {
             print!("{}", report.table());
             Ok(())
         }
+    }
+}
+
+/// The bench's policy: the best-scoring candidate other than STOP (STOP only when nothing else
+/// is selectable), so episodes last `max_action_len` decisions whatever the weights.
+struct Walk;
+
+impl vln_nav::Policy for Walk {
+    fn choose(&mut self, s: &vln_nav::StepView<'_>) -> Result<usize, vln_nav::NavError> {
+        let logits: Vec<f32> = s
+            .fused_logits
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .map_err(|source| vln_nav::NavError::Tensor {
+                instr_id: s.episode.instr_id.clone(),
+                source,
+            })?;
+        let best = (1..logits.len())
+            .filter(|&a| logits[a].is_finite())
+            .max_by(|&a, &b| logits[a].total_cmp(&logits[b]).then(b.cmp(&a)));
+        Ok(best.unwrap_or(0))
     }
 }
 
@@ -143,7 +166,7 @@ fn episodes(ctx: &Ctx, a: &BenchEpisodesArgs) -> anyhow::Result<()> {
             let mut d = 0;
             let mut p = Vec::new();
             for (e, t) in eps.iter().zip(&texts) {
-                let r = nav.run(e, t)?;
+                let r = nav.run_with(e, t, Some(&mut Walk))?;
                 d += r.decisions;
                 p.push(r.path);
             }
