@@ -105,10 +105,19 @@ fn sweep_chooses_on_val_seen_and_reports_on_val_unseen() {
         let mut v = v.clone();
         for p in v["points"].as_array_mut().unwrap() {
             p["runtime_s"] = serde_json::Value::Null;
+            p["resumed_episodes"] = serde_json::Value::Null;
         }
         v
     };
     assert_eq!(strip(&again), strip(&s));
+    assert!(s["points"][0]["resumed_episodes"] == 0);
+    assert!(again["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|p| p["resumed_episodes"] == 10));
+    let md = std::fs::read_to_string(out.join("sweep.md")).unwrap();
+    assert!(md.contains("(resumed 10 episodes)"), "{md}");
     assert_eq!(jsonl_files(&out.join("val_seen")), before);
     sweep("0,0.5,3,1");
     assert_eq!(jsonl_files(&out.join("val_seen")).len(), 5);

@@ -32,7 +32,8 @@ pub struct SweepArgs {
     #[arg(long, default_value = "val_unseen")]
     pub report_split: String,
     /// Metric the choice maximises (NE and TL: minimises): SR, SPL, OSR, NE, TL; R2R also
-    /// nDTW, SDTW, CLS; REVERIE also RGS, RGSPL. Ties go to the earlier setting of the grid.
+    /// nDTW, SDTW, CLS; REVERIE also RGS, RGSPL. Ties go to the paper's defaults when the grid
+    /// holds them, else to the earlier setting.
     #[arg(long, default_value = "SPL")]
     pub metric: String,
     #[command(flatten)]
@@ -93,7 +94,10 @@ fn setting_id(c: &DartConfig) -> anyhow::Result<String> {
 struct Scored {
     summary: Summary,
     per_episode: Vec<EpisodeScore>,
+    /// Wall time of this call; episodes taken from the journal cost (nearly) nothing.
     runtime_s: f64,
+    /// Episodes taken from the journal of an earlier run.
+    resumed: usize,
 }
 
 /// A split's session with its encoded instructions; settings run on it through journals in `dir`.
@@ -127,6 +131,10 @@ impl<'a> SplitRun<'a> {
     fn score(&self, config: &DartConfig, label: &str) -> anyhow::Result<Scored> {
         let nav = self.session.navigator(config.clone());
         let journal = self.dir.join(format!("{}.jsonl", setting_id(config)?));
+        let resumed = std::fs::read_to_string(&journal)
+            .map(|t| t.lines().filter(|l| !crate::journal::is_header(l)).count())
+            .unwrap_or(0)
+            .min(self.session.episodes.len());
         let t0 = Instant::now();
         let results = self
             .session
@@ -154,6 +162,7 @@ impl<'a> SplitRun<'a> {
             summary: ev.summary,
             per_episode: ev.per_episode,
             runtime_s,
+            resumed,
         })
     }
 }
@@ -169,6 +178,7 @@ struct PointReport {
     config: DartConfig,
     summary: serde_json::Value,
     runtime_s: f64,
+    resumed_episodes: usize,
 }
 
 #[derive(Serialize)]
@@ -237,7 +247,12 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         );
         scored.push(s);
     }
-    let chosen = choose(&scored, metric);
+    let values: Vec<f64> = scored
+        .iter()
+        .map(|s| metric_of(&s.summary, metric))
+        .collect();
+    let configs: Vec<&DartConfig> = points.iter().map(|p| &p.config).collect();
+    let chosen = choose(&values, &configs, &defaults, metric);
     tracing::info!("chosen on {}: {}", a.tune_split, points[chosen].label());
     let tune_defaults = tune.score(&defaults, "defaults")?;
     let tune_report = split_report(
@@ -282,6 +297,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
                 config: p.config.clone(),
                 summary: s.summary.to_json(),
                 runtime_s: s.runtime_s,
+                resumed_episodes: s.resumed,
             })
             .collect(),
         chosen,
@@ -296,23 +312,22 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Index of the best setting by `metric` (first of equals).
-fn choose(scored: &[Scored], metric: &str) -> usize {
-    let key = |s: &Scored| {
-        let v = metric_of(&s.summary, metric);
-        if lower_is_better(metric) {
-            -v
-        } else {
-            v
-        }
-    };
+/// Index of the best setting by `metric`. Among equals the paper's defaults win when the grid
+/// holds them (no change from the paper without evidence), else the earliest.
+fn choose(values: &[f64], configs: &[&DartConfig], defaults: &DartConfig, metric: &str) -> usize {
+    let key = |v: f64| if lower_is_better(metric) { -v } else { v };
     let mut best = 0;
-    for (i, s) in scored.iter().enumerate() {
-        if key(s) > key(&scored[best]) {
+    for (i, &v) in values.iter().enumerate() {
+        if key(v) > key(values[best]) {
             best = i;
         }
     }
-    best
+    let top = values[best];
+    values
+        .iter()
+        .zip(configs)
+        .position(|(&v, c)| v == top && *c == defaults)
+        .unwrap_or(best)
 }
 
 fn split_report(
@@ -470,13 +485,20 @@ fn sweep_md(s: &SweepSummary) -> String {
             .iter()
             .map(|c| format!("{:.2}", p.summary[*c].as_f64().unwrap_or(f64::NAN)))
             .collect();
+        let runtime = if p.resumed_episodes > 0 {
+            format!(
+                "{:.1} (resumed {} episodes)",
+                p.runtime_s, p.resumed_episodes
+            )
+        } else {
+            format!("{:.1}", p.runtime_s)
+        };
         let _ = writeln!(
             t,
-            "| {} | {}{mark} | {} | {:.1} |",
+            "| {} | {}{mark} | {} | {runtime} |",
             i + 1,
             p.label,
             cells.join(" | "),
-            p.runtime_s
         );
     }
     let _ = writeln!(t, "\n![{} of each setting]({SWEEP_SVG})", s.metric);
@@ -517,4 +539,37 @@ fn sweep_md(s: &SweepSummary) -> String {
         s.points.len()
     );
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_best_wins_and_ties_go_to_the_defaults_else_the_earliest() {
+        let d = DartConfig::for_variant(Variant::DecayAntiLoop);
+        let mut other = d.clone();
+        other.revisit_penalty = 0.0;
+        let mut third = d.clone();
+        third.backtrack_penalty = 0.4;
+        let cfgs = [&other, &d, &third];
+        assert_eq!(choose(&[1.0, 2.0, 3.0], &cfgs, &d, "SPL"), 2);
+        assert_eq!(
+            choose(&[3.0, 3.0, 1.0], &cfgs, &d, "SPL"),
+            1,
+            "tie: defaults"
+        );
+        assert_eq!(
+            choose(&[3.0, 1.0, 3.0], &cfgs, &d, "SPL"),
+            0,
+            "tie: earliest"
+        );
+        assert_eq!(
+            choose(&[5.0, 6.0, 4.0], &cfgs, &d, "NE"),
+            2,
+            "NE is minimised"
+        );
+        assert_eq!(resolve_metric(Task::R2r, "ndtw").unwrap(), "nDTW");
+        assert!(resolve_metric(Task::Reverie, "nDTW").is_err());
+    }
 }
