@@ -16,7 +16,8 @@ pub struct EvalArgs {
     /// Split: val_seen, val_unseen (or train).
     #[arg(long, default_value = "val_unseen")]
     pub split: String,
-    /// DART variant: baseline, update-only, decay-only, full-mode, decay+anti-loop, anti-loop.
+    /// DART variant: baseline, update-only, decay-only, full-mode, decay+anti-loop, anti-loop,
+    /// decay-prune.
     #[arg(long, default_value = "baseline")]
     pub variant: Variant,
     #[command(flatten)]
