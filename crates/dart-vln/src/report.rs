@@ -64,24 +64,13 @@ pub fn finish(
             &out_dir.join(format!("{v}.json")),
             &serde_json::to_vec(&leaderboard_json(&run.results))?,
         )?;
-        let trajs: Vec<Trajectory> = run
-            .results
-            .iter()
-            .map(|r| Trajectory {
-                instr_id: r.instr_id.clone(),
-                path: r.path.clone(),
-                pred_obj_id: r.pred_obj_id.clone(),
-            })
-            .collect();
-        let ev = vln_metrics::score(
+        let ev = score_results(
             meta.task,
             episodes,
-            &trajs,
+            &run.results,
             scans,
-            &format!("{v}"),
-            &ScoreOptions {
-                allow_partial: partial,
-            },
+            &v.to_string(),
+            partial,
         )?;
         tracing::info!(
             "{v}: SR {:.2} SPL {:.2} TL {:.2} in {:.1} s",
@@ -310,6 +299,36 @@ fn per_episode_csv(runs: &[(String, &[EpisodeScore])]) -> String {
         }
     }
     out
+}
+
+/// Scores finished episodes against `episodes` (the one way a results folder is scored; `sweep`
+/// uses it too). `partial`: a subset of the split (`--limit`, a shard).
+pub fn score_results(
+    task: Task,
+    episodes: &[vln_tasks::Episode],
+    results: &[EpisodeResult],
+    scans: &vln_scans::ScanSet,
+    label: &str,
+    partial: bool,
+) -> anyhow::Result<vln_metrics::Evaluation> {
+    let trajs: Vec<Trajectory> = results
+        .iter()
+        .map(|r| Trajectory {
+            instr_id: r.instr_id.clone(),
+            path: r.path.clone(),
+            pred_obj_id: r.pred_obj_id.clone(),
+        })
+        .collect();
+    Ok(vln_metrics::score(
+        task,
+        episodes,
+        &trajs,
+        scans,
+        label,
+        &ScoreOptions {
+            allow_partial: partial,
+        },
+    )?)
 }
 
 /// Leaderboard submission: `[{instr_id, trajectory: [[vp, heading, elevation], …], predObjId?}]`.

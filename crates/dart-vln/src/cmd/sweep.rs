@@ -15,7 +15,7 @@ use std::time::Instant;
 use vln_data::io::write_atomic;
 use vln_data::Task;
 use vln_metrics::bootstrap::{self, Delta};
-use vln_metrics::{EpisodeScore, ScoreOptions, Summary, Trajectory};
+use vln_metrics::{EpisodeScore, Summary};
 
 #[derive(clap::Args)]
 pub struct SweepArgs {
@@ -140,23 +140,13 @@ impl<'a> SplitRun<'a> {
             .session
             .run(&nav, &self.texts, label, self.ctx.quiet, Some(&journal))?;
         let runtime_s = t0.elapsed().as_secs_f64();
-        let trajs: Vec<Trajectory> = results
-            .iter()
-            .map(|r| Trajectory {
-                instr_id: r.instr_id.clone(),
-                path: r.path.clone(),
-                pred_obj_id: r.pred_obj_id.clone(),
-            })
-            .collect();
-        let ev = vln_metrics::score(
+        let ev = crate::report::score_results(
             self.task,
             &self.session.episodes,
-            &trajs,
+            &results,
             &self.session.scans,
             label,
-            &ScoreOptions {
-                allow_partial: self.partial,
-            },
+            self.partial,
         )?;
         Ok(Scored {
             summary: ev.summary,
