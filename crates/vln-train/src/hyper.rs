@@ -17,6 +17,10 @@ pub struct Hyper {
     pub stop_weight: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
+    /// Rate of the per-episode feature-column dropout of views and grid slots (0 = off; see
+    /// `feature_dropout`).
+    #[serde(default)]
+    pub feature_dropout: f64,
     pub seed: u64,
 }
 

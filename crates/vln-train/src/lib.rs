@@ -9,6 +9,7 @@
 //! * [`Trainer`]: the model in a `VarMap`, a saveable [`adamw::AdamW`], mini-batch steps with
 //!   episodes in parallel (each thread backpropagates its episode; gradients are summed per
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
+//! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
 //! * [`train`]: the whole run (text features once, epochs, validation, log, checkpoints, resume);
 //!
 //! Resume restores the weights, the AdamW moments and step count, and the epoch counter; the
@@ -19,6 +20,7 @@ pub mod adamw;
 pub mod expert;
 
 mod error;
+mod feature_dropout;
 mod hyper;
 mod options;
 mod package;
@@ -42,4 +44,4 @@ pub use run::train;
 pub use schedule::LrSchedule;
 pub use tokenizer::zero_id_tokenizer;
 pub use trainer::{BatchStats, TrainCtx, Trainer};
-pub use validate::{fixed_subset, validate, ValScores};
+pub use validate::{fixed_subset, hold_out_scans, validate, ValScores};

@@ -132,6 +132,12 @@ pub struct TrainOptions {
     /// See [`crate::Hyper::stop_weight`].
     pub stop_weight: f64,
     pub clip_norm: f64,
+    /// EnvDrop-style feature dropout: per episode, this share of view and grid-slot feature
+    /// columns is zeroed (0 = off).
+    pub feature_dropout: f64,
+    /// Hold these many training scans out of training and validate on their episodes instead
+    /// of `val_split` (0 = off): a generalisation check that never reads val unseen.
+    pub holdout_scans: usize,
     /// Model config (default: [`small_config`]).
     pub model: Option<GridMMConfig>,
     /// Encode all training instructions before the first epoch (else on first use, cached the
@@ -171,6 +177,8 @@ impl TrainOptions {
             grounding_weight: 1.0,
             stop_weight: 1.0,
             clip_norm: 10.0,
+            feature_dropout: 0.0,
+            holdout_scans: 0,
             model: None,
             precompute_text: true,
             progress_bar: true,

@@ -6,8 +6,8 @@ use crate::package::keep_epoch;
 use crate::progress::{batch_line, epoch_bar};
 use crate::stream::Stream;
 use crate::{
-    fixed_subset, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog, Hyper, Result,
-    TrainCtx, TrainError, TrainOptions, TrainReport, TrainState, Trainer, ValScores,
+    fixed_subset, hold_out_scans, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog,
+    Hyper, Result, TrainCtx, TrainError, TrainOptions, TrainReport, TrainState, Trainer, ValScores,
 };
 use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
@@ -113,10 +113,22 @@ impl Inputs {
     fn load(opts: &TrainOptions) -> Result<Self> {
         let data = DataDir::locate(None)?;
         let mut train_eps = vln_tasks::load_split(&data, opts.task, "train")?;
+        let val_all = if opts.holdout_scans > 0 {
+            let (kept, out, held) = hold_out_scans(train_eps, opts.holdout_scans)?;
+            tracing::info!(
+                "held out of training, validated on: {} scans, {} episodes ({})",
+                held.len(),
+                out.len(),
+                held.join(" ")
+            );
+            train_eps = kept;
+            out
+        } else {
+            vln_tasks::load_split(&data, opts.task, &opts.val_split)?
+        };
         if let Some(n) = opts.limit {
             train_eps.truncate(n);
         }
-        let val_all = vln_tasks::load_split(&data, opts.task, &opts.val_split)?;
         let val_eps = fixed_subset(&val_all, opts.val_episodes);
         let scans = ScanSet::new(data.connectivity_dir());
         let obs = opts.features.open()?;
@@ -246,6 +258,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             grounding_weight: opts.grounding_weight,
             stop_weight: opts.stop_weight,
             clip_norm: opts.clip_norm,
+            feature_dropout: opts.feature_dropout,
             seed: opts.seed,
         },
     }

@@ -1,6 +1,7 @@
 //! The model under training and its mini-batch step (its `save` and `load` are with the
 //! checkpoint format, in `package.rs`).
 
+use crate::feature_dropout::EpisodeDropout;
 use crate::{adamw, expert, Hyper, Result, TrainPolicy};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -122,7 +123,13 @@ impl Trainer {
         ep: &Episode,
         key: u64,
     ) -> Result<(Vec<Option<Tensor>>, BatchStats)> {
-        let nav = self.navigator(ctx);
+        let dropped;
+        let mut nav = self.navigator(ctx);
+        if ctx.hyper.feature_dropout > 0.0 {
+            let mut r = Rng::derive(ctx.hyper.seed, key, 3);
+            dropped = EpisodeDropout::new(ctx.observations, ctx.hyper.feature_dropout, &mut r);
+            nav.observations = &dropped;
+        }
         let scan = ctx.scans.get(&ep.scan)?;
         let goals = expert::goal_indices(&scan, ep);
         let mut mode = Rng::derive(ctx.hyper.seed, key, 1);

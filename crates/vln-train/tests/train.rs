@@ -132,6 +132,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             grounding_weight: 1.0,
             stop_weight: 1.0,
             clip_norm: 10.0,
+            feature_dropout: 0.0,
             seed: 5,
         },
     }
@@ -255,4 +256,28 @@ fn stop_weight_scales_only_the_stop_step_loss() {
         "linear in the weight: {l1} {l2} {l3}"
     );
     assert!(stop_ce < l1, "the move steps stay unweighted");
+}
+
+#[test]
+fn feature_dropout_changes_the_step_reproducibly() {
+    let e = env();
+    let text = FakeText;
+    let batch = batch(&e);
+    // Teacher-forced: same decisions, so only the features differ between the runs.
+    let loss = |p: f64| {
+        let mut c = ctx(&e, &text, 1.0);
+        c.hyper.feature_dropout = p;
+        let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+        let s = t.batch_step(&c, &batch).unwrap();
+        (s.nav_loss_sum, s.steps)
+    };
+    let (l0, n0) = loss(0.0);
+    let (la, na) = loss(0.4);
+    let (lb, _) = loss(0.4);
+    assert_eq!(n0, na, "teacher forcing: the same supervised steps");
+    assert_eq!(la, lb, "the masks are functions of (seed, episode)");
+    assert!(
+        (la - l0).abs() > 1e-4,
+        "dropout must change the loss: {l0} vs {la}"
+    );
 }

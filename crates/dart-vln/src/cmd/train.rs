@@ -61,6 +61,14 @@ pub struct TrainArgs {
     /// Split of the per-epoch validation (val_seen: val unseen stays for reporting only).
     #[arg(long, default_value = "val_seen")]
     pub val_split: String,
+    /// Hold N training scans (evenly spaced in sorted order) out of training and validate on
+    /// their episodes instead of --val-split: a generalisation check that reads no val split.
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub holdout_scans: usize,
+    /// EnvDrop-style feature dropout: per episode, this share of the view and grid-slot feature
+    /// columns is zeroed, the same columns at every view and step (0 = off).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    pub feature_dropout: f64,
     /// Continue from the last checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
@@ -145,6 +153,14 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.batch_size = a.batch_size;
     o.val_episodes = a.val_episodes;
     o.val_split = a.val_split;
+    if !(0.0..1.0).contains(&a.feature_dropout) {
+        anyhow::bail!(
+            "--feature-dropout {}: a rate in [0, 1) is expected",
+            a.feature_dropout
+        );
+    }
+    o.feature_dropout = a.feature_dropout;
+    o.holdout_scans = a.holdout_scans;
     o.resume = a.resume;
     o.keep_checkpoints = a.keep_checkpoints;
     o.limit = a.limit;
