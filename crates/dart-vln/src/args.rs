@@ -194,7 +194,14 @@ pub struct ModelArgs {
     /// Text-encoder folder with tokenizer.json (default: $DART_VLN_TEXT_ENCODER, ../shared/models/minilm-l6, or the cache's minilm-l6).
     #[arg(long, value_name = "DIR")]
     pub text_encoder: Option<PathBuf>,
+    /// Episodes per lockstep batch: each decision step of a batch is one padded model call
+    /// (instructions of one length share a batch). Results equal batch 1's; only speed differs.
+    #[arg(long, default_value_t = DEFAULT_BATCH, value_name = "N")]
+    pub batch: usize,
 }
+
+/// Default `--batch`: see the README's latency table for how it was chosen.
+pub const DEFAULT_BATCH: usize = 8;
 
 impl ModelArgs {
     pub fn model_dir(&self, task: Task) -> PathBuf {
@@ -212,7 +219,10 @@ impl ModelArgs {
         limit: Option<usize>,
         shard: Option<Shard>,
     ) -> anyhow::Result<Session> {
-        Session::open(
+        if self.batch == 0 {
+            anyhow::bail!("--batch 0: at least one episode per batch is needed");
+        }
+        let mut s = Session::open(
             ctx,
             &SessionSpec {
                 task,
@@ -223,7 +233,9 @@ impl ModelArgs {
                 limit,
                 shard,
             },
-        )
+        )?;
+        s.batch = self.batch;
+        Ok(s)
     }
 }
 

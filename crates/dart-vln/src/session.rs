@@ -137,6 +137,8 @@ pub struct Session {
     text_cache: Option<PathBuf>,
     /// SHA-256 of `model.safetensors`, read once (part of every variant's run id).
     weights_sha256: String,
+    /// Episodes per lockstep batch in [`Self::run`] (1 = one episode per model call).
+    pub batch: usize,
 }
 
 impl Session {
@@ -197,6 +199,7 @@ impl Session {
             observations,
             tokenizer,
             weights_sha256,
+            batch: 1,
         })
     }
 
@@ -278,7 +281,8 @@ impl Session {
             .collect::<Result<Vec<_>, _>>()?)
     }
 
-    /// Runs every episode (in parallel) with pre-encoded instructions, in split order.
+    /// Runs every episode with pre-encoded instructions (lockstep batches of [`Self::batch`],
+    /// batches in parallel) and returns the results in split order.
     ///
     /// With a `journal`, each finished episode is appended to it as one JSON line (flushed), and
     /// episodes already in it are not run again: an interrupted run resumes where it stopped.
@@ -315,17 +319,36 @@ impl Session {
         );
         bar.set_message(label.to_string());
         bar.set_position(done.len() as u64);
-        let new: Vec<EpisodeResult> = todo
+        // Lockstep batches of one instruction length, run in parallel; batch 1 = one episode
+        // per group. Each finished batch is journaled at once.
+        let lens: Vec<usize> = todo
+            .iter()
+            .map(|&i| texts[i].ctx.txt_embeds.dim(1))
+            .collect::<Result<_, _>>()?;
+        let groups: Vec<Vec<usize>> = vln_nav::lockstep_groups(&lens, self.batch)
+            .into_iter()
+            .map(|g| g.into_iter().map(|k| todo[k]).collect())
+            .collect();
+        let new: Vec<Vec<EpisodeResult>> = groups
             .par_iter()
-            .map(|&i| -> anyhow::Result<EpisodeResult> {
-                let r = nav.run(&self.episodes[i], &texts[i])?;
+            .map(|g| -> anyhow::Result<Vec<EpisodeResult>> {
+                let rs = if g.len() == 1 {
+                    vec![nav.run(&self.episodes[g[0]], &texts[g[0]])?]
+                } else {
+                    let eps: Vec<&Episode> = g.iter().map(|&i| &self.episodes[i]).collect();
+                    let ts: Vec<&EncodedText> = g.iter().map(|&i| &texts[i]).collect();
+                    nav.run_batch(&eps, &ts)?
+                };
                 if let Some(w) = &writer {
-                    w.append(&r)?;
+                    for r in &rs {
+                        w.append(r)?;
+                    }
                 }
-                bar.inc(1);
-                Ok(r)
+                bar.inc(rs.len() as u64);
+                Ok(rs)
             })
             .collect::<anyhow::Result<_>>()?;
+        let new = new.into_iter().flatten();
         bar.finish_and_clear();
         let mut by_id = done;
         for r in new {

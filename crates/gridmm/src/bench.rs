@@ -389,6 +389,7 @@ impl NavCase {
             vp_cand_vpids: vp_cand,
             grid: Vec::new(),
             gridmap_pos_fts: rand_t(&[b, cfg.grid_cells, 5], 43, dev)?,
+            grid_padding: crate::GridPadding::Upstream,
         };
         let old = n_p - PATCHES_PER_STEP;
         let kept: Vec<GridPatches> = (0..b)

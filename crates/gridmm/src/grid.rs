@@ -202,6 +202,17 @@ pub fn upstream_cell_mask(kept_cells: &[usize], n_cells: usize) -> Vec<u8> {
         .collect()
 }
 
+/// How the cell mask treats the padding slots of items with fewer cells than the batch's most.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum GridPadding {
+    /// Upstream's in-place rewrite ([`upstream_cell_mask`]): some padding slots stay attended,
+    /// so an item's output depends on its batch mates. For parity with upstream batches.
+    #[default]
+    Upstream,
+    /// Padding slots are masked: each item sees what it would see alone (lockstep batches).
+    Masked,
+}
+
 /// Aggregates each item's patches into its non-empty cells and projects them with `grid_proj`.
 /// `pos_embeds`: `(B, cells, hidden)`, the already embedded `gridmap_pos_fts`.
 pub fn aggregate_cells(
@@ -209,6 +220,7 @@ pub fn aggregate_cells(
     pos_embeds: &Tensor,
     n_cells: usize,
     grid_proj: &Linear,
+    padding: GridPadding,
 ) -> Result<GridReadout> {
     let (b, pc, hidden) = pos_embeds.dims3()?;
     if b != items.len() || pc != n_cells {
@@ -287,8 +299,13 @@ pub fn aggregate_cells(
 
     let mut masks = vec![0u8; b * c_max];
     for (i, plan) in plans.iter().enumerate() {
-        masks[i * c_max..(i + 1) * c_max]
-            .copy_from_slice(&upstream_cell_mask(&plan.cells, n_cells)[..c_max]);
+        let row = &mut masks[i * c_max..(i + 1) * c_max];
+        match padding {
+            GridPadding::Upstream => {
+                row.copy_from_slice(&upstream_cell_mask(&plan.cells, n_cells)[..c_max])
+            }
+            GridPadding::Masked => row[..plan.cells.len()].fill(1),
+        }
     }
     let masks_t = Tensor::from_vec(masks, (b, c_max), dev)?;
     let cells: Vec<Vec<usize>> = plans.iter().map(|p| p.cells.clone()).collect();
@@ -501,6 +518,7 @@ mod tests {
             &pos,
             n_cells,
             &eye,
+            GridPadding::Upstream,
         )?;
         assert_eq!(out.cells, vec![vec![1, 4, 7]]);
         // The differentiable path (a variable on the tape) gives the same cells.
@@ -515,6 +533,7 @@ mod tests {
             &pos,
             n_cells,
             &eye,
+            GridPadding::Upstream,
         )?;
         let diff = (out.embeds.clone() - out2.embeds)?
             .abs()?

@@ -36,7 +36,7 @@ pub mod weights;
 
 pub use config::GridMMConfig;
 pub use error::{GridMMError, Result, ShapeMismatch, WeightReport};
-pub use grid::{GridPatches, GridReadout};
+pub use grid::{GridPadding, GridPatches, GridReadout};
 pub use model::{
     fuse_logits, GridFeatures, GridItem, GridMM, NavigationInputs, NavigationOutputs,
     PanoramaInputs, TextContext,

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::error::{GridMMError, Result};
-use crate::grid::{aggregate_cells, CellAssignment, GridPatches, GridReadout};
+use crate::grid::{aggregate_cells, CellAssignment, GridPadding, GridPatches, GridReadout};
 use crate::nn::{
     BertLayer, ClsPrediction, CrossContext, CrossmodalEncoder, Embedding, LayerNorm, Linear,
     LinearLn, PreNormEncoder, ProjectedKv,
@@ -197,6 +197,53 @@ impl TextContext {
         })
     }
 
+    /// Stacks contexts of equal padded length along the batch axis (lockstep batching of
+    /// episodes encoded one by one). Unequal lengths are refused: upstream's relevance reads
+    /// every padded token, so padding one instruction to another's length would change it.
+    pub fn stack(parts: &[&TextContext]) -> Result<Self> {
+        let Some(first) = parts.first() else {
+            return Err(GridMMError::Input("no text contexts to stack".into()));
+        };
+        let l = first.txt_embeds.dim(1)?;
+        if let Some(p) = parts.iter().find(|p| p.txt_embeds.dim(1).ok() != Some(l)) {
+            return Err(GridMMError::Input(format!(
+                "text contexts of {} and {l} tokens cannot share a batch",
+                p.txt_embeds.dim(1)?
+            )));
+        }
+        let cat = |f: &dyn Fn(&TextContext) -> &Tensor| -> candle_core::Result<Tensor> {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        let cat_kv = |f: &dyn Fn(&TextContext) -> &[ProjectedKv]| -> Result<Vec<ProjectedKv>> {
+            (0..f(first).len())
+                .map(|layer| {
+                    Ok(ProjectedKv {
+                        k: cat(&|p| &f(p)[layer].k)?,
+                        v: cat(&|p| &f(p)[layer].v)?,
+                    })
+                })
+                .collect()
+        };
+        let sentence = match first.sentence {
+            Some(_) => {
+                let s: Option<Vec<&Tensor>> = parts.iter().map(|p| p.sentence.as_ref()).collect();
+                let s = s.ok_or_else(|| {
+                    GridMMError::Input("some text contexts lack a sentence vector".into())
+                })?;
+                Some(Tensor::cat(&s, 0)?)
+            }
+            None => None,
+        };
+        Ok(Self {
+            txt_embeds: cat(&|p| &p.txt_embeds)?,
+            txt_masks: cat(&|p| &p.txt_masks)?,
+            text_keys: cat(&|p| &p.text_keys)?,
+            grid_txt_kv: cat_kv(&|p| &p.grid_txt_kv)?,
+            local_txt_kv: cat_kv(&|p| &p.local_txt_kv)?,
+            sentence,
+        })
+    }
+
     /// Keeps the instruction's sentence vector: the masked mean of the external text features
     /// `feats` `(B, L, D)`, L2-normalised (sentence-transformers pooling).
     pub fn with_text_features(mut self, feats: &Tensor, txt_masks: &Tensor) -> Result<Self> {
@@ -267,6 +314,9 @@ pub struct NavigationInputs {
     pub grid: Vec<GridItem>,
     /// `(B, grid_cells, 5)`.
     pub gridmap_pos_fts: Tensor,
+    /// Cell-mask padding: upstream's (parity with its batches) or masked (lockstep batches
+    /// that equal batch 1). The same at batch 1.
+    pub grid_padding: GridPadding,
 }
 
 /// Outputs of [`GridMM::forward_navigation`]; masked logits are −inf.
@@ -627,6 +677,7 @@ impl GridMM {
         text: &TextContext,
         grid: &[GridItem],
         gridmap_pos_fts: &Tensor,
+        padding: GridPadding,
     ) -> Result<GridReadout> {
         let projected: Vec<std::borrow::Cow<'_, GridPatches>> = grid
             .iter()
@@ -648,7 +699,7 @@ impl GridMM {
             })
             .collect();
         let pos = self.grid_pos_embeddings.forward(gridmap_pos_fts)?;
-        aggregate_cells(&items, &pos, self.cfg.grid_cells, &self.grid_proj)
+        aggregate_cells(&items, &pos, self.cfg.grid_cells, &self.grid_proj, padding)
     }
 
     /// `forward_navigation_per_step`.
@@ -672,7 +723,7 @@ impl GridMM {
         let vp_nav = u8_mask(&inp.vp_nav_masks)?;
 
         let sp = crate::prof::span("nav.grid_readout");
-        let grid = self.grid_readout(text, &inp.grid, &inp.gridmap_pos_fts)?;
+        let grid = self.grid_readout(text, &inp.grid, &inp.gridmap_pos_fts, inp.grid_padding)?;
         drop(sp);
         let c = grid.embeds.dim(1)?;
 

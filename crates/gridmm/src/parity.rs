@@ -331,6 +331,7 @@ pub fn run_parity(
         vp_cand_vpids: string_ids(&meta, "vp_cand_vpids")?,
         grid: Vec::new(),
         gridmap_pos_fts: io.get("input.gridmap_pos_fts")?.clone(),
+        grid_padding: crate::GridPadding::Upstream,
     };
 
     // The caller's decay formula against upstream's per-patch weights.

@@ -6,14 +6,20 @@
 //! move along the explored-graph path. The text is encoded once per episode
 //! ([`Navigator::encode_text`]) so that variants can share it.
 //!
-//! Episodes run one at a time through the model (batch 1): upstream's grid relevance takes the
-//! max over *padded* text tokens, so batching would make one episode's actions depend on its
-//! batch mates. Throughput comes from running episodes in parallel instead.
+//! Episodes run through the model one at a time ([`Navigator::run`]) or in lockstep batches
+//! ([`Navigator::run_batch`]): every step, the batch's panorama and navigation calls are one
+//! padded model call each, and all per-episode state (graph map, slot memory, anti-loop) stays
+//! per episode. Upstream's grid relevance takes the max over *padded* text tokens, so only
+//! instructions of one length share a batch ([`lockstep_groups`]); padding of graph nodes,
+//! local tokens and grid cells is masked, so a batch gives each episode batch 1's actions.
 
+mod batch;
 pub mod env;
 pub mod graph_map;
 pub mod package;
 mod step;
+
+pub use batch::lockstep_groups;
 
 pub use graph_map::GraphMap;
 pub use package::{ModelPackage, PackageError};
@@ -334,11 +340,9 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     fn run(mut self) -> Result<EpisodeResult, NavError> {
         let t_start = Instant::now();
         let mut reason = StopReason::MaxSteps;
-        let mut decisions = 0;
         let mut step_seconds = Vec::new();
         for t in 0..self.nav.cfg.max_action_len {
             let t_step = Instant::now();
-            decisions += 1;
             let outcome = self.step(t)?;
             step_seconds.push(t_step.elapsed().as_secs_f64());
             match outcome {
@@ -349,7 +353,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 }
             }
         }
-        // On ending, go to the visited node with the best stop probability.
+        let seconds = t_start.elapsed().as_secs_f64();
+        Ok(self.finish(reason, step_seconds, seconds))
+    }
+
+    /// Ends the episode: go to the visited node with the best stop probability (upstream's
+    /// STOP relocation) and report. One decision per entry of `step_seconds`.
+    fn finish(mut self, reason: StopReason, step_seconds: Vec<f64>, seconds: f64) -> EpisodeResult {
         let mut pred = None;
         if let Some((best, og)) = self.gmap.best_stop() {
             pred = og;
@@ -358,17 +368,17 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             }
         }
         let vp = |i: &usize| self.scan.viewpoint(*i).id.clone();
-        Ok(EpisodeResult {
+        EpisodeResult {
             instr_id: self.ep.instr_id.clone(),
             path: self.path.iter().map(vp).collect(),
             headings: self.headings.clone(),
             pred_obj_id: pred,
-            decisions,
+            decisions: step_seconds.len(),
             stop_reason: reason,
             anti_loop: self.counters,
-            seconds: t_start.elapsed().as_secs_f64(),
+            seconds,
             step_seconds,
-        })
+        }
     }
 }
 

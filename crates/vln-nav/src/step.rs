@@ -1,20 +1,68 @@
 //! One decision step of the rollout: observation → inputs → GridMM → DART → action.
+//!
+//! A step has three phases around the model's two calls, so that [`crate::batch`] can run
+//! the calls of several episodes at once: [`Rollout::prepare`] (observation, graph update,
+//! panorama inputs), [`Rollout::after_panorama`] (node embeddings, grid memory, navigation
+//! inputs) and [`Rollout::decide`] (DART and the action). [`Rollout::step`] is batch 1.
 
 use super::*;
 
 /// Inputs of one step that the model does not compute.
-struct Local {
+pub(crate) struct Local {
     /// Candidate viewpoints in token order.
     cands: Vec<vln_scans::Candidate>,
     view_len: usize,
     obj_ids: Vec<String>,
 }
 
+/// A step up to the panorama call.
+pub(crate) struct Prepared {
+    obs: Observation,
+    local: Local,
+    pub(crate) pano: PanoramaInputs,
+}
+
+impl Prepared {
+    /// Panorama tokens of this step (views then objects): the rows of its panorama output.
+    pub(crate) fn tokens(&self) -> usize {
+        self.pano.view_lens[0] + self.pano.obj_lens[0]
+    }
+}
+
+/// A step up to the navigation call.
+pub(crate) struct Pending {
+    local: Local,
+    nodes: Vec<usize>,
+    visited: Vec<usize>,
+    no_vp_left: bool,
+    pub(crate) inputs: NavigationInputs,
+}
+
+impl Pending {
+    /// Score entries of this step ([STOP] + graph nodes) and local tokens.
+    pub(crate) fn lens(&self) -> (usize, usize) {
+        (self.nodes.len() + 1, self.inputs.vp_cand_vpids[0].len())
+    }
+}
+
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
+    /// One decision step at batch 1.
     pub(crate) fn step(&mut self, t: usize) -> Result<Step, NavError> {
+        let model = self.nav.model;
+        let prep = self.prepare(t)?;
+        let (pano, _masks) = model
+            .forward_panorama(&prep.pano)
+            .map_err(|e| self.m_err(e))?;
+        let pend = self.after_panorama(prep, &pano)?;
+        let out = model
+            .forward_navigation(&self.text.ctx, &pend.inputs)
+            .map_err(|e| self.m_err(e))?;
+        self.decide(t, pend, &out.fused_logits, out.obj_logits.as_ref())
+    }
+
+    /// Observation, graph-map update and the panorama inputs of step `t`.
+    pub(crate) fn prepare(&mut self, t: usize) -> Result<Prepared, NavError> {
         let nav = self.nav;
-        let cfg = nav.model.config();
-        let dev = nav.device().clone();
         let cur = self.cur;
         let cur_id = self.scan.viewpoint(cur).id.clone();
         let obs = nav
@@ -38,11 +86,26 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         self.gmap.update_graph(cur, self.pos(cur), &cand_pos);
 
         // Panorama: candidates first (their closest view), then the other views, then objects.
-        let (local, pano_inputs) = self.panorama_inputs(&obs, cands)?;
-        let (pano_embeds, _pano_masks) = nav
-            .model
-            .forward_panorama(&pano_inputs)
-            .map_err(|e| self.m_err(e))?;
+        let (local, pano) = self.panorama_inputs(&obs, cands)?;
+        Ok(Prepared { obs, local, pano })
+    }
+
+    /// Given this step's panorama output `pano_embeds` `(1, tokens, H)`: node embeddings, grid
+    /// memory and the navigation inputs.
+    pub(crate) fn after_panorama(
+        &mut self,
+        prep: Prepared,
+        pano_embeds: &Tensor,
+    ) -> Result<Pending, NavError> {
+        let nav = self.nav;
+        let cfg = nav.model.config();
+        let dev = nav.device().clone();
+        let cur = self.cur;
+        let Prepared {
+            obs,
+            local,
+            pano: pano_inputs,
+        } = prep;
         let pano = pano_embeds.i(0).map_err(|e| self.t_err(e))?;
         let avg = pano.mean(0).map_err(|e| self.t_err(e))?;
         self.gmap
@@ -102,7 +165,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         // Local (viewpoint) tokens: [STOP] + panorama tokens.
         let m = 1 + pano_inputs.nav_types.dim(1).map_err(|e| self.t_err(e))?;
         let zeros = Tensor::zeros((1, 1, h), DType::F32, &dev).map_err(|e| self.t_err(e))?;
-        let vp_img_embeds = Tensor::cat(&[&zeros, &pano_embeds], 1).map_err(|e| self.t_err(e))?;
+        let vp_img_embeds = Tensor::cat(&[&zeros, pano_embeds], 1).map_err(|e| self.t_err(e))?;
         let start_ft = self.node_pos_feature(self.gmap.start);
         let mut vp_pos = vec![0f32; m * 14];
         for r in 0..m {
@@ -167,22 +230,45 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 vp_cand_vpids: vec![vp_cand_vpids],
                 grid: vec![grid],
                 gridmap_pos_fts,
+                grid_padding: gridmm::GridPadding::Upstream,
             })
         })()
         .map_err(|e| self.t_err(e))?;
-        let out = nav
-            .model
-            .forward_navigation(&self.text.ctx, &inputs)
-            .map_err(|e| self.m_err(e))?;
-        let logits: Vec<f32> = out
-            .fused_logits
+        Ok(Pending {
+            local,
+            nodes,
+            visited,
+            no_vp_left,
+            inputs,
+        })
+    }
+
+    /// DART and the action of step `t`, given this step's `fused_logits` `(1, 1 + nodes)` and
+    /// REVERIE `obj_logits` `(1, local tokens)`.
+    pub(crate) fn decide(
+        &mut self,
+        t: usize,
+        pend: Pending,
+        fused_logits: &Tensor,
+        obj_logits: Option<&Tensor>,
+    ) -> Result<Step, NavError> {
+        let nav = self.nav;
+        let cur = self.cur;
+        let Pending {
+            local,
+            nodes,
+            visited,
+            no_vp_left,
+            ..
+        } = pend;
+        let logits: Vec<f32> = fused_logits
             .i(0)
             .and_then(|x| x.to_vec1::<f32>())
             .map_err(|e| self.t_err(e))?;
         let (probs, selectable) = dart::masked_softmax(&logits);
 
         // REVERIE grounding: the best object token at this node.
-        let og = match (&out.obj_logits, local.obj_ids.is_empty()) {
+        let og = match (obj_logits, local.obj_ids.is_empty()) {
             (Some(ol), false) => {
                 let ol: Vec<f32> = ol
                     .i(0)
@@ -209,8 +295,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     episode: self.ep,
                     nodes: &nodes,
                     visited: &visited,
-                    fused_logits: &out.fused_logits,
-                    obj_logits: out.obj_logits.as_ref(),
+                    fused_logits,
+                    obj_logits,
                     obj_token_start: 1 + local.view_len,
                     obj_ids: &local.obj_ids,
                     graph: &self.gmap,

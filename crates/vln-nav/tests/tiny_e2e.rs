@@ -344,3 +344,112 @@ impl vln_observe::ObservationSource for NoPatches<'_> {
         Ok(obs)
     }
 }
+
+/// Lockstep batches give every episode batch 1's trajectory, stop reason, anti-loop counters
+/// and REVERIE object, for every variant (instructions cut to 24 tokens, so that most
+/// episodes share a length and batches are full).
+fn lockstep_matches_batch_one(task: Task) {
+    let Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs,
+    } = setup(task, 13, 40);
+    for v in Variant::ALL {
+        let nav = Navigator {
+            model: &model,
+            scans: &scans,
+            observations: &obs,
+            tokenizer: &tok,
+            text_features: None,
+            cfg: NavConfig {
+                max_instr_len: 24,
+                dart: DartConfig::for_variant(v),
+                ..NavConfig::default()
+            },
+        };
+        let texts: Vec<_> = episodes
+            .iter()
+            .map(|e| nav.encode_text(e).unwrap())
+            .collect();
+        let one: Vec<_> = episodes
+            .iter()
+            .zip(&texts)
+            .map(|(e, t)| nav.run(e, t).unwrap())
+            .collect();
+        let lens: Vec<usize> = texts
+            .iter()
+            .map(|t| t.ctx.txt_embeds.dim(1).unwrap())
+            .collect();
+        let groups = vln_nav::lockstep_groups(&lens, 8);
+        assert!(
+            groups.iter().any(|g| g.len() == 8),
+            "{v}: no full batch: {groups:?}"
+        );
+        let mut seen = 0;
+        for g in &groups {
+            let eps: Vec<_> = g.iter().map(|&i| &episodes[i]).collect();
+            let ts: Vec<_> = g.iter().map(|&i| &texts[i]).collect();
+            let got = nav
+                .run_batch(&eps, &ts)
+                .unwrap_or_else(|e| panic!("{v}: {e}"));
+            assert_eq!(got.len(), g.len());
+            for (r, &i) in got.iter().zip(g) {
+                let want = &one[i];
+                assert_eq!(r.instr_id, want.instr_id);
+                assert_eq!(r.path, want.path, "{v} {}: path", r.instr_id);
+                assert_eq!(r.headings, want.headings, "{v} {}", r.instr_id);
+                assert_eq!(r.pred_obj_id, want.pred_obj_id, "{v} {}", r.instr_id);
+                assert_eq!(r.decisions, want.decisions, "{v} {}", r.instr_id);
+                assert_eq!(r.stop_reason, want.stop_reason, "{v} {}", r.instr_id);
+                assert_eq!(r.anti_loop, want.anti_loop, "{v} {}", r.instr_id);
+                assert_eq!(r.step_seconds.len(), r.decisions);
+                seen += 1;
+            }
+        }
+        assert_eq!(seen, episodes.len());
+    }
+}
+
+#[test]
+fn r2r_lockstep_batches_match_batch_one() {
+    lockstep_matches_batch_one(Task::R2r);
+}
+
+#[test]
+fn reverie_lockstep_batches_match_batch_one() {
+    lockstep_matches_batch_one(Task::Reverie);
+}
+
+#[test]
+fn lockstep_refuses_instructions_of_different_lengths() {
+    let Setup {
+        tok,
+        episodes,
+        scans,
+        model,
+        obs,
+    } = setup(Task::R2r, 1, 30);
+    let nav = Navigator {
+        model: &model,
+        scans: &scans,
+        observations: &obs,
+        tokenizer: &tok,
+        text_features: None,
+        cfg: NavConfig::default(),
+    };
+    let texts: Vec<_> = episodes
+        .iter()
+        .map(|e| nav.encode_text(e).unwrap())
+        .collect();
+    let len = |k: usize| texts[k].ctx.txt_embeds.dim(1).unwrap();
+    let j = (1..texts.len())
+        .find(|&k| len(k) != len(0))
+        .expect("two lengths");
+    let err = nav
+        .run_batch(&[&episodes[0], &episodes[j]], &[&texts[0], &texts[j]])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("cannot share a batch"), "{err}");
+}

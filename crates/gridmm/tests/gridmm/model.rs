@@ -149,6 +149,7 @@ fn forward_pass_is_differentiable() {
             ),
         }],
         gridmap_pos_fts: Tensor::randn(0f32, 1.0, (b, cfg.grid_cells, 5), &dev).unwrap(),
+        grid_padding: gridmm::GridPadding::Upstream,
     };
     let out = model.forward_navigation(&text, &inp).unwrap();
     let fused: Vec<f32> = out.fused_logits.flatten_all().unwrap().to_vec1().unwrap();
@@ -333,6 +334,7 @@ fn og_text_match_adds_the_scaled_name_cosine() {
             log_priors: None,
         }],
         gridmap_pos_fts: Tensor::ones((1, cfg.grid_cells, 5), DType::F32, &dev).unwrap(),
+        grid_padding: gridmm::GridPadding::Upstream,
     };
     let err = model
         .forward_navigation(&text, &with(None))
