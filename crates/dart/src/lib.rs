@@ -31,7 +31,8 @@ pub use anti_loop::{
 pub use config::{DartConfig, Switches, Variant};
 pub use graph::{ExploredGraph, FloydGraph};
 pub use memory::{
-    feature_novelty, log_prior, memory_weight, update_gate, MemoryDelta, ObserveStats, SlotMemory,
+    feature_novelty, log_prior, memory_weight, update_gate, MemoryDelta, ObserveStats, Readout,
+    SlotMemory,
 };
 
 /// Errors for inputs the formulas cannot give a meaning to.

@@ -437,26 +437,43 @@ impl SlotMemory {
     /// or be re-raised by a merge). `None` when pruning is off. A cell whose slots are all
     /// pruned drops out of the readout, which is where the work is saved.
     pub fn read_pruned(&self) -> Option<Vec<bool>> {
-        if !self.cfg.read_prune {
-            return None;
-        }
-        let floor = self.cfg.min_mem_weight as f32;
-        Some(
-            self.decay_weights()
-                .into_iter()
-                .map(|w| w <= floor)
-                .collect(),
-        )
+        self.readout().pruned
     }
 
     /// Per-slot [`log_prior`] of the decay weights to add to the intra-cell
     /// softmax logits, or `None` when read decay is off (add nothing).
     pub fn read_log_priors(&self) -> Option<Vec<f32>> {
-        if !self.cfg.read_decay {
-            return None;
-        }
-        Some(self.decay_weights().into_iter().map(log_prior).collect())
+        self.readout().log_priors
     }
+
+    /// [`Self::read_log_priors`] and [`Self::read_pruned`] from one pass over the decay
+    /// weights (what the navigator reads every step).
+    pub fn readout(&self) -> Readout {
+        if !self.cfg.read_decay && !self.cfg.read_prune {
+            return Readout::default();
+        }
+        let w = self.decay_weights();
+        let floor = self.cfg.min_mem_weight as f32;
+        Readout {
+            pruned: self
+                .cfg
+                .read_prune
+                .then(|| w.iter().map(|&x| x <= floor).collect()),
+            log_priors: self
+                .cfg
+                .read_decay
+                .then(|| w.into_iter().map(log_prior).collect()),
+        }
+    }
+}
+
+/// What the read side applies at one step (see [`SlotMemory::readout`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Readout {
+    /// Per-slot additive log-priors (read decay on), else `None`.
+    pub log_priors: Option<Vec<f32>>,
+    /// Per slot, whether it is left out of the readout (prune on), else `None`.
+    pub pruned: Option<Vec<bool>>,
 }
 
 /// Nearest slot within `r2` (squared), lowest index on ties, like `np.argmin`

@@ -443,6 +443,13 @@ fn prune_marks_exactly_the_slots_at_the_weight_floor() {
     }
     assert_eq!(d.read_pruned(), None);
     assert_eq!(d.read_log_priors(), m.read_log_priors());
+    // One pass gives both, as the separate reads do.
+    let r = m.readout();
+    assert_eq!(r.pruned, m.read_pruned());
+    assert_eq!(r.log_priors, m.read_log_priors());
+    assert_eq!(d.readout().pruned, None);
+    let base = SlotMemory::new(1, &DartConfig::for_variant(Variant::Baseline)).unwrap();
+    assert_eq!(base.readout(), Readout::default());
     // A higher floor prunes earlier; the knob is the same `min_mem_weight`.
     let mut high = cfg.clone();
     high.min_mem_weight = 0.9;

@@ -528,12 +528,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let centre = self.grid_centre(obs);
         let half = self.extent.half_len(centre);
         // A pruned slot is read like a patch without depth: it lies in no cell.
-        let readable: std::borrow::Cow<'_, [bool]> = match self.memory.read_pruned() {
+        let readout = self.memory.readout();
+        let readable: std::borrow::Cow<'_, [bool]> = match &readout.pruned {
             Some(pruned) => self
                 .memory
                 .valid()
                 .iter()
-                .zip(&pruned)
+                .zip(pruned.iter())
                 .map(|(&v, &p)| v && !p)
                 .collect::<Vec<bool>>()
                 .into(),
@@ -550,7 +551,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         Ok(GridItem {
             features: GridFeatures::Projected(cache),
             cell_ids,
-            log_priors: self.memory.read_log_priors(),
+            log_priors: readout.log_priors,
         })
     }
 }
