@@ -218,3 +218,41 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
     assert!(!err.contains("building caption features"), "{err}");
     assert!(first == second);
 }
+
+/// The shipped models give byte-identical trajectory files (REVERIE: with `predObjId`) at
+/// `--batch 1` and in lockstep batches; `--batch 0` is refused.
+#[test]
+fn lockstep_batches_write_the_trajectories_of_batch_one() {
+    let d = tmp("batch");
+    for task in ["r2r", "reverie"] {
+        let run = |batch: &str| {
+            let out = d.join(format!("{task}-{batch}.json"));
+            let (ok, _, err) = dart_vln(&[
+                "-q",
+                "eval",
+                "--task",
+                task,
+                "--split",
+                "val_unseen",
+                "--variant",
+                "decay+anti-loop",
+                "--limit",
+                "60",
+                "--batch",
+                batch,
+                "--out",
+                out.to_str().unwrap(),
+            ]);
+            assert!(ok, "{task} --batch {batch}: {err}");
+            std::fs::read(&out).unwrap()
+        };
+        let one = run("1");
+        assert_eq!(one, run("8"), "{task}: --batch 8 differs from --batch 1");
+        assert_eq!(one, run("64"), "{task}: --batch 64 differs from --batch 1");
+        if task == "reverie" {
+            assert!(String::from_utf8_lossy(&one).contains("predObjId"));
+        }
+    }
+    let (ok, _, err) = dart_vln(&["eval", "--batch", "0", "--out", "x.json"]);
+    assert!(!ok && err.contains("--batch 0"), "{err}");
+}
