@@ -66,6 +66,18 @@ fn setup(task: Task, step: usize, n: usize) -> Setup {
     }
 }
 
+/// The navigator of `s` with loop settings `cfg`.
+fn navigator(s: &Setup, cfg: NavConfig) -> Navigator<'_> {
+    Navigator {
+        model: &s.model,
+        scans: &s.scans,
+        observations: &s.obs,
+        tokenizer: &s.tok,
+        text_features: None,
+        cfg,
+    }
+}
+
 fn run_task(task: Task, n: usize) {
     let Setup {
         tok,
@@ -349,26 +361,17 @@ impl vln_observe::ObservationSource for NoPatches<'_> {
 /// and REVERIE object, for every variant (instructions cut to 24 tokens, so that most
 /// episodes share a length and batches are full).
 fn lockstep_matches_batch_one(task: Task) {
-    let Setup {
-        tok,
-        episodes,
-        scans,
-        model,
-        obs,
-    } = setup(task, 13, 40);
+    let s = setup(task, 13, 40);
+    let episodes = &s.episodes;
     for v in Variant::ALL {
-        let nav = Navigator {
-            model: &model,
-            scans: &scans,
-            observations: &obs,
-            tokenizer: &tok,
-            text_features: None,
-            cfg: NavConfig {
+        let nav = navigator(
+            &s,
+            NavConfig {
                 max_instr_len: 24,
                 dart: DartConfig::for_variant(v),
                 ..NavConfig::default()
             },
-        };
+        );
         let texts: Vec<_> = episodes
             .iter()
             .map(|e| nav.encode_text(e).unwrap())
@@ -424,21 +427,9 @@ fn reverie_lockstep_batches_match_batch_one() {
 
 #[test]
 fn lockstep_refuses_instructions_of_different_lengths() {
-    let Setup {
-        tok,
-        episodes,
-        scans,
-        model,
-        obs,
-    } = setup(Task::R2r, 1, 30);
-    let nav = Navigator {
-        model: &model,
-        scans: &scans,
-        observations: &obs,
-        tokenizer: &tok,
-        text_features: None,
-        cfg: NavConfig::default(),
-    };
+    let s = setup(Task::R2r, 1, 30);
+    let episodes = &s.episodes;
+    let nav = navigator(&s, NavConfig::default());
     let texts: Vec<_> = episodes
         .iter()
         .map(|e| nav.encode_text(e).unwrap())

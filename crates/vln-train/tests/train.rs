@@ -229,19 +229,22 @@ fn checkpoint_resume_round_trip() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// (Summed navigation CE, supervised steps) of one teacher-forced batch step of a fresh model,
+/// with `set` applied to the hyper-parameters. Teacher forcing keeps the decisions (and the one
+/// STOP step per episode) independent of the hyper-parameters.
+fn first_step_loss(e: &Env, set: impl Fn(&mut Hyper)) -> (f64, usize) {
+    let text = FakeText;
+    let mut c = ctx(e, &text, 1.0);
+    set(&mut c.hyper);
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    let s = t.batch_step(&c, &batch(e)).unwrap();
+    (s.nav_loss_sum, s.steps)
+}
+
 #[test]
 fn stop_weight_scales_only_the_stop_step_loss() {
     let e = env();
-    let text = FakeText;
-    let batch = batch(&e);
-    // Teacher-forced, so the decisions (and the one STOP step per episode) do not depend on the weight.
-    let loss = |w: f64| {
-        let mut c = ctx(&e, &text, 1.0);
-        c.hyper.stop_weight = w;
-        let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-        let s = t.batch_step(&c, &batch).unwrap();
-        (s.nav_loss_sum, s.steps)
-    };
+    let loss = |w: f64| first_step_loss(&e, |h| h.stop_weight = w);
     let (l1, n1) = loss(1.0);
     let (l2, n2) = loss(2.0);
     let (l3, n3) = loss(3.0);
@@ -261,16 +264,8 @@ fn stop_weight_scales_only_the_stop_step_loss() {
 #[test]
 fn feature_dropout_changes_the_step_reproducibly() {
     let e = env();
-    let text = FakeText;
-    let batch = batch(&e);
     // Teacher-forced: same decisions, so only the features differ between the runs.
-    let loss = |p: f64| {
-        let mut c = ctx(&e, &text, 1.0);
-        c.hyper.feature_dropout = p;
-        let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-        let s = t.batch_step(&c, &batch).unwrap();
-        (s.nav_loss_sum, s.steps)
-    };
+    let loss = |p: f64| first_step_loss(&e, |h| h.feature_dropout = p);
     let (l0, n0) = loss(0.0);
     let (la, na) = loss(0.4);
     let (lb, _) = loss(0.4);
