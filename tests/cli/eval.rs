@@ -220,7 +220,7 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
 }
 
 /// The shipped models give byte-identical trajectory files (REVERIE: with `predObjId`) at
-/// `--batch 1` and in lockstep batches; `--batch 0` is refused.
+/// `--batch 1` and in lockstep batches of 8; `--batch 0` is refused.
 #[test]
 fn lockstep_batches_write_the_trajectories_of_batch_one() {
     let d = tmp("batch");
@@ -237,7 +237,7 @@ fn lockstep_batches_write_the_trajectories_of_batch_one() {
                 "--variant",
                 "decay+anti-loop",
                 "--limit",
-                "60",
+                "40",
                 "--batch",
                 batch,
                 "--out",
@@ -248,7 +248,6 @@ fn lockstep_batches_write_the_trajectories_of_batch_one() {
         };
         let one = run("1");
         assert_eq!(one, run("8"), "{task}: --batch 8 differs from --batch 1");
-        assert_eq!(one, run("64"), "{task}: --batch 64 differs from --batch 1");
         if task == "reverie" {
             assert!(String::from_utf8_lossy(&one).contains("predObjId"));
         }

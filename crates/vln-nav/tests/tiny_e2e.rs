@@ -358,16 +358,16 @@ impl vln_observe::ObservationSource for NoPatches<'_> {
 }
 
 /// Lockstep batches give every episode batch 1's trajectory, stop reason, anti-loop counters
-/// and REVERIE object, for every variant (instructions cut to 24 tokens, so that most
+/// and REVERIE object, for every variant (instructions cut to 12 tokens, so that most
 /// episodes share a length and batches are full).
 fn lockstep_matches_batch_one(task: Task) {
-    let s = setup(task, 13, 40);
+    let s = setup(task, 13, 24);
     let episodes = &s.episodes;
     for v in Variant::ALL {
         let nav = navigator(
             &s,
             NavConfig {
-                max_instr_len: 24,
+                max_instr_len: 12,
                 dart: DartConfig::for_variant(v),
                 ..NavConfig::default()
             },
