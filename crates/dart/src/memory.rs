@@ -32,6 +32,10 @@ fn clip(x: f64, lo: f64, hi: f64) -> f64 {
 /// with `c` the slot's visit count *before* this merge and `age` the steps
 /// since the slot was last written.
 pub fn update_gate(novelty: f32, age_steps: u32, visit_count: u32, cfg: &DartConfig) -> f32 {
+    update_gate_f64(novelty, age_steps, visit_count, cfg) as f32
+}
+
+fn update_gate_f64(novelty: f32, age_steps: u32, visit_count: u32, cfg: &DartConfig) -> f64 {
     let age_norm = if cfg.gate_age_horizon == 0 {
         // Degenerate horizon: any age is "fully old"; avoids 0/0.
         if age_steps > 0 {
@@ -45,7 +49,7 @@ pub fn update_gate(novelty: f32, age_steps: u32, visit_count: u32, cfg: &DartCon
     let c = visit_count as f64;
     let g = cfg.base_gate + cfg.novelty_weight * novelty as f64 + cfg.age_weight * age_norm
         - cfg.gate_repeat_weight * c / (c + 1.0);
-    clip(g, cfg.min_gate, cfg.max_gate) as f32
+    clip(g, cfg.min_gate, cfg.max_gate)
 }
 
 /// Read-side memory weight of spec 1.3:
@@ -302,8 +306,9 @@ impl SlotMemory {
         let old = &mut self.feats[j * d..(j + 1) * d];
         let novelty = feature_novelty(old, new_feat);
         let age = self.step.saturating_sub(self.last_update[j]);
-        let g = update_gate(novelty, age, self.visits[j], &self.cfg);
-        let keep = 1.0 - g;
+        let g64 = update_gate_f64(novelty, age, self.visits[j], &self.cfg);
+        // As upstream's numpy: the Python-float gate meets f32 arrays as f32(g) and f32(1 − g).
+        let (g, keep) = (g64 as f32, (1.0 - g64) as f32);
         let mut sq = 0.0f64;
         for (o, &n) in old.iter_mut().zip(new_feat) {
             *o = keep * *o + g * n;

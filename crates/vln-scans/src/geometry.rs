@@ -54,6 +54,37 @@ pub fn closest_view(heading: f64, elevation: f64) -> usize {
     best.1
 }
 
+/// Half the horizontal field of view the simulator uses to decide which neighbours a view
+/// shows: `vfov · width / height / 2` for its 640×480 camera with a 60° VFOV, i.e. 40° (the
+/// simulator's linear estimate; the true half-HFOV is 37.6°). Only the heading is checked.
+pub const SIM_HALF_HFOV: f64 = (PI / 3.0) * (640.0 / 480.0) / 2.0;
+
+/// Puts candidates in the order the upstream agent lists them (`make_candidate`): it walks the
+/// views 0..36 and keeps each neighbour where it first appears among the view's navigable
+/// locations, which the simulator lists by `sqrt(rel_heading² + rel_elevation²)` from the
+/// view centre (`Simulator::populateNavigable`). A neighbour appears in a view when its
+/// horizontal direction is within [`SIM_HALF_HFOV`] of the view's heading, so the first views
+/// are always in the bottom row; this is not the order of the closest views.
+pub fn sort_by_discovery(cands: &mut [Candidate]) {
+    let cos_half = SIM_HALF_HFOV.cos();
+    let key = |c: &Candidate| -> (usize, f64) {
+        (0..NUM_VIEWS)
+            .find_map(|ix| {
+                let dh = wrap_pi(c.heading - view_heading(ix));
+                (dh.cos() >= cos_half).then(|| {
+                    let de = c.elevation - view_elevation(ix);
+                    (ix, (dh * dh + de * de).sqrt())
+                })
+            })
+            .unwrap_or((NUM_VIEWS, 0.0))
+    };
+    cands.sort_by(|a, b| {
+        let (ka, da) = key(a);
+        let (kb, db) = key(b);
+        ka.cmp(&kb).then(da.total_cmp(&db))
+    });
+}
+
 /// A navigable neighbour as seen from a viewpoint.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Candidate {
@@ -124,6 +155,28 @@ mod tests {
         assert!((h - 1.5 * PI).abs() < 1e-12, "west is 270°");
         let (_, e) = heading_elevation(&o, &Point3::new(1.0, 0.0, 1.0));
         assert!((e - PI / 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn discovery_order_follows_the_first_view_not_the_closest() {
+        let c = |heading_deg: f64, elevation_deg: f64| Candidate {
+            viewpoint: 0,
+            heading: heading_deg.to_radians(),
+            elevation: elevation_deg.to_radians(),
+            distance: 1.0,
+            view: closest_view(heading_deg.to_radians(), elevation_deg.to_radians()),
+        };
+        // A: closest to view 13 (30°, level) but first seen in view 0 (within 40° of 0°).
+        // B: closest to view 2 (60°, down) and first seen in view 1.
+        let mut v = vec![c(60.0, -30.0), c(30.0, 0.0)];
+        assert_eq!((v[0].view, v[1].view), (2, 13));
+        sort_by_discovery(&mut v);
+        assert_eq!(v[0].heading, 30f64.to_radians());
+        // 350° is within 40° of view 0: seen there first, before a 20° neighbour that is
+        // nearer view 0's centre only if both are in view 0 (then by angular distance).
+        let mut w = vec![c(20.0, 0.0), c(350.0, -30.0)];
+        sort_by_discovery(&mut w);
+        assert_eq!(w[0].heading, 350f64.to_radians(), "nearer view 0's centre (−30° row)");
     }
 
     #[test]

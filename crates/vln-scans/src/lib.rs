@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-pub use geometry::{Candidate, NUM_VIEWS};
+pub use geometry::{sort_by_discovery, Candidate, NUM_VIEWS};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScanError {
