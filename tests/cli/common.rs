@@ -57,6 +57,7 @@ pub fn tiny_model_on(dir: &Path, reverie: bool, view_dim: usize, grid_dim: usize
         max_action_len: 15,
         max_instr_len: 200,
         features: Some(features.into()),
+        stop_pos: vln_nav::env::StopPosFeature::Upstream,
     }
     .write_config(dir)
     .unwrap();

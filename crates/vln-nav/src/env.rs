@@ -76,6 +76,28 @@ pub fn view_angles(ix: usize) -> (f64, f64) {
     )
 }
 
+/// How the [STOP] row of the graph-node position features (`gmap_pos_fts[0]`) is filled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopPosFeature {
+    /// Upstream's `GraphMap.get_pos_fts`: the angle features of a zero direction and zero
+    /// distances, `[0, 1, 0, 1, 0, 0, 0]` (found by the rollout parity check).
+    #[default]
+    Upstream,
+    /// All zeros: what this project's loop gave before 2026-12-17, so what the navigators
+    /// trained before then saw (their packages say so).
+    Zeros,
+}
+
+impl StopPosFeature {
+    pub fn row(self) -> [f32; 7] {
+        match self {
+            StopPosFeature::Upstream => [0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+            StopPosFeature::Zeros => [0.0; 7],
+        }
+    }
+}
+
 /// Running extremes of the memory's positions (`max_x`, `min_x`, … in upstream).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Extent {

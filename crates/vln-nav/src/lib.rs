@@ -78,6 +78,8 @@ pub struct NavConfig {
     pub max_action_len: usize,
     pub max_instr_len: usize,
     pub dart: DartConfig,
+    /// The [STOP] row of the node position features (a property of the trained model).
+    pub stop_pos: env::StopPosFeature,
 }
 
 impl Default for NavConfig {
@@ -86,6 +88,7 @@ impl Default for NavConfig {
             max_action_len: 15,
             max_instr_len: 200,
             dart: DartConfig::default(),
+            stop_pos: env::StopPosFeature::Upstream,
         }
     }
 }
@@ -121,6 +124,24 @@ pub struct EpisodeResult {
 /// Encoded instruction of one episode (shared by every variant).
 pub struct EncodedText {
     pub ctx: TextContext,
+}
+
+/// What one decision step saw and chose, for checking the loop against a reference
+/// ([`Navigator::run_traced`]).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct StepTrace {
+    /// Where the agent stood.
+    pub viewpoint: String,
+    /// Graph nodes in score order (score index `j + 1` is `nodes[j]`; 0 is STOP).
+    pub nodes: Vec<String>,
+    /// Fused scores, −inf where not selectable.
+    pub fused_logits: Vec<f32>,
+    /// Softmax of the fused scores.
+    pub probs: Vec<f32>,
+    /// Anti-loop's penalty per score (0 where none, and everywhere when it is off).
+    pub penalties: Vec<f32>,
+    /// The score index taken (0 = STOP).
+    pub action: usize,
 }
 
 /// What a [`Policy`] sees at one decision step.
@@ -237,6 +258,55 @@ impl<'a> Navigator<'a> {
         self.run_with(ep, text, None)
     }
 
+    /// As [`Self::run`], also returning what every decision step saw and chose.
+    pub fn run_traced(
+        &self,
+        ep: &Episode,
+        text: &EncodedText,
+    ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
+        let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
+            instr_id: ep.instr_id.clone(),
+            source,
+        })?;
+        let mut r = Rollout::new(self, ep, &scan, text)?;
+        r.trace = Some(Vec::new());
+        r.run_keeping_trace()
+    }
+
+    /// Encodes already tokenized instruction ids (a reference fixture's own ids; the
+    /// instruction text is not read).
+    pub fn encode_ids(&self, ep: &Episode, ids: &[u32]) -> Result<EncodedText, NavError> {
+        let e = |source| NavError::Model {
+            instr_id: ep.instr_id.clone(),
+            source,
+        };
+        let t = |source| NavError::Tensor {
+            instr_id: ep.instr_id.clone(),
+            source,
+        };
+        let vocab = self.model.config().vocab_size as u32;
+        if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
+            return Err(NavError::Input {
+                instr_id: ep.instr_id.clone(),
+                msg: format!("token id {bad} is outside the model's vocabulary ({vocab})"),
+            });
+        }
+        let n = ids.len();
+        let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
+        let txt_ids = Tensor::from_vec(
+            ids.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+            (1, n),
+            self.device(),
+        )
+        .map_err(t)?;
+        let embeds = self
+            .model
+            .forward_language(&txt_ids, &txt_masks)
+            .map_err(e)?;
+        let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
+        Ok(EncodedText { ctx })
+    }
+
     /// As [`Self::run`], with actions chosen by `policy` when given (DART's anti-loop is then
     /// not applied; the memory controls still are).
     pub fn run_with<'p>(
@@ -275,6 +345,8 @@ struct Rollout<'n, 'a, 'p> {
     elevation: f64,
     path: Vec<usize>,
     headings: Vec<(f64, f64)>,
+    /// Per-step record, kept only by [`Navigator::run_traced`].
+    trace: Option<Vec<StepTrace>>,
 }
 
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
@@ -315,6 +387,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             elevation,
             path: vec![start],
             headings: vec![(heading, elevation)],
+            trace: None,
         })
     }
 
@@ -337,7 +410,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         [p.x, p.y, p.z]
     }
 
-    fn run(mut self) -> Result<EpisodeResult, NavError> {
+    fn run(self) -> Result<EpisodeResult, NavError> {
+        Ok(self.run_keeping_trace()?.0)
+    }
+
+    fn run_keeping_trace(mut self) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
         let t_start = Instant::now();
         let mut reason = StopReason::MaxSteps;
         let mut step_seconds = Vec::new();
@@ -354,7 +431,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             }
         }
         let seconds = t_start.elapsed().as_secs_f64();
-        Ok(self.finish(reason, step_seconds, seconds))
+        let trace = self.trace.take().unwrap_or_default();
+        Ok((self.finish(reason, step_seconds, seconds), trace))
     }
 
     /// Ends the episode: go to the visited node with the best stop probability (upstream's

@@ -41,6 +41,14 @@ pub struct ModelPackage {
     /// Observation setting the model was trained on (`semantic`, `synthetic:SEED`, `upstream:DIR`).
     #[serde(default)]
     pub features: Option<String>,
+    /// The [STOP] row of the node position features the model was trained with; packages
+    /// written before the field existed were trained with zeros.
+    #[serde(default = "legacy_stop_pos")]
+    pub stop_pos: crate::env::StopPosFeature,
+}
+
+fn legacy_stop_pos() -> crate::env::StopPosFeature {
+    crate::env::StopPosFeature::Zeros
 }
 
 fn default_max_action_len() -> usize {
@@ -81,6 +89,7 @@ impl ModelPackage {
             max_action_len: self.max_action_len,
             max_instr_len: self.max_instr_len,
             dart,
+            stop_pos: self.stop_pos,
         }
     }
 }
@@ -98,6 +107,7 @@ mod tests {
             max_action_len: 9,
             max_instr_len: 40,
             features: Some("semantic".into()),
+            stop_pos: crate::env::StopPosFeature::Upstream,
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
@@ -127,8 +137,8 @@ mod tests {
         .unwrap();
         let min = ModelPackage::open(&dir).unwrap();
         assert_eq!(
-            (min.max_action_len, min.max_instr_len, min.features),
-            (15, 200, None)
+            (min.max_action_len, min.max_instr_len, min.features, min.stop_pos),
+            (15, 200, None, crate::env::StopPosFeature::Zeros)
         );
         // Malformed config names the file.
         std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();

@@ -76,9 +76,9 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         self.loop_state.begin_step(&cur);
         self.gmap.step_ids.insert(cur, t + 1);
 
-        // Candidates, in the order the simulator discovers them (by view index).
+        // Candidates, in the order the upstream agent lists them (first view that shows each).
         let mut cands = self.scan.candidates(cur);
-        cands.sort_by_key(|c| c.view);
+        vln_scans::sort_by_discovery(&mut cands);
         let cand_pos: Vec<(usize, [f64; 3])> = cands
             .iter()
             .map(|c| (c.viewpoint, self.pos(c.viewpoint)))
@@ -149,7 +149,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             )
             .map(|s| s.min(max_step))
             .collect();
-        let mut pos_fts = vec![0f32; 7];
+        let mut pos_fts = nav.cfg.stop_pos.row().to_vec();
         for &v in &nodes {
             pos_fts.extend_from_slice(&self.node_pos_feature(v));
         }
@@ -330,6 +330,19 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                         source,
                     })?;
                 self.counters.record(&outcome);
+                if let Some(trace) = self.trace.as_mut() {
+                    trace.push(StepTrace {
+                        viewpoint: self.scan.viewpoint(cur).id.clone(),
+                        nodes: nodes
+                            .iter()
+                            .map(|&v| self.scan.viewpoint(v).id.clone())
+                            .collect(),
+                        penalties: probs.iter().zip(&outcome.probs).map(|(p, q)| p - q).collect(),
+                        fused_logits: logits.clone(),
+                        probs: probs.clone(),
+                        action: outcome.action,
+                    });
+                }
                 outcome.action
             }
         };

@@ -63,6 +63,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         max_action_len: opts.max_action_len,
         max_instr_len: opts.max_instr_len,
         features: Some(opts.features.name().into()),
+        stop_pos: vln_nav::env::StopPosFeature::Upstream,
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -251,6 +252,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             max_action_len: opts.max_action_len,
             max_instr_len: opts.max_instr_len,
             dart: DartConfig::for_variant(Variant::Baseline),
+            stop_pos: vln_nav::env::StopPosFeature::Upstream,
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,

@@ -80,6 +80,7 @@ pub fn validate(
             max_action_len,
             max_instr_len,
             dart: DartConfig::for_variant(Variant::Baseline),
+            stop_pos: vln_nav::env::StopPosFeature::Upstream,
         },
     };
     let res: std::result::Result<Vec<_>, NavError> = eps

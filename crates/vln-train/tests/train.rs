@@ -125,6 +125,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             max_action_len: 8,
             max_instr_len: 40,
             dart: Default::default(),
+            stop_pos: Default::default(),
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -198,6 +199,7 @@ fn checkpoint_resume_round_trip() {
         max_action_len: 8,
         max_instr_len: 40,
         features: Some("synthetic:1".into()),
+        stop_pos: Default::default(),
     };
     let st = TrainState {
         epoch: 2,
