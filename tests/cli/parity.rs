@@ -109,3 +109,89 @@ fn convert_refuses_a_non_checkpoint_with_a_clear_message() {
         "no partial output is left behind"
     );
 }
+
+/// The rollout fixture made by `tools/upstream-rollout` from the upstream agent.
+fn rollout_fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/upstream-rollout")
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn every_variant_rolls_out_as_the_upstream_agent() {
+    let ckpt = fixture().join("gridmm_tiny_best.pt");
+    let (ok, out, err) = dart_vln(&[
+        "parity".as_ref(),
+        rollout_fixture().as_os_str(),
+        "--weights".as_ref(),
+        ckpt.as_os_str(),
+    ]);
+    assert!(ok, "{out}\n{err}");
+    for run in [
+        "baseline",
+        "update-only",
+        "decay-only",
+        "full-mode",
+        "decay+anti-loop",
+        "decay+anti-loop@revisit=0.06",
+    ] {
+        assert!(
+            out.contains(&format!("| {run} | 12/12 |")),
+            "{run} not fully identical:\n{out}"
+        );
+    }
+    assert!(out.contains("PASS"), "{out}");
+}
+
+#[test]
+fn rollout_parity_names_the_first_divergence_and_refuses_other_weights() {
+    let ckpt = fixture().join("gridmm_tiny_best.pt");
+    // A reference whose first episode took another action at step 0 (and whose logit moved).
+    let d = tmp("rollout");
+    copy_dir(&rollout_fixture(), &d);
+    let path = d.join("rollouts.json");
+    let mut runs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let ep = runs["baseline"]["episodes"]
+        .as_object_mut()
+        .unwrap()
+        .values_mut()
+        .next()
+        .unwrap();
+    let step = &mut ep["steps"][0];
+    step["action"] = (step["action"].as_u64().unwrap() + 1).into();
+    std::fs::write(&path, serde_json::to_vec(&runs).unwrap()).unwrap();
+    let (ok, out, _) = dart_vln(&[
+        "parity".as_ref(),
+        d.as_os_str(),
+        "--weights".as_ref(),
+        ckpt.as_os_str(),
+    ]);
+    assert!(!ok, "{out}");
+    assert!(
+        out.contains("| baseline | 11/12 |") && out.contains("step 0: action") && out.contains("FAIL"),
+        "{out}"
+    );
+    // No weights, or weights that are not the fixture's.
+    let (ok, _, err) = dart_vln(&["parity".as_ref(), d.as_os_str()]);
+    assert!(!ok && err.contains("needs --weights"), "{err}");
+    let other = tmp("rollout-w").join("other.pt");
+    std::fs::write(&other, b"not a checkpoint").unwrap();
+    let (ok, _, err) = dart_vln(&[
+        "parity".as_ref(),
+        d.as_os_str(),
+        "--weights".as_ref(),
+        other.as_os_str(),
+    ]);
+    assert!(!ok && err.contains("is not the fixture's checkpoint"), "{err}");
+}

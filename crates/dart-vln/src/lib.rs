@@ -139,16 +139,30 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Data(c) => data::run(&ctx, c),
-        Command::Parity(a) => parity::run(a),
+        Command::Parity(a) => parity::run(&ctx, a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(c) => bench::run(&ctx, c),
     };
+    print_model_profile();
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// With `GRIDMM_PROFILE=1`, where the model calls spent their time (wall ms summed over
+/// threads, per span), so a developer can see what a command's time went to.
+fn print_model_profile() {
+    let spans = gridmm::bench::profile_report();
+    if spans.is_empty() {
+        return;
+    }
+    eprintln!("{:<28} {:>12} {:>10}", "model span", "total ms", "calls");
+    for (name, ms, n) in spans {
+        eprintln!("{name:<28} {ms:>12.1} {n:>10}");
     }
 }
 

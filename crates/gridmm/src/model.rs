@@ -512,6 +512,7 @@ impl GridMM {
     /// `forward_panorama_per_step` → `(pano_embeds (B, L, H), pano_masks (B, L) u8)`, views
     /// then objects per item, zero-padded to the longest.
     pub fn forward_panorama(&self, inp: &PanoramaInputs) -> Result<(Tensor, Tensor)> {
+        let _sp = crate::prof::span("panorama");
         let ie = &self.img_embeddings;
         let (b, nv, _) = inp.view_img_fts.dims3()?;
         if inp.view_lens.len() != b {
@@ -708,6 +709,7 @@ impl GridMM {
         text: &TextContext,
         inp: &NavigationInputs,
     ) -> Result<NavigationOutputs> {
+        let _sp = crate::prof::span("navigation");
         let (b, n_g, _) = inp.gmap_img_embeds.dims3()?;
         let (b2, n_v, _) = inp.vp_img_embeds.dims3()?;
         if b2 != b || inp.grid.len() != b || text.batch_size()? != b {
