@@ -110,9 +110,12 @@ fn convert_refuses_a_non_checkpoint_with_a_clear_message() {
     );
 }
 
-/// The rollout fixture made by `tools/upstream-rollout` from the upstream agent.
-fn rollout_fixture() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/upstream-rollout")
+/// The rollout fixtures made by `tools/upstream-rollout` from the upstream agent (`r2r`,
+/// `reverie`; they share `features/`).
+fn rollout_fixture(task: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tests/fixtures/upstream-rollout")
+        .join(task)
 }
 
 fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
@@ -130,35 +133,38 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
 #[test]
 fn every_variant_rolls_out_as_the_upstream_agent() {
     let ckpt = fixture().join("gridmm_tiny_best.pt");
-    let (ok, out, err) = dart_vln(&[
-        "parity".as_ref(),
-        rollout_fixture().as_os_str(),
-        "--weights".as_ref(),
-        ckpt.as_os_str(),
-    ]);
-    assert!(ok, "{out}\n{err}");
-    for run in [
-        "baseline",
-        "update-only",
-        "decay-only",
-        "full-mode",
-        "decay+anti-loop",
-        "decay+anti-loop@revisit=0.06",
-    ] {
-        assert!(
-            out.contains(&format!("| {run} | 12/12 |")),
-            "{run} not fully identical:\n{out}"
-        );
+    for (task, objects) in [("r2r", "—"), ("reverie", "12/12")] {
+        let (ok, out, err) = dart_vln(&[
+            "parity".as_ref(),
+            rollout_fixture(task).as_os_str(),
+            "--weights".as_ref(),
+            ckpt.as_os_str(),
+        ]);
+        assert!(ok, "{task}: {out}\n{err}");
+        for run in [
+            "baseline",
+            "update-only",
+            "decay-only",
+            "full-mode",
+            "decay+anti-loop",
+            "decay+anti-loop@revisit=0.06",
+        ] {
+            assert!(
+                out.contains(&format!("| {run} | 12/12 | {objects} |")),
+                "{task} {run} not fully identical:\n{out}"
+            );
+        }
+        assert!(out.contains("PASS"), "{out}");
     }
-    assert!(out.contains("PASS"), "{out}");
 }
 
 #[test]
 fn rollout_parity_names_the_first_divergence_and_refuses_other_weights() {
     let ckpt = fixture().join("gridmm_tiny_best.pt");
     // A reference whose first episode took another action at step 0 (and whose logit moved).
-    let d = tmp("rollout");
-    copy_dir(&rollout_fixture(), &d);
+    let root = tmp("rollout");
+    copy_dir(&rollout_fixture("r2r").join(".."), &root);
+    let d = root.join("reverie");
     let path = d.join("rollouts.json");
     let mut runs: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
@@ -170,6 +176,14 @@ fn rollout_parity_names_the_first_divergence_and_refuses_other_weights() {
         .unwrap();
     let step = &mut ep["steps"][0];
     step["action"] = (step["action"].as_u64().unwrap() + 1).into();
+    // ... and a decay-only episode whose grounded object differs.
+    let ep = runs["decay-only"]["episodes"]
+        .as_object_mut()
+        .unwrap()
+        .values_mut()
+        .find(|e| !e["pred_objid"].is_null())
+        .unwrap();
+    ep["pred_objid"] = "no-such-object".into();
     std::fs::write(&path, serde_json::to_vec(&runs).unwrap()).unwrap();
     let (ok, out, _) = dart_vln(&[
         "parity".as_ref(),
@@ -179,7 +193,11 @@ fn rollout_parity_names_the_first_divergence_and_refuses_other_weights() {
     ]);
     assert!(!ok, "{out}");
     assert!(
-        out.contains("| baseline | 11/12 |") && out.contains("step 0: action") && out.contains("FAIL"),
+        out.contains("| baseline | 11/12 |")
+            && out.contains("step 0: action")
+            && out.contains("| decay-only | 12/12 | 11/12 |")
+            && out.contains("no-such-object")
+            && out.contains("FAIL"),
         "{out}"
     );
     // No weights, or weights that are not the fixture's.

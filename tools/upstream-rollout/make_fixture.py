@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
 """Reference rollouts of the upstream DART-VLN agent, for `dart-vln parity` (rollout fixtures).
 
-Runs the upstream code itself (`GMapNavAgent.rollout` of github.com/Japluto/DART-VLN, R2R), with
+Runs the upstream code itself (`GMapNavAgent.rollout` and `GMapObjectNavAgent.rollout` of
+github.com/Japluto/DART-VLN, R2R and REVERIE), with
 a tiny random-weight GridMM, synthetic feature files in the upstream HDF5 layout for a few real
 scans, and `standin/MatterSim.py` in place of the simulator, once per DART variant, and records
 per episode and step: the graph nodes, the fused logits, the probabilities before and after
-anti-loop, the chosen action and the trajectory.
+anti-loop, the chosen action, the trajectory and (REVERIE) the predicted object.
 
 This is a developer tool: it needs PyTorch, h5py, networkx and transformers (see README.md).
 The product needs none of them. The upstream code is read from --upstream and never copied
@@ -61,6 +62,10 @@ def patch_upstream(src, dst, grid_feat_size, max_action_steps):
             ('semantic = semantic[:,1:].reshape((-1,768))',
              'semantic = semantic[:,1:].reshape((-1,%d))' % grid_feat_size),
         ],
+        'reverie/env.py': [
+            ('semantic = semantic[:,1:].reshape((-1,768))',
+             'semantic = semantic[:,1:].reshape((-1,%d))' % grid_feat_size),
+        ],
     }
     for rel, pairs in edits.items():
         path = os.path.join(dst, rel)
@@ -82,6 +87,34 @@ def load_scan(conn_dir, scan):
 def quantised(rng, shape, levels=8):
     """Random values on a coarse grid (k/levels, |k| <= levels): exact in f16, and compressible."""
     return (rng.integers(-levels, levels + 1, size=shape) / float(levels)).astype(np.float32)
+
+
+OBJECT_FILE = 'obj.avg.top3.min80_vit_base_patch16_224_imagenet.hdf5'
+
+
+def write_objects(path, scans, conn_dir, cfg, seed):
+    """Synthetic REVERIE object features: most viewpoints get 1-6 objects (features, attrs
+    `directions` (heading, elevation), `sizes` (w, h) and integer `obj_ids`), the rest none."""
+    import h5py
+    rng = np.random.default_rng(seed + 1)
+    next_id = 100
+    with h5py.File(path, 'w') as f:
+        for scan in scans:
+            vps, _ = load_scan(conn_dir, scan)
+            for vp in vps:
+                if rng.random() < 0.25:
+                    continue
+                n = int(rng.integers(1, 7))
+                ds = f.create_dataset('%s_%s' % (scan, vp),
+                                      data=quantised(rng, (n, cfg['obj_feat_size'])).astype(np.float16),
+                                      compression='gzip', compression_opts=9, shuffle=True)
+                heading = rng.uniform(0, 2 * math.pi, size=n)
+                elevation = rng.uniform(-0.5, 0.5, size=n)
+                ds.attrs['directions'] = np.stack([heading, elevation], 1).astype(np.float32)
+                sizes = np.stack([rng.integers(20, 640, size=n), rng.integers(20, 480, size=n)], 1)
+                ds.attrs['sizes'] = sizes.astype(np.float32)
+                ds.attrs['obj_ids'] = np.arange(next_id, next_id + n, dtype=np.int64)
+                next_id += n
 
 
 def write_features(out_dir, scans, conn_dir, cfg, seed):
@@ -136,7 +169,7 @@ def pick_episodes(conn_dir, scans, per_scan, vocab, max_len, seed):
     return out
 
 
-def make_args(parse_args, variant, cfg, max_action_len):
+def make_args(parse_args, variant, cfg, max_action_len, task):
     sys.argv = ['main_nav.py']
     args = parse_args()
     args.test = True
@@ -145,7 +178,7 @@ def make_args(parse_args, variant, cfg, max_action_len):
     args.graph_sprels = True
     args.image_feat_size = cfg['image_feat_size']
     args.angle_feat_size = cfg['angle_feat_size']
-    args.obj_feat_size = cfg['obj_feat_size']
+    args.obj_feat_size = cfg['obj_feat_size']  # the checkpoint has og_head; R2R passes no objects
     args.num_l_layers = cfg['num_l_layers']
     args.num_pano_layers = cfg['num_pano_layers']
     args.num_x_layers = cfg['num_x_layers']
@@ -163,17 +196,26 @@ def make_args(parse_args, variant, cfg, max_action_len):
     return args
 
 
-def run_variant(up, variant, cfg, ckpt, episodes, feat_dir, conn_dir, max_action_len, revisit_penalty):
+def run_variant(up, task, variant, cfg, ckpt, episodes, feat_dir, conn_dir, max_action_len, revisit_penalty):
     """Upstream rollouts of one variant; returns {instr_id: record}."""
     import torch
-    args = make_args(up.parse_args, variant, cfg, max_action_len)
+    args = make_args(up.parse_args, variant, cfg, max_action_len, task)
     if VARIANTS[variant]['anti_loop'] and revisit_penalty is not None:
         args.anti_loop_revisit_penalty = revisit_penalty
     view_db = up.ImageFeaturesDB(os.path.join('..', 'datasets', 'R2R', 'features'), args.image_feat_size, is_train=False)
-    env = up.R2RNavBatch(view_db, [dict(e) for e in episodes], conn_dir, batch_size=1,
-                         angle_feat_size=args.angle_feat_size, seed=0, name='fixture',
-                         dynamic_memory_cfg=args)
-    agent = up.GMapNavAgent(args, env, rank=0)
+    data = [dict(e) for e in episodes]
+    if task == 'r2r':
+        env = up.NavBatch(view_db, data, conn_dir, batch_size=1,
+                          angle_feat_size=args.angle_feat_size, seed=0, name='fixture',
+                          dynamic_memory_cfg=args)
+    else:
+        for item in data:
+            item['objId'] = None  # nothing is scored, so no target object
+        obj_db = up.ObjectFeatureDB(os.path.join(feat_dir, OBJECT_FILE), args.obj_feat_size)
+        env = up.NavBatch(view_db, obj_db, data, conn_dir, {}, batch_size=1,
+                          angle_feat_size=args.angle_feat_size, max_objects=args.max_objects,
+                          seed=0, name='fixture', dynamic_memory_cfg=args)
+    agent = up.Agent(args, env, rank=0)
     state = torch.load(ckpt, map_location='cpu', weights_only=False)['vln_bert']['state_dict']
     state = {k[len('module.'):] if k.startswith('module.') else k: v for k, v in state.items()}
     missing, unexpected = agent.vln_bert.load_state_dict(state, strict=False)
@@ -235,6 +277,9 @@ def run_variant(up, variant, cfg, ckpt, episodes, feat_dir, conn_dir, max_action
     agent.test(use_dropout=False, feedback='argmax')
     for instr_id, traj in agent.results.items():
         records[instr_id]['trajectory'] = [vp for seg in traj['path'] for vp in seg]
+        if task == 'reverie':
+            pred = traj.get('pred_objid')
+            records[instr_id]['pred_objid'] = None if pred is None else str(pred)
     # The counters include the extra batch; recount over the recorded steps.
     stats = {'anti_loop_trigger_count': 0, 'anti_loop_action_changed_count': 0}
     for rec in records.values():
@@ -246,8 +291,29 @@ def run_variant(up, variant, cfg, ckpt, episodes, feat_dir, conn_dir, max_action
     return records, stats
 
 
+def upstream_modules(task):
+    """The upstream parser, batch env and agent of `task` (imported from the scratch copy)."""
+    up = types.SimpleNamespace()
+    from utils.data import ImageFeaturesDB
+    up.ImageFeaturesDB = ImageFeaturesDB
+    if task == 'r2r':
+        from r2r.parser import parse_args
+        from r2r.env import R2RNavBatch
+        from r2r.agent import GMapNavAgent
+        up.parse_args, up.NavBatch, up.Agent = parse_args, R2RNavBatch, GMapNavAgent
+    else:
+        from reverie.parser import parse_args
+        from reverie.env import ReverieObjectNavBatch
+        from reverie.agent_obj import GMapObjectNavAgent
+        from reverie.data_utils import ObjectFeatureDB
+        up.parse_args, up.NavBatch, up.Agent = parse_args, ReverieObjectNavBatch, GMapObjectNavAgent
+        up.ObjectFeatureDB = ObjectFeatureDB
+    return up
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--tasks', default='r2r,reverie', help='comma-separated: r2r, reverie')
     p.add_argument('--upstream', required=True, help='map_nav_src of a DART-VLN checkout (e.g. commit 109952b)')
     p.add_argument('--upstream-commit', default='109952b', help='recorded in meta.json')
     p.add_argument('--data', default=os.path.join(HERE, '..', '..', '..', 'shared', 'data'))
@@ -277,6 +343,7 @@ def main():
     out = os.path.abspath(a.out)
     feat_dir = os.path.join(out, 'features')
     positions = write_features(feat_dir, scans, conn_dir, cfg, a.seed)
+    write_objects(os.path.join(feat_dir, OBJECT_FILE), scans, conn_dir, cfg, a.seed)
     episodes = pick_episodes(conn_dir, scans, a.episodes_per_scan, cfg['vocab_size'],
                              cfg['max_position_embeddings'], a.seed)
 
@@ -310,42 +377,41 @@ def main():
             except ImportError:
                 sys.modules[name] = types.ModuleType(name)
 
-    up = types.SimpleNamespace()
-    from r2r.parser import parse_args
-    from utils.data import ImageFeaturesDB
-    from r2r.env import R2RNavBatch
-    from r2r.agent import GMapNavAgent
-    up.parse_args, up.ImageFeaturesDB, up.R2RNavBatch, up.GMapNavAgent = parse_args, ImageFeaturesDB, R2RNavBatch, GMapNavAgent
-
-    runs = {}
-    plan = [(v, None) for v in VARIANTS] + [('decay+anti-loop', 0.06)]
-    for variant, rev in plan:
-        name = variant if rev is None else '%s@revisit=%g' % (variant, rev)
-        recs, stats = run_variant(up, variant, cfg, a.checkpoint, episodes, feat_dir, conn_dir,
-                                  a.max_action_len, rev)
-        runs[name] = {'variant': variant,
-                      'revisit_penalty': rev if rev is not None else 0.0,
-                      'anti_loop_stats': stats,
-                      'episodes': recs}
-        print('%-28s %d episodes, %d steps' % (name, len(recs), sum(len(r['steps']) for r in recs.values())))
-
     with open(a.checkpoint, 'rb') as f:
         ckpt_sha = hashlib.sha256(f.read()).hexdigest()
-    meta = {
-        'what': 'upstream DART-VLN rollouts (R2R, batch 1, argmax) with a tiny random GridMM',
-        'upstream': {'repo': 'github.com/Japluto/DART-VLN', 'commit': a.upstream_commit},
-        'torch': torch.__version__,
-        'checkpoint_sha256': ckpt_sha,
-        'config': cfg,
-        'max_action_len': a.max_action_len,
-        'scans': scans,
-        'episodes': episodes,
-        'anti_loop': {'backtrack_penalty': 0.22, 'revisit_thresh': 2, 'min_step': 1},
-    }
-    with open(os.path.join(out, 'meta.json'), 'w') as f:
-        json.dump(meta, f, indent=1)
-    with open(os.path.join(out, 'rollouts.json'), 'w') as f:
-        json.dump(runs, f, indent=None, separators=(',', ':'))
+    for task in a.tasks.split(','):
+        up = upstream_modules(task)
+        runs = {}
+        plan = [(v, None) for v in VARIANTS] + [('decay+anti-loop', 0.06)]
+        for variant, rev in plan:
+            name = variant if rev is None else '%s@revisit=%g' % (variant, rev)
+            recs, stats = run_variant(up, task, variant, cfg, a.checkpoint, episodes, feat_dir,
+                                      conn_dir, a.max_action_len, rev)
+            runs[name] = {'variant': variant,
+                          'revisit_penalty': rev if rev is not None else 0.0,
+                          'anti_loop_stats': stats,
+                          'episodes': recs}
+            print('%-8s %-28s %d episodes, %d steps' % (
+                task, name, len(recs), sum(len(r['steps']) for r in recs.values())))
+        meta = {
+            'what': 'upstream DART-VLN rollouts (%s, batch 1, argmax) with a tiny random GridMM' % task.upper(),
+            'task': task,
+            'features': '../features',
+            'upstream': {'repo': 'github.com/Japluto/DART-VLN', 'commit': a.upstream_commit},
+            'torch': torch.__version__,
+            'checkpoint_sha256': ckpt_sha,
+            'config': cfg,
+            'max_action_len': a.max_action_len,
+            'scans': scans,
+            'episodes': episodes,
+            'anti_loop': {'backtrack_penalty': 0.22, 'revisit_thresh': 2, 'min_step': 1},
+        }
+        task_dir = os.path.join(out, task)
+        os.makedirs(task_dir, exist_ok=True)
+        with open(os.path.join(task_dir, 'meta.json'), 'w') as f:
+            json.dump(meta, f, indent=1)
+        with open(os.path.join(task_dir, 'rollouts.json'), 'w') as f:
+            json.dump(runs, f, indent=None, separators=(',', ':'))
     shutil.rmtree(scratch)
 
 

@@ -22,6 +22,12 @@ pub const ROLLOUTS_FILE: &str = "rollouts.json";
 
 #[derive(serde::Deserialize)]
 struct Meta {
+    /// `r2r` (default) or `reverie` (objects, and a predicted object per episode).
+    #[serde(default)]
+    task: Option<String>,
+    /// The feature folder, relative to the fixture (default `features`; tasks share one).
+    #[serde(default)]
+    features: Option<String>,
     config: serde_json::Value,
     max_action_len: usize,
     checkpoint_sha256: String,
@@ -58,6 +64,9 @@ struct Run {
 struct Record {
     steps: Vec<RefStep>,
     trajectory: Vec<String>,
+    /// REVERIE: the object upstream grounds (at its best-stop node).
+    #[serde(default)]
+    pred_objid: Option<String>,
 }
 
 #[derive(serde::Deserialize)]
@@ -76,6 +85,8 @@ struct Row {
     run: String,
     episodes: usize,
     identical: usize,
+    /// REVERIE: episodes whose predicted object is upstream's.
+    objects: Option<usize>,
     max_logit: f32,
     max_prob: f32,
     max_penalty: f32,
@@ -91,6 +102,7 @@ impl RolloutReport {
     pub fn passed(&self) -> bool {
         self.rows.iter().all(|r| {
             r.identical == r.episodes
+                && r.objects.is_none_or(|k| k == r.episodes)
                 && r.first_divergence.is_none()
                 && r.max_logit <= self.tolerance
                 && r.max_prob <= self.tolerance
@@ -100,12 +112,15 @@ impl RolloutReport {
 
     pub fn table(&self) -> String {
         let mut s = String::from(
-            "| run | identical trajectories | max |Δ logit| | max |Δ prob| | max |Δ penalty| | first divergence |\n|---|---|---|---|---|---|\n",
+            "| run | identical trajectories | same predicted object | max |Δ logit| | max |Δ prob| | max |Δ penalty| | first divergence |\n|---|---|---|---|---|---|---|\n",
         );
         for r in &self.rows {
+            let objects = r
+                .objects
+                .map_or("—".to_string(), |k| format!("{k}/{}", r.episodes));
             let _ = writeln!(
                 s,
-                "| {} | {}/{} | {:.2e} | {:.2e} | {:.2e} | {} |",
+                "| {} | {}/{} | {objects} | {:.2e} | {:.2e} | {:.2e} | {} |",
                 r.run,
                 r.identical,
                 r.episodes,
@@ -142,6 +157,11 @@ pub fn check(
             meta.checkpoint_sha256
         );
     }
+    let reverie = match meta.task.as_deref() {
+        None | Some("r2r") => false,
+        Some("reverie") => true,
+        Some(other) => bail!("meta.json: unknown task {other:?} (expected r2r or reverie)"),
+    };
     let cfg = gridmm::GridMMConfig::from_json_value(&meta.config)?;
     let model = gridmm::load_model(&cfg, weights, &Device::Cpu)?;
     let scans = Arc::new(ScanSet::new(ctx.data_dir()?.connectivity_dir()));
@@ -150,9 +170,11 @@ pub fn check(
         grid_dim: cfg.grid_feat_size,
         obj_dim: cfg.obj_feat_size.max(1),
         scans: Some(scans.clone()),
+        object_file: reverie.then(|| vln_observe::hdf5::DEFAULT_OBJECT_FILE.into()),
         ..Default::default()
     };
-    let observations = vln_observe::hdf5::UpstreamFeatures::open(&fixture.join("features"), opts)?;
+    let feature_dir = fixture.join(meta.features.as_deref().unwrap_or("features"));
+    let observations = vln_observe::hdf5::UpstreamFeatures::open(&feature_dir, opts)?;
     // The fixture carries its own token ids; the tokenizer is only part of the navigator.
     let enc = vln_data::locate_text_encoder(None)?;
     let tokenizer = vln_tasks::tokenize::InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
@@ -207,6 +229,7 @@ pub fn check(
             run: name.clone(),
             episodes: 0,
             identical: 0,
+            objects: reverie.then_some(0),
             max_logit: 0.0,
             max_prob: 0.0,
             max_penalty: 0.0,
@@ -224,12 +247,23 @@ pub fn check(
             if same_path && why.is_none() {
                 row.identical += 1;
             }
+            let same_object = result.pred_obj_id == reference.pred_objid;
+            if let (Some(k), true) = (row.objects.as_mut(), same_object) {
+                *k += 1;
+            }
             if row.first_divergence.is_none() {
                 row.first_divergence = why.map(|w| format!("{}: {w}", ep.instr_id)).or_else(|| {
                     (!same_path).then(|| {
                         format!(
                             "{}: trajectory {:?} vs upstream {:?}",
                             ep.instr_id, result.path, reference.trajectory
+                        )
+                    })
+                }).or_else(|| {
+                    (reverie && !same_object).then(|| {
+                        format!(
+                            "{}: predicted object {:?} vs upstream {:?}",
+                            ep.instr_id, result.pred_obj_id, reference.pred_objid
                         )
                     })
                 });
