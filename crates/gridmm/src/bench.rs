@@ -27,6 +27,10 @@ pub use crate::prof::report as profile_report;
 /// Clears the profiler's totals.
 pub use crate::prof::reset as reset_profile;
 
+/// FLOP of the model's matrix products made by this thread so far (linear layers,
+/// attention, grid relevance; 2 per multiply-add).
+pub use crate::flops::this_thread as flop_count;
+
 /// Patches per observation (12 views × 7 × 7).
 pub const PATCHES_PER_STEP: usize = 588;
 
@@ -58,6 +62,8 @@ impl Default for BenchOptions {
 pub struct BenchRow {
     pub call: String,
     pub batch: usize,
+    /// Floating-point operations of one call's matrix products (see [`flop_count`]).
+    pub flop: u64,
     pub median_ms: f64,
     pub min_ms: f64,
     pub runs: usize,
@@ -81,14 +87,20 @@ impl BenchReport {
         );
         let _ = writeln!(
             s,
-            "{:<34} {:>5} {:>11} {:>9}",
-            "call", "batch", "median ms", "min ms"
+            "{:<34} {:>5} {:>11} {:>9} {:>8} {:>8}",
+            "call", "batch", "median ms", "min ms", "GFLOP", "GFLOP/s"
         );
         for r in &self.rows {
+            let gflop = r.flop as f64 / 1e9;
             let _ = writeln!(
                 s,
-                "{:<34} {:>5} {:>11.1} {:>9.1}",
-                r.call, r.batch, r.median_ms, r.min_ms
+                "{:<34} {:>5} {:>11.1} {:>9.1} {:>8.2} {:>8.1}",
+                r.call,
+                r.batch,
+                r.median_ms,
+                r.min_ms,
+                gflop,
+                gflop / (r.median_ms / 1e3)
             );
         }
         s
@@ -101,8 +113,11 @@ impl BenchReport {
     }
 }
 
-fn time<F: FnMut() -> Result<()>>(runs: usize, mut f: F) -> Result<(f64, f64)> {
+/// `(median ms, min ms, FLOP of one call)`; the warm-up call is the one counted.
+fn time<F: FnMut() -> Result<()>>(runs: usize, mut f: F) -> Result<(f64, f64, u64)> {
+    let before = flop_count();
     f()?; // warm-up
+    let flop = flop_count() - before;
     let mut ms = Vec::with_capacity(runs);
     for _ in 0..runs.max(1) {
         let t = Instant::now();
@@ -110,7 +125,7 @@ fn time<F: FnMut() -> Result<()>>(runs: usize, mut f: F) -> Result<(f64, f64)> {
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     ms.sort_by(|a, b| a.total_cmp(b));
-    Ok((ms[ms.len() / 2], ms[0]))
+    Ok((ms[ms.len() / 2], ms[0], flop))
 }
 
 /// Deterministic pseudo-random values in [-1, 1) (keeps the bench free of RNG deps).
@@ -211,13 +226,14 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         let ids = Tensor::from_vec(ids, (b, l), &dev)?;
         let masks = Tensor::ones((b, l), DType::U8, &dev)?;
         let mut txt = None;
-        let (med, min) = time(opts.runs, || {
+        let (med, min, flop) = time(opts.runs, || {
             txt = Some(model.forward_language(&ids, &masks)?.detach());
             Ok(())
         })?;
         rows.push(BenchRow {
             call: format!("language ({l} tokens)"),
             batch: b,
+            flop,
             median_ms: med,
             min_ms: min,
             runs: opts.runs,
@@ -238,13 +254,14 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
             obj_lens: vec![],
         };
         let mut pano = None;
-        let (med, min) = time(opts.runs, || {
+        let (med, min, flop) = time(opts.runs, || {
             pano = Some(model.forward_panorama(&pano_in)?.0.detach());
             Ok(())
         })?;
         rows.push(BenchRow {
             call: format!("panorama ({np} tokens)"),
             batch: b,
+            flop,
             median_ms: med,
             min_ms: min,
             runs: opts.runs,
@@ -254,24 +271,26 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
         let text = model.text_context(&txt, &masks)?;
         for &t in &opts.steps {
             let case = NavCase::new(&model, &text, &pano, t)?;
-            let (med, min) = time(opts.runs, || {
+            let (med, min, flop) = time(opts.runs, || {
                 model.forward_navigation(&text, &case.upstream_inputs())?;
                 Ok(())
             })?;
             rows.push(BenchRow {
                 call: format!("navigation t={t} upstream"),
                 batch: b,
+                flop,
                 median_ms: med,
                 min_ms: min,
                 runs: opts.runs,
             });
-            let (med, min) = time(opts.runs, || {
+            let (med, min, flop) = time(opts.runs, || {
                 case.run_cached(&model, &text)?;
                 Ok(())
             })?;
             rows.push(BenchRow {
                 call: format!("navigation t={t} cached"),
                 batch: b,
+                flop,
                 median_ms: med,
                 min_ms: min,
                 runs: opts.runs,

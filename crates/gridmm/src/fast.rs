@@ -339,6 +339,7 @@ pub fn linear(
     } else {
         "fast.linear.gemm(m<=128)"
     });
+    crate::flops::gemm(m, n, k);
     if m > 0 && n > 0 {
         with_contig(x, |xs| {
             with_contig(wt, |ws| {
@@ -449,6 +450,9 @@ pub fn attention(
     }
     let _sp = crate::prof::span("fast.attention");
     let d = h / heads;
+    // scores (lq × d · d × lk) and the weighted values (lq × lk · lk × d), per batch and head.
+    crate::flops::gemm(b * heads * lq, lk, d);
+    crate::flops::gemm(b * heads * lq, d, lk);
     let scale = 1.0 / (d as f32).sqrt();
     let mut out = vec![0f32; b * lq * h];
     if b == 0 || lq == 0 || h == 0 {

@@ -27,6 +27,7 @@ pub mod bench;
 pub mod config;
 pub mod error;
 mod fast;
+mod flops;
 pub mod grid;
 pub mod model;
 pub mod nn;

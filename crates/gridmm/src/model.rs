@@ -668,6 +668,7 @@ impl GridMM {
             return GridPatches::empty(self.cfg.grid_feat_size, fts.device());
         }
         let keys = text.text_keys.get(item)?; // (L, G)
+        crate::flops::gemm(fts.dim(0)?, keys.dim(0)?, g);
         let relevance = fts.matmul(&keys.t()?)?.max(D::Minus1)?;
         GridPatches::new(fts, relevance)
     }

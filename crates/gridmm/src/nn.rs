@@ -94,6 +94,7 @@ impl Linear {
         let dims = x.dims().to_vec();
         let in_dim = *dims.last().expect("rank >= 1");
         let lead: usize = dims[..dims.len() - 1].iter().product();
+        crate::flops::gemm(lead, self.weight.dim(0)?, in_dim);
         let y = x.reshape((lead, in_dim))?.matmul(&self.weight_t)?;
         let y = match &self.bias {
             Some(b) if autograd::applies(&[&y, b]) => autograd::bias_add(&y, b)?,
@@ -242,6 +243,9 @@ pub fn sdpa(
         split_heads(v, heads)?,
     );
     let d = q.dim(D::Minus1)?;
+    let (bh, lq, lk) = (q.elem_count() / (q.dim(D::Minus2)? * d), q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+    crate::flops::gemm(bh * lq, lk, d);
+    crate::flops::gemm(bh * lq, d, lk);
     let scores = (q.matmul(&k.t()?)? / (d as f64).sqrt())?;
     let scores = match mask {
         Some(m) => scores.broadcast_add(m)?,
