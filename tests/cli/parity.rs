@@ -211,5 +211,8 @@ fn rollout_parity_names_the_first_divergence_and_refuses_other_weights() {
         "--weights".as_ref(),
         other.as_os_str(),
     ]);
-    assert!(!ok && err.contains("is not the fixture's checkpoint"), "{err}");
+    assert!(
+        !ok && err.contains("is not the fixture's checkpoint"),
+        "{err}"
+    );
 }

@@ -243,7 +243,11 @@ pub fn sdpa(
         split_heads(v, heads)?,
     );
     let d = q.dim(D::Minus1)?;
-    let (bh, lq, lk) = (q.elem_count() / (q.dim(D::Minus2)? * d), q.dim(D::Minus2)?, k.dim(D::Minus2)?);
+    let (bh, lq, lk) = (
+        q.elem_count() / (q.dim(D::Minus2)? * d),
+        q.dim(D::Minus2)?,
+        k.dim(D::Minus2)?,
+    );
     crate::flops::gemm(bh * lq, lk, d);
     crate::flops::gemm(bh * lq, d, lk);
     let scores = (q.matmul(&k.t()?)? / (d as f64).sqrt())?;

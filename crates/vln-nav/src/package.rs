@@ -137,7 +137,12 @@ mod tests {
         .unwrap();
         let min = ModelPackage::open(&dir).unwrap();
         assert_eq!(
-            (min.max_action_len, min.max_instr_len, min.features, min.stop_pos),
+            (
+                min.max_action_len,
+                min.max_instr_len,
+                min.features,
+                min.stop_pos
+            ),
             (15, 200, None, crate::env::StopPosFeature::Zeros)
         );
         // Malformed config names the file.

@@ -337,7 +337,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                             .iter()
                             .map(|&v| self.scan.viewpoint(v).id.clone())
                             .collect(),
-                        penalties: probs.iter().zip(&outcome.probs).map(|(p, q)| p - q).collect(),
+                        penalties: probs
+                            .iter()
+                            .zip(&outcome.probs)
+                            .map(|(p, q)| p - q)
+                            .collect(),
                         fused_logits: logits.clone(),
                         probs: probs.clone(),
                         action: outcome.action,

@@ -176,7 +176,11 @@ mod tests {
         // nearer view 0's centre only if both are in view 0 (then by angular distance).
         let mut w = vec![c(20.0, 0.0), c(350.0, -30.0)];
         sort_by_discovery(&mut w);
-        assert_eq!(w[0].heading, 350f64.to_radians(), "nearer view 0's centre (−30° row)");
+        assert_eq!(
+            w[0].heading,
+            350f64.to_radians(),
+            "nearer view 0's centre (−30° row)"
+        );
     }
 
     #[test]

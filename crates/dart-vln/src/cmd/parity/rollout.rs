@@ -177,7 +177,8 @@ pub fn check(
     let observations = vln_observe::hdf5::UpstreamFeatures::open(&feature_dir, opts)?;
     // The fixture carries its own token ids; the tokenizer is only part of the navigator.
     let enc = vln_data::locate_text_encoder(None)?;
-    let tokenizer = vln_tasks::tokenize::InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
+    let tokenizer =
+        vln_tasks::tokenize::InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
 
     let episodes: Vec<(Episode, &[u32])> = meta
         .episodes
@@ -203,10 +204,7 @@ pub fn check(
 
     let mut rows = Vec::new();
     for (name, run) in &runs {
-        let variant: dart::Variant = run
-            .variant
-            .parse()
-            .with_context(|| format!("run {name}"))?;
+        let variant: dart::Variant = run.variant.parse().with_context(|| format!("run {name}"))?;
         let mut dart_cfg = dart::DartConfig::for_variant(variant);
         dart_cfg.backtrack_penalty = meta.anti_loop.backtrack_penalty;
         dart_cfg.revisit_penalty = run.revisit_penalty;
@@ -237,7 +235,10 @@ pub fn check(
         };
         for (ep, ids) in &episodes {
             let Some(reference) = run.episodes.get(&ep.instr_id) else {
-                bail!("run {name}: no reference rollout for episode {}", ep.instr_id);
+                bail!(
+                    "run {name}: no reference rollout for episode {}",
+                    ep.instr_id
+                );
             };
             let text = nav.encode_ids(ep, ids)?;
             let (result, trace) = nav.run_traced(ep, &text)?;
@@ -252,21 +253,24 @@ pub fn check(
                 *k += 1;
             }
             if row.first_divergence.is_none() {
-                row.first_divergence = why.map(|w| format!("{}: {w}", ep.instr_id)).or_else(|| {
-                    (!same_path).then(|| {
-                        format!(
-                            "{}: trajectory {:?} vs upstream {:?}",
-                            ep.instr_id, result.path, reference.trajectory
-                        )
+                row.first_divergence = why
+                    .map(|w| format!("{}: {w}", ep.instr_id))
+                    .or_else(|| {
+                        (!same_path).then(|| {
+                            format!(
+                                "{}: trajectory {:?} vs upstream {:?}",
+                                ep.instr_id, result.path, reference.trajectory
+                            )
+                        })
                     })
-                }).or_else(|| {
-                    (reverie && !same_object).then(|| {
-                        format!(
-                            "{}: predicted object {:?} vs upstream {:?}",
-                            ep.instr_id, result.pred_obj_id, reference.pred_objid
-                        )
-                    })
-                });
+                    .or_else(|| {
+                        (reverie && !same_object).then(|| {
+                            format!(
+                                "{}: predicted object {:?} vs upstream {:?}",
+                                ep.instr_id, result.pred_obj_id, reference.pred_objid
+                            )
+                        })
+                    });
             }
         }
         rows.push(row);
@@ -305,7 +309,10 @@ fn compare_prefix(
     for (t, (a, b)) in ours.iter().zip(theirs).enumerate() {
         let worst_before = row.max_logit;
         if a.viewpoint != b.viewpoint {
-            return Some(format!("step {t}: at {} vs upstream {}", a.viewpoint, b.viewpoint));
+            return Some(format!(
+                "step {t}: at {} vs upstream {}",
+                a.viewpoint, b.viewpoint
+            ));
         }
         if a.nodes != b.nodes {
             return Some(format!(
