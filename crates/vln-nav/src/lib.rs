@@ -230,27 +230,7 @@ impl<'a> Navigator<'a> {
                 instr_id: ep.instr_id.clone(),
                 msg: err.to_string(),
             })?;
-        let vocab = self.model.config().vocab_size as u32;
-        if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
-            return Err(NavError::Input {
-                instr_id: ep.instr_id.clone(),
-                msg: format!("token id {bad} is outside the model's vocabulary ({vocab})"),
-            });
-        }
-        let n = ids.len();
-        let txt_masks = Tensor::ones((1, n), DType::U8, self.device()).map_err(t)?;
-        let txt_ids = Tensor::from_vec(
-            ids.iter().map(|&i| i as i64).collect::<Vec<_>>(),
-            (1, n),
-            self.device(),
-        )
-        .map_err(t)?;
-        let embeds = self
-            .model
-            .forward_language(&txt_ids, &txt_masks)
-            .map_err(e)?;
-        let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
-        Ok(EncodedText { ctx })
+        self.encode_ids(ep, &ids)
     }
 
     /// Navigates one episode with an already encoded instruction (DART argmax decoding).
@@ -273,8 +253,8 @@ impl<'a> Navigator<'a> {
         r.run_keeping_trace()
     }
 
-    /// Encodes already tokenized instruction ids (a reference fixture's own ids; the
-    /// instruction text is not read).
+    /// Encodes tokenized instruction ids: [`Self::encode_text`]'s token path, and what a
+    /// reference fixture with its own ids calls (the instruction text is not read).
     pub fn encode_ids(&self, ep: &Episode, ids: &[u32]) -> Result<EncodedText, NavError> {
         let e = |source| NavError::Model {
             instr_id: ep.instr_id.clone(),
