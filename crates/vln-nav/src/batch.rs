@@ -152,14 +152,8 @@ impl<'a> Navigator<'a> {
         if texts.len() != eps.len() {
             return Err(batch_err(format!("{} encoded instructions", texts.len())));
         }
-        let model_err = |source| NavError::Model {
-            instr_id: first.instr_id.clone(),
-            source,
-        };
-        let tensor_err = |source| NavError::Tensor {
-            instr_id: first.instr_id.clone(),
-            source,
-        };
+        let model_err = NavError::model(&first.instr_id);
+        let tensor_err = NavError::tensor(&first.instr_id);
         let text_all = TextContext::stack(&texts.iter().map(|t| &t.ctx).collect::<Vec<_>>())
             .map_err(model_err)?;
         let scans = eps

@@ -72,6 +72,24 @@ pub enum NavError {
     },
 }
 
+impl NavError {
+    /// `map_err` adapter: a model error of episode `instr_id`.
+    fn model(instr_id: &str) -> impl Fn(gridmm::GridMMError) -> NavError + Copy + '_ {
+        move |source| NavError::Model {
+            instr_id: instr_id.to_string(),
+            source,
+        }
+    }
+
+    /// `map_err` adapter: a tensor error of episode `instr_id`.
+    fn tensor(instr_id: &str) -> impl Fn(candle_core::Error) -> NavError + Copy + '_ {
+        move |source| NavError::Tensor {
+            instr_id: instr_id.to_string(),
+            source,
+        }
+    }
+}
+
 /// Settings of the loop (upstream `max_action_len`, `max_instr_len`) and the DART controls.
 #[derive(Debug, Clone)]
 pub struct NavConfig {
@@ -187,14 +205,8 @@ impl<'a> Navigator<'a> {
 
     /// Tokenizes and encodes the instruction once (language encoder + cached text projections).
     pub fn encode_text(&self, ep: &Episode) -> Result<EncodedText, NavError> {
-        let e = |source| NavError::Model {
-            instr_id: ep.instr_id.clone(),
-            source,
-        };
-        let t = |source| NavError::Tensor {
-            instr_id: ep.instr_id.clone(),
-            source,
-        };
+        let e = NavError::model(&ep.instr_id);
+        let t = NavError::tensor(&ep.instr_id);
         let max_pos = self.model.config().max_position_embeddings;
         if self.model.config().text_feature_size > 0 {
             // The instruction comes from a frozen external encoder; no token ids are involved.
@@ -244,26 +256,14 @@ impl<'a> Navigator<'a> {
         ep: &Episode,
         text: &EncodedText,
     ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
-        let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
-            instr_id: ep.instr_id.clone(),
-            source,
-        })?;
-        let mut r = Rollout::new(self, ep, &scan, text)?;
-        r.trace = Some(Vec::new());
-        r.run_keeping_trace()
+        self.rollout(ep, text, None, true)
     }
 
     /// Encodes tokenized instruction ids: [`Self::encode_text`]'s token path, and what a
     /// reference fixture with its own ids calls (the instruction text is not read).
     pub fn encode_ids(&self, ep: &Episode, ids: &[u32]) -> Result<EncodedText, NavError> {
-        let e = |source| NavError::Model {
-            instr_id: ep.instr_id.clone(),
-            source,
-        };
-        let t = |source| NavError::Tensor {
-            instr_id: ep.instr_id.clone(),
-            source,
-        };
+        let e = NavError::model(&ep.instr_id);
+        let t = NavError::tensor(&ep.instr_id);
         let vocab = self.model.config().vocab_size as u32;
         if let Some(bad) = ids.iter().find(|&&i| i >= vocab) {
             return Err(NavError::Input {
@@ -295,13 +295,24 @@ impl<'a> Navigator<'a> {
         text: &EncodedText,
         policy: Option<&mut (dyn Policy + 'p)>,
     ) -> Result<EpisodeResult, NavError> {
-        let id = || ep.instr_id.clone();
+        Ok(self.rollout(ep, text, policy, false)?.0)
+    }
+
+    /// One episode through [`Rollout`], with its per-step trace when `trace` is set.
+    fn rollout<'p>(
+        &self,
+        ep: &Episode,
+        text: &EncodedText,
+        policy: Option<&mut (dyn Policy + 'p)>,
+        trace: bool,
+    ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
         let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
-            instr_id: id(),
+            instr_id: ep.instr_id.clone(),
             source,
         })?;
         let mut r = Rollout::new(self, ep, &scan, text)?;
         r.policy = policy;
+        r.trace = trace.then(Vec::new);
         r.run()
     }
 }
@@ -390,11 +401,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         [p.x, p.y, p.z]
     }
 
-    fn run(self) -> Result<EpisodeResult, NavError> {
-        Ok(self.run_keeping_trace()?.0)
-    }
-
-    fn run_keeping_trace(mut self) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
+    /// Runs the episode; the trace is empty unless [`Self::trace`] was set.
+    fn run(mut self) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
         let t_start = Instant::now();
         let mut reason = StopReason::MaxSteps;
         let mut step_seconds = Vec::new();

@@ -279,27 +279,21 @@ pub fn check(
 }
 
 /// Folds the differences of matching steps into `row`; the first step where the two loops
-/// part (place, graph, action, selectable set or a value beyond tolerance) explains why.
+/// part (place, graph, action, selectable set or a value beyond tolerance), or a different
+/// number of steps, explains why.
 fn compare_steps(
     ours: &[StepTrace],
     theirs: &[RefStep],
     row: &mut Row,
     tol: f32,
 ) -> Option<String> {
-    if ours.len() != theirs.len() {
-        let k = ours.len().min(theirs.len());
-        if let Some(w) = compare_prefix(&ours[..k], &theirs[..k], row, tol) {
-            return Some(w);
-        }
-        return Some(format!(
-            "{} decision steps vs upstream {}",
-            ours.len(),
-            theirs.len()
-        ));
-    }
-    compare_prefix(ours, theirs, row, tol)
+    compare_prefix(ours, theirs, row, tol).or_else(|| {
+        (ours.len() != theirs.len())
+            .then(|| format!("{} decision steps vs upstream {}", ours.len(), theirs.len()))
+    })
 }
 
+/// [`compare_steps`] over the steps both loops took.
 fn compare_prefix(
     ours: &[StepTrace],
     theirs: &[RefStep],
