@@ -248,4 +248,6 @@ pub enum Setting {
     Captions,
     /// The caption setting without room labels (an ablation).
     CaptionsNorooms,
+    /// The caption setting without the detections' crop captions (class bag and counts stay).
+    CaptionsNocrops,
 }

@@ -67,12 +67,18 @@ pub fn observations(
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
             Ok(Box::new(crate::feature_cache::open(ctx, path.as_deref())?))
         }
-        "captions" | "captions-norooms" => {
+        "captions" | "captions-norooms" | "captions-nocrops" | "captions-norooms-nocrops" => {
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            let f = crate::feature_cache::open_captions(ctx, path.as_deref(), needed)?;
-            Ok(Box::new(if kind == "captions" { f } else { f.without_rooms() }))
+            let mut f = crate::feature_cache::open_captions(ctx, path.as_deref(), needed)?;
+            if kind.contains("-norooms") {
+                f = f.without_rooms();
+            }
+            if kind.ends_with("-nocrops") {
+                f = f.without_crop_captions();
+            }
+            Ok(Box::new(f))
         }
-        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], captions-norooms[:FILE], synthetic[:SEED] or upstream:DIR"),
+        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], captions-norooms[:FILE], captions-nocrops[:FILE], synthetic[:SEED] or upstream:DIR"),
     }
 }
 

@@ -34,6 +34,9 @@ pub struct CaptionFeatures {
     caps: CaptionCache,
     /// False for the ablation without room labels (their columns stay 0).
     rooms: bool,
+    /// False for the setting without crop captions: the detections' crop-caption mean stays
+    /// 0 and detections give no grid slots (their class bag and count stay).
+    crops: bool,
 }
 
 impl CaptionFeatures {
@@ -56,6 +59,7 @@ impl CaptionFeatures {
             semantic,
             caps,
             rooms: true,
+            crops: true,
         })
     }
 
@@ -64,6 +68,19 @@ impl CaptionFeatures {
     pub fn without_rooms(self) -> Self {
         CaptionFeatures {
             rooms: false,
+            ..self
+        }
+    }
+
+    /// The same observations without the detections' crop captions: their mean columns stay 0
+    /// and detections give no grid slots, so what a detection tells is its class, confidence
+    /// and count (the class bag), while every view keeps its caption and caption slot. Crop
+    /// captions describe one object of one house ("a wooden chair with a red cushion"); this
+    /// is the setting that tests whether they teach the houses rather than the instructions.
+    /// Same widths, so the same model config.
+    pub fn without_crop_captions(self) -> Self {
+        CaptionFeatures {
+            crops: false,
             ..self
         }
     }
@@ -100,8 +117,10 @@ impl CaptionFeatures {
             let ix = a.det_view[j] as usize;
             let g = &a.det_geo[DET_GEO * j..DET_GEO * (j + 1)];
             let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
-            self.caps
-                .add_embedding(a.det_sent[j] as usize, g[0], &mut row[DET..CLS]);
+            if self.crops {
+                self.caps
+                    .add_embedding(a.det_sent[j] as usize, g[0], &mut row[DET..CLS]);
+            }
             let c = &mut row[CLS + a.det_class[j] as usize];
             *c = c.max(g[0]);
             row[NDET] += 1.0;
@@ -125,7 +144,7 @@ impl CaptionFeatures {
                 .total_cmp(&a.det_geo[DET_GEO * x])
                 .then(x.cmp(&y))
         });
-        dets.truncate(DETECTION_SLOTS);
+        dets.truncate(if self.crops { DETECTION_SLOTS } else { 0 });
         let n = n_sem + dets.len() + 12;
         let mut p = Patches {
             feats: Vec::with_capacity(n * CAPTION_GRID_DIM),
@@ -184,10 +203,11 @@ impl CaptionFeatures {
 
 impl ObservationSource for CaptionFeatures {
     fn setting(&self) -> String {
-        if self.rooms {
-            CAPTION_SETTING.to_string()
-        } else {
-            crate::CAPTION_SETTING_NO_ROOMS.to_string()
+        match (self.rooms, self.crops) {
+            (true, true) => CAPTION_SETTING.to_string(),
+            (false, true) => crate::CAPTION_SETTING_NO_ROOMS.to_string(),
+            (true, false) => crate::CAPTION_SETTING_NO_CROPS.to_string(),
+            (false, false) => format!("{} (without room labels)", crate::CAPTION_SETTING_NO_CROPS),
         }
     }
 

@@ -89,6 +89,11 @@
 //!
 //! **Objects**: those of the semantic setting (REVERIE).
 //!
+//! [`CaptionFeatures::without_rooms`] (`captions-norooms`) zeroes both room one-hots;
+//! [`CaptionFeatures::without_crop_captions`] (`captions-nocrops`) zeroes the crop-caption
+//! mean and gives detections no grid slots. Both keep the widths, so one model config serves
+//! all three.
+//!
 //! ## Full build (90 scans, 10,567 viewpoints; 2 CPU cores)
 //!
 //! ~20 s (of which ~19 s embed the 1,322 distinct names), 13.8 MB, byte-identical across
@@ -137,6 +142,8 @@ pub const CAPTION_CACHE_VERSION: u32 = 1;
 pub const CAPTION_SETTING: &str = "caption perception (per-view BLIP captions and DETR detections with crop captions, Matterport3D room labels, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). Room labels and REVERIE objects are scene annotations, not image features";
 /// The caption setting without room labels (the ablation), printed in every output.
 pub const CAPTION_SETTING_NO_ROOMS: &str = "caption perception without room labels (per-view BLIP captions and DETR detections with crop captions, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). REVERIE objects are scene annotations, not image features";
+/// The caption setting without the detections' crop captions, printed in every output.
+pub const CAPTION_SETTING_NO_CROPS: &str = "caption perception without crop captions (per-view BLIP captions, DETR detection classes and counts, Matterport3D room labels, plus the semantic setting's REVERIE objects and geometry; MiniLM-L6 sentence embeddings; no image features). Room labels and REVERIE objects are scene annotations, not image features";
 /// Cache file name used by [`build_cache`] when given a directory.
 pub const CACHE_FILE: &str = "semantic-features.safetensors";
 /// Cache format version, checked on open.

@@ -329,3 +329,55 @@ fn without_rooms_only_the_room_columns_are_zero() {
     }
     assert!(nonzero > 0);
 }
+
+#[test]
+fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
+    let (_, sem, cap) = caches();
+    let with = CaptionFeatures::open(sem, cap).unwrap();
+    let without = CaptionFeatures::open(sem, cap)
+        .unwrap()
+        .without_crop_captions();
+    assert_ne!(with.setting(), without.setting());
+    let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
+    let crops = VIEW_DIM + MINILM_DIM..VIEW_DIM + 2 * MINILM_DIM;
+    // Slot kind one-hot: REVERIE object, detection, view caption.
+    let kind =
+        |p: &vln_observe::Patches, k: usize, c: usize| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + c];
+    let (mut dropped_cols, mut dropped_slots) = (0, 0);
+    for i in 0..scan.len() {
+        let vp = &scan.viewpoint(i).id;
+        let (a, b) = (
+            with.observe(SCAN, vp).unwrap(),
+            without.observe(SCAN, vp).unwrap(),
+        );
+        for ix in 0..36 {
+            let (ra, rb) = (
+                &a.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+                &b.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+            );
+            assert_eq!(ra[..crops.start], rb[..crops.start], "{vp} view {ix}");
+            assert_eq!(ra[crops.end..], rb[crops.end..], "{vp} view {ix}");
+            assert!(rb[crops.clone()].iter().all(|&x| x == 0.0));
+            dropped_cols += ra[crops.clone()].iter().any(|&x| x != 0.0) as usize;
+        }
+        let na = a.patches.valid.len();
+        let nb = b.patches.valid.len();
+        let det_a = (0..na).filter(|&k| kind(&a.patches, k, 1) == 1.0).count();
+        assert!(
+            (0..nb).all(|k| kind(&b.patches, k, 1) == 0.0),
+            "{vp}: no detection slot"
+        );
+        assert_eq!(nb, na - det_a, "{vp}: only the detection slots go");
+        // The object and view-caption slots are the same, in the same order.
+        let keep: Vec<usize> = (0..na).filter(|&k| kind(&a.patches, k, 1) == 0.0).collect();
+        for (kb, &ka) in keep.iter().enumerate() {
+            assert_eq!(
+                a.patches.feats[ka * CAPTION_GRID_DIM..(ka + 1) * CAPTION_GRID_DIM],
+                b.patches.feats[kb * CAPTION_GRID_DIM..(kb + 1) * CAPTION_GRID_DIM]
+            );
+            assert_eq!(a.patches.xy[ka], b.patches.xy[kb]);
+        }
+        dropped_slots += det_a;
+    }
+    assert!(dropped_cols > 0 && dropped_slots > 0);
+}

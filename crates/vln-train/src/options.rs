@@ -13,11 +13,12 @@ pub enum Features {
     /// `vln_semantic::SemanticFeatures` over this cache.
     Semantic { cache: PathBuf },
     /// `vln_semantic::CaptionFeatures` over these two caches (`rooms: false`: the ablation
-    /// without room labels).
+    /// without room labels; `crops: false`: without the detections' crop captions).
     Captions {
         semantic: PathBuf,
         captions: PathBuf,
         rooms: bool,
+        crops: bool,
     },
 }
 
@@ -26,8 +27,26 @@ impl Features {
     pub fn name(&self) -> &'static str {
         match self {
             Features::Semantic { .. } => "semantic",
-            Features::Captions { rooms: true, .. } => "captions",
-            Features::Captions { rooms: false, .. } => "captions-norooms",
+            Features::Captions {
+                rooms: true,
+                crops: true,
+                ..
+            } => "captions",
+            Features::Captions {
+                rooms: false,
+                crops: true,
+                ..
+            } => "captions-norooms",
+            Features::Captions {
+                rooms: true,
+                crops: false,
+                ..
+            } => "captions-nocrops",
+            Features::Captions {
+                rooms: false,
+                crops: false,
+                ..
+            } => "captions-norooms-nocrops",
         }
     }
 
@@ -49,9 +68,16 @@ impl Features {
                 semantic,
                 captions,
                 rooms,
+                crops,
             } => {
-                let f = vln_semantic::CaptionFeatures::open(semantic, captions)?;
-                Box::new(if *rooms { f } else { f.without_rooms() })
+                let mut f = vln_semantic::CaptionFeatures::open(semantic, captions)?;
+                if !rooms {
+                    f = f.without_rooms();
+                }
+                if !crops {
+                    f = f.without_crop_captions();
+                }
+                Box::new(f)
             }
         })
     }

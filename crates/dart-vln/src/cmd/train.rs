@@ -110,7 +110,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     };
     let features = match a.setting {
         Setting::Semantic => vln_train::Features::Semantic { cache: semantic },
-        Setting::Captions | Setting::CaptionsNorooms => {
+        Setting::Captions | Setting::CaptionsNorooms | Setting::CaptionsNocrops => {
             let captions = match a.caption_features {
                 Some(f) => f,
                 None => {
@@ -124,7 +124,8 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             vln_train::Features::Captions {
                 semantic,
                 captions,
-                rooms: a.setting == Setting::Captions,
+                rooms: a.setting != Setting::CaptionsNorooms,
+                crops: a.setting != Setting::CaptionsNocrops,
             }
         }
     };
