@@ -217,6 +217,23 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
     let (second, err) = run("b.json");
     assert!(!err.contains("building caption features"), "{err}");
     assert!(first == second);
+    // The same weights as a package of the setting without crop captions: it reads the same
+    // cache and says so (what it sees is tested in vln-semantic).
+    let cfg_path = model.join("config.json");
+    let cfg = std::fs::read_to_string(&cfg_path).unwrap();
+    let nocrops = cfg.replace(
+        "\"features\": \"captions\"",
+        "\"features\": \"captions-nocrops\"",
+    );
+    assert_ne!(cfg, nocrops, "{cfg}");
+    std::fs::write(&cfg_path, nocrops).unwrap();
+    let (third, err) = run("c.json");
+    assert!(!err.contains("building caption features"), "{err}");
+    assert!(
+        err.contains(vln_semantic::CAPTION_SETTING_NO_CROPS),
+        "{err}"
+    );
+    assert!(!third.is_empty());
 }
 
 /// The shipped models give byte-identical trajectory files (REVERIE: with `predObjId`) at
