@@ -17,7 +17,7 @@
 //! It also counts what the `decay-prune` variant would leave out of these readouts: slots whose
 //! weight is at the floor `min_mem_weight`, and cells all of whose slots are.
 //!
-//! `cargo run --release -p dart-vln --example decay_probe -- [EPISODES=300] [semantic|captions|captions-nocrops]`
+//! `cargo run --release -p dart-vln --example decay_probe -- [EPISODES=300] [semantic|captions|captions-nocrops|...]`
 //! (the caches at their default places, `dart-vln features build [--setting captions]`)
 
 use dart::{memory_weight, DartConfig, Variant};
@@ -37,20 +37,16 @@ fn main() -> anyhow::Result<()> {
     let sem_path = vln_data::cache_dir().join(vln_semantic::CACHE_FILE);
     let obs: Box<dyn ObservationSource> = match std::env::args().nth(2).as_deref() {
         None | Some("semantic") => Box::new(vln_semantic::SemanticFeatures::open(&sem_path)?),
-        Some(s @ ("captions" | "captions-nocrops")) => {
-            let f = vln_semantic::CaptionFeatures::open(
-                &sem_path,
-                &vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE),
-            )?;
-            Box::new(if s == "captions" {
-                f
-            } else {
-                f.without_crop_captions()
-            })
-        }
-        Some(other) => {
-            anyhow::bail!("unknown setting {other:?}: semantic, captions or captions-nocrops")
-        }
+        Some(name) => match vln_semantic::CaptionParts::from_name(name) {
+            Some(parts) => Box::new(
+                vln_semantic::CaptionFeatures::open(
+                    &sem_path,
+                    &vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE),
+                )?
+                .with_parts(parts),
+            ),
+            None => anyhow::bail!("unknown setting {name:?}: semantic or a caption setting"),
+        },
     };
     let cfg = DartConfig::for_variant(Variant::DecayOnly);
     let name_dim = vln_text::MINILM_DIM;

@@ -70,12 +70,12 @@ fn main() -> anyhow::Result<()> {
     let n: usize = args.next().map(|s| s.parse()).transpose()?.unwrap_or(300);
     let pkg = vln_nav::ModelPackage::open(&dir)?;
     let setting = pkg.features.clone().unwrap_or_default();
-    if !setting.starts_with("captions") {
-        anyhow::bail!(
+    let parts = vln_semantic::CaptionParts::from_name(&setting).ok_or_else(|| {
+        anyhow::anyhow!(
             "{}: setting {setting:?} is not a caption setting",
             dir.display()
-        );
-    }
+        )
+    })?;
     if pkg.stop_pos != vln_nav::env::StopPosFeature::Upstream {
         // vln_train::validate runs the loop as training does, with upstream's [STOP] row.
         anyhow::bail!(
@@ -90,16 +90,11 @@ fn main() -> anyhow::Result<()> {
     };
     let model = pkg.load_model(&dir, &candle_core::Device::Cpu)?;
     let cache = vln_data::cache_dir();
-    let mut obs = CaptionFeatures::open(
+    let obs = CaptionFeatures::open(
         &cache.join(vln_semantic::CACHE_FILE),
         &cache.join(vln_semantic::CAPTION_CACHE_FILE),
-    )?;
-    if setting.contains("-norooms") {
-        obs = obs.without_rooms();
-    }
-    if setting.ends_with("-nocrops") {
-        obs = obs.without_crop_captions();
-    }
+    )?
+    .with_parts(parts);
     let data = DataDir::locate(None)?;
     let eps = vln_train::fixed_subset(&vln_tasks::load_split(&data, task, &split)?, n);
     let scans = vln_scans::ScanSet::new(data.connectivity_dir());

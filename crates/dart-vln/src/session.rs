@@ -39,6 +39,11 @@ pub fn observations(
     cfg: &GridMMConfig,
 ) -> anyhow::Result<Box<dyn ObservationSource>> {
     let (kind, arg) = spec.split_once(':').unwrap_or((spec, ""));
+    if let Some(parts) = vln_semantic::CaptionParts::from_name(kind) {
+        let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
+        let f = crate::feature_cache::open_captions(ctx, path.as_deref(), needed)?;
+        return Ok(Box::new(f.with_parts(parts)));
+    }
     match kind {
         "synthetic" => {
             let seed = if arg.is_empty() { 0 } else { arg.parse().with_context(|| format!("bad synthetic seed {arg:?}"))? };
@@ -67,18 +72,10 @@ pub fn observations(
             let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
             Ok(Box::new(crate::feature_cache::open(ctx, path.as_deref())?))
         }
-        "captions" | "captions-norooms" | "captions-nocrops" | "captions-norooms-nocrops" => {
-            let path = (!arg.is_empty()).then(|| PathBuf::from(arg));
-            let mut f = crate::feature_cache::open_captions(ctx, path.as_deref(), needed)?;
-            if kind.contains("-norooms") {
-                f = f.without_rooms();
-            }
-            if kind.ends_with("-nocrops") {
-                f = f.without_crop_captions();
-            }
-            Ok(Box::new(f))
-        }
-        other => bail!("unknown observation setting {other:?}: expected semantic[:FILE], captions[:FILE], captions-norooms[:FILE], captions-nocrops[:FILE], synthetic[:SEED] or upstream:DIR"),
+        other => bail!(
+            "unknown observation setting {other:?}: expected semantic[:FILE], {}, synthetic[:SEED] or upstream:DIR",
+            vln_semantic::CaptionParts::names().map(|n| format!("{n}[:FILE]")).collect::<Vec<_>>().join(", ")
+        ),
     }
 }
 

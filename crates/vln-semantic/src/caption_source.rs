@@ -28,6 +28,70 @@ const _: () = assert!(GRID_DIM + 4 == CAPTION_GRID_DIM);
 /// Distance at which a view's caption slot is placed when the view has no detection, m.
 const VIEW_SLOT_DIST_M: f32 = 2.5;
 
+/// Which parts of the caption setting a navigator sees, and the setting's name for each choice
+/// (packages' `features`, `--features`, `train --setting`). Every choice keeps the widths.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct CaptionParts {
+    /// The two room one-hots.
+    pub rooms: bool,
+    /// The detections' crop captions (their mean columns and the detection grid slots).
+    pub crops: bool,
+}
+
+impl CaptionParts {
+    /// The whole setting.
+    pub const ALL: CaptionParts = CaptionParts {
+        rooms: true,
+        crops: true,
+    };
+    const NAMES: [(&'static str, CaptionParts); 4] = [
+        ("captions", CaptionParts::ALL),
+        (
+            "captions-norooms",
+            CaptionParts {
+                rooms: false,
+                crops: true,
+            },
+        ),
+        (
+            "captions-nocrops",
+            CaptionParts {
+                rooms: true,
+                crops: false,
+            },
+        ),
+        (
+            "captions-norooms-nocrops",
+            CaptionParts {
+                rooms: false,
+                crops: false,
+            },
+        ),
+    ];
+
+    /// The setting's name.
+    pub fn name(self) -> &'static str {
+        Self::NAMES
+            .iter()
+            .find(|(_, p)| *p == self)
+            .map(|(n, _)| *n)
+            .expect("every choice is named")
+    }
+
+    /// The parts a setting name stands for; `None` for a name that is not a caption setting.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::NAMES
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, p)| *p)
+    }
+
+    /// Every caption setting name.
+    pub fn names() -> impl Iterator<Item = &'static str> {
+        Self::NAMES.iter().map(|(n, _)| *n)
+    }
+}
+
 /// Caption-setting observations: a semantic cache and a caption cache over the same scans.
 pub struct CaptionFeatures {
     semantic: SemanticFeatures,
@@ -81,6 +145,15 @@ impl CaptionFeatures {
     pub fn without_crop_captions(self) -> Self {
         CaptionFeatures {
             crops: false,
+            ..self
+        }
+    }
+
+    /// The observations with only `parts` of the setting.
+    pub fn with_parts(self, parts: CaptionParts) -> Self {
+        CaptionFeatures {
+            rooms: parts.rooms,
+            crops: parts.crops,
             ..self
         }
     }

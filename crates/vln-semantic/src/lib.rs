@@ -115,7 +115,7 @@ pub use build::{build_cache, BuildOptions, CacheReport};
 pub use caption_cache::{
     build_caption_cache, caption_cache_scans, CaptionReport, CaptionStats, CAPTION_CACHE_FILE,
 };
-pub use caption_source::CaptionFeatures;
+pub use caption_source::{CaptionFeatures, CaptionParts};
 pub use source::SemanticFeatures;
 use vln_text::MINILM_DIM;
 

@@ -381,3 +381,17 @@ fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
     }
     assert!(dropped_cols > 0 && dropped_slots > 0);
 }
+
+#[test]
+fn every_caption_setting_name_parses_back_to_its_parts() {
+    use vln_semantic::CaptionParts;
+    let names: Vec<&str> = CaptionParts::names().collect();
+    assert_eq!(names.len(), 4);
+    for n in &names {
+        let p = CaptionParts::from_name(n).unwrap();
+        assert_eq!(p.name(), *n);
+    }
+    assert_eq!(CaptionParts::from_name("captions"), Some(CaptionParts::ALL));
+    assert_eq!(CaptionParts::from_name("semantic"), None);
+    assert_eq!(CaptionParts::from_name("captions-"), None);
+}

@@ -12,13 +12,11 @@ use vln_data::Task;
 pub enum Features {
     /// `vln_semantic::SemanticFeatures` over this cache.
     Semantic { cache: PathBuf },
-    /// `vln_semantic::CaptionFeatures` over these two caches (`rooms: false`: the ablation
-    /// without room labels; `crops: false`: without the detections' crop captions).
+    /// `vln_semantic::CaptionFeatures` over these two caches, with `parts` of the setting.
     Captions {
         semantic: PathBuf,
         captions: PathBuf,
-        rooms: bool,
-        crops: bool,
+        parts: vln_semantic::CaptionParts,
     },
 }
 
@@ -27,26 +25,7 @@ impl Features {
     pub fn name(&self) -> &'static str {
         match self {
             Features::Semantic { .. } => "semantic",
-            Features::Captions {
-                rooms: true,
-                crops: true,
-                ..
-            } => "captions",
-            Features::Captions {
-                rooms: false,
-                crops: true,
-                ..
-            } => "captions-norooms",
-            Features::Captions {
-                rooms: true,
-                crops: false,
-                ..
-            } => "captions-nocrops",
-            Features::Captions {
-                rooms: false,
-                crops: false,
-                ..
-            } => "captions-norooms-nocrops",
+            Features::Captions { parts, .. } => parts.name(),
         }
     }
 
@@ -67,18 +46,10 @@ impl Features {
             Features::Captions {
                 semantic,
                 captions,
-                rooms,
-                crops,
-            } => {
-                let mut f = vln_semantic::CaptionFeatures::open(semantic, captions)?;
-                if !rooms {
-                    f = f.without_rooms();
-                }
-                if !crops {
-                    f = f.without_crop_captions();
-                }
-                Box::new(f)
-            }
+                parts,
+            } => Box::new(
+                vln_semantic::CaptionFeatures::open(semantic, captions)?.with_parts(*parts),
+            ),
         })
     }
 }

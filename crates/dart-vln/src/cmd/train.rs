@@ -124,8 +124,10 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             vln_train::Features::Captions {
                 semantic,
                 captions,
-                rooms: a.setting != Setting::CaptionsNorooms,
-                crops: a.setting != Setting::CaptionsNocrops,
+                parts: vln_semantic::CaptionParts {
+                    rooms: a.setting != Setting::CaptionsNorooms,
+                    crops: a.setting != Setting::CaptionsNocrops,
+                },
             }
         }
     };
