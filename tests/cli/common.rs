@@ -35,14 +35,23 @@ pub fn dart_vln_env(args: &[&str], env: &[(&str, &str)]) -> (bool, String, Strin
 pub fn tiny_model(dir: &Path, reverie: bool) {
     let cfg = gridmm::GridMMConfig::tiny();
     let (v, g) = (cfg.image_feat_size, cfg.grid_feat_size);
-    tiny_model_on(dir, reverie, v, g, "synthetic:11");
+    tiny_model_on(dir, reverie, v, g, &[], "synthetic:11");
 }
 
 /// A navigator folder with random tiny weights for the observation setting `features`, whose
-/// views and grid slots are `view_dim` and `grid_dim` wide.
-pub fn tiny_model_on(dir: &Path, reverie: bool, view_dim: usize, grid_dim: usize, features: &str) {
+/// views and grid slots are `view_dim` and `grid_dim` wide (`view_groups`: the config's
+/// `image_feat_groups`, empty for one view embedding).
+pub fn tiny_model_on(
+    dir: &Path,
+    reverie: bool,
+    view_dim: usize,
+    grid_dim: usize,
+    view_groups: &[usize],
+    features: &str,
+) {
     let mut cfg = gridmm::GridMMConfig::tiny();
     cfg.image_feat_size = view_dim;
+    cfg.image_feat_groups = view_groups.to_vec();
     cfg.grid_feat_size = grid_dim;
     cfg.vocab_size = 30522;
     cfg.max_position_embeddings = 128;

@@ -178,7 +178,7 @@ fn a_second_eval_encodes_no_instruction() {
 }
 
 /// The caption setting builds its cache on first use for the scans a run visits only, and a
-/// second run over them builds nothing.
+/// second run over them builds nothing (the model embeds the view column groups apart).
 #[test]
 fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
     let d = tmp("captions-on-demand");
@@ -190,6 +190,8 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
         false,
         vln_semantic::CAPTION_VIEW_DIM,
         vln_semantic::CAPTION_GRID_DIM,
+        // The per-group view embedding of `train --group-view-features`, through a package.
+        &vln_semantic::CAPTION_VIEW_GROUPS,
         "captions",
     );
     let m = model.to_str().unwrap();

@@ -14,50 +14,27 @@
 use std::ops::Range;
 use std::path::PathBuf;
 use vln_data::{DataDir, Task};
-use vln_observe::{Observation, ObservationSource, ObserveError};
+use vln_observe::{Observation, Rewrite};
 use vln_semantic::{CaptionFeatures, CAPTION_GRID_DIM, CAPTION_VIEW_DIM, GRID_DIM, VIEW_DIM};
 use vln_text::MINILM_DIM;
 
-/// An observation source with one input group blanked.
-struct Blanked<'a> {
-    inner: &'a dyn ObservationSource,
-    /// View columns set to 0.
-    cols: Range<usize>,
-    /// Grid slots of this kind (0 REVERIE object, 1 detection, 2 view caption) left out.
-    slot_kind: Option<usize>,
-}
-
-impl ObservationSource for Blanked<'_> {
-    fn setting(&self) -> String {
-        self.inner.setting()
+/// Sets view columns `cols` to 0 and leaves out the grid slots of kind `slot_kind` (0 REVERIE
+/// object, 1 detection, 2 view caption).
+fn blank(cols: Range<usize>, slot_kind: Option<usize>, o: &mut Observation) {
+    for row in o.views.chunks_mut(CAPTION_VIEW_DIM) {
+        row[cols.clone()].iter_mut().for_each(|x| *x = 0.0);
     }
-    fn view_dim(&self) -> usize {
-        self.inner.view_dim()
-    }
-    fn grid_dim(&self) -> usize {
-        self.inner.grid_dim()
-    }
-    fn obj_dim(&self) -> Option<usize> {
-        self.inner.obj_dim()
-    }
-    fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
-        let mut o = self.inner.observe(scan, vp)?;
-        for row in o.views.chunks_mut(CAPTION_VIEW_DIM) {
-            row[self.cols.clone()].iter_mut().for_each(|x| *x = 0.0);
-        }
-        if let Some(kind) = self.slot_kind {
-            let p = &mut o.patches;
-            let keep: Vec<usize> = (0..p.valid.len())
-                .filter(|&k| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + kind] != 1.0)
-                .collect();
-            p.feats = keep
-                .iter()
-                .flat_map(|&k| p.feats[k * CAPTION_GRID_DIM..(k + 1) * CAPTION_GRID_DIM].to_vec())
-                .collect();
-            p.xy = keep.iter().map(|&k| p.xy[k]).collect();
-            p.valid = keep.iter().map(|&k| p.valid[k]).collect();
-        }
-        Ok(o)
+    if let Some(kind) = slot_kind {
+        let p = &mut o.patches;
+        let keep: Vec<usize> = (0..p.valid.len())
+            .filter(|&k| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + kind] != 1.0)
+            .collect();
+        p.feats = keep
+            .iter()
+            .flat_map(|&k| p.feats[k * CAPTION_GRID_DIM..(k + 1) * CAPTION_GRID_DIM].to_vec())
+            .collect();
+        p.xy = keep.iter().map(|&k| p.xy[k]).collect();
+        p.valid = keep.iter().map(|&k| p.valid[k]).collect();
     }
 }
 
@@ -127,11 +104,10 @@ fn main() -> anyhow::Result<()> {
         "blanked", "SR", "SPL", "OSR", "NE", "RGS"
     );
     for (name, cols, slot_kind) in groups {
-        let b = Blanked {
-            inner: &obs,
-            cols,
-            slot_kind,
-        };
+        let b = Rewrite::new(&obs, move |_: &str, _: &str, o: &mut Observation| {
+            blank(cols.clone(), slot_kind, o);
+            Ok(())
+        });
         let v = vln_train::validate(
             &model,
             &scans,

@@ -28,6 +28,14 @@ pub struct GridMMConfig {
     /// Size of the `gmap_step_embeddings` table.
     pub max_action_steps: usize,
     pub image_feat_size: usize,
+    /// Widths of consecutive column groups of the view feature, summing to `image_feat_size`:
+    /// each group gets its own `Linear` + LayerNorm (`img_group_linear.{g}`,
+    /// `img_group_layer_norm.{g}`) and the group embeddings are summed, so a group of small
+    /// columns (a unit-norm sentence embedding) counts as much at initialisation as one of
+    /// metres or counts. Empty (upstream, official checkpoints): one `img_linear` over all
+    /// columns. Not an upstream field.
+    #[serde(default)]
+    pub image_feat_groups: Vec<usize>,
     pub angle_feat_size: usize,
     /// 0 disables objects (R2R); > 0 adds `og_head` (REVERIE).
     #[serde(default)]
@@ -87,6 +95,7 @@ impl GridMMConfig {
             grid_cells: 196,
             max_action_steps: 100,
             image_feat_size: 768,
+            image_feat_groups: Vec::new(),
             angle_feat_size: 4,
             obj_feat_size: 0,
             og_text_match: false,
@@ -151,6 +160,21 @@ impl GridMMConfig {
         }
         if self.use_lang2visn_attn {
             return bad("use_lang2visn_attn=true is not supported (GridMM does not use it)".into());
+        }
+        if !self.image_feat_groups.is_empty() {
+            let sum: usize = self.image_feat_groups.iter().sum();
+            if sum != self.image_feat_size || self.image_feat_groups.contains(&0) {
+                return bad(format!(
+                    "image_feat_groups {:?} must be non-zero widths summing to image_feat_size {}",
+                    self.image_feat_groups, self.image_feat_size
+                ));
+            }
+            if self.obj_feat_size == self.image_feat_size {
+                return bad(format!(
+                    "image_feat_groups needs objects of their own width (obj_feat_size {} = image_feat_size)",
+                    self.obj_feat_size
+                ));
+            }
         }
         if self.grid_cells == 0 {
             return bad("grid_cells must be > 0".into());

@@ -50,8 +50,7 @@ impl TextEmbeddings {
 /// `ImageEmbeddings` as used by `forward_panorama_per_step`.
 #[derive(Debug, Clone)]
 pub struct ImageEmbeddings {
-    img_linear: Linear,
-    img_layer_norm: LayerNorm,
+    view: ViewEmbedding,
     loc_linear: Linear,
     loc_layer_norm: LayerNorm,
     /// Only when objects have their own width (`obj_feat_size != image_feat_size`).
@@ -73,8 +72,7 @@ impl ImageEmbeddings {
             None
         };
         Ok(Self {
-            img_linear: Linear::load(cfg.image_feat_size, h, vb.pp("img_linear"))?,
-            img_layer_norm: LayerNorm::load(h, 1e-12, vb.pp("img_layer_norm"))?,
+            view: ViewEmbedding::load(cfg, vb.clone())?,
             loc_linear: Linear::load(cfg.angle_feat_size + 3, h, vb.pp("loc_linear"))?,
             loc_layer_norm: LayerNorm::load(h, 1e-12, vb.pp("loc_layer_norm"))?,
             obj,
@@ -90,6 +88,63 @@ impl ImageEmbeddings {
                 None
             },
         })
+    }
+}
+
+/// The view features' embedding: upstream's `img_layer_norm(img_linear(x))`, or with
+/// [`GridMMConfig::image_feat_groups`] the sum of one `Linear` + LayerNorm per column group.
+#[derive(Debug, Clone)]
+enum ViewEmbedding {
+    Single(Linear, LayerNorm),
+    /// `(first column, width, linear, norm)` per group.
+    Groups(Vec<(usize, usize, Linear, LayerNorm)>),
+}
+
+impl ViewEmbedding {
+    fn load(cfg: &GridMMConfig, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.hidden_size;
+        if cfg.image_feat_groups.is_empty() {
+            return Ok(ViewEmbedding::Single(
+                Linear::load(cfg.image_feat_size, h, vb.pp("img_linear"))?,
+                LayerNorm::load(h, 1e-12, vb.pp("img_layer_norm"))?,
+            ));
+        }
+        let mut groups = Vec::with_capacity(cfg.image_feat_groups.len());
+        let mut at = 0;
+        for (g, &w) in cfg.image_feat_groups.iter().enumerate() {
+            // An all-zero group (a view without detections) maps to the bias alone; a random
+            // bias keeps its LayerNorm input at the scale of the others (a zero bias would give
+            // LayerNorm a zero-variance row and gradients of 1/sqrt(eps)).
+            let lin = vb.pp(format!("img_group_linear.{g}"));
+            let weight = lin.get_with_hints((h, w), "weight", crate::nn::W_INIT)?;
+            let bias = lin.get_with_hints(h, "bias", crate::nn::W_INIT)?;
+            groups.push((
+                at,
+                w,
+                Linear::from_parts(weight, Some(bias))?,
+                LayerNorm::load(h, 1e-12, vb.pp(format!("img_group_layer_norm.{g}")))?,
+            ));
+            at += w;
+        }
+        Ok(ViewEmbedding::Groups(groups))
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            ViewEmbedding::Single(lin, ln) => Ok(ln.forward(&lin.forward(x)?)?),
+            ViewEmbedding::Groups(groups) => {
+                let mut sum: Option<Tensor> = None;
+                for (at, w, lin, ln) in groups {
+                    let xg = x.narrow(candle_core::D::Minus1, *at, *w)?.contiguous()?;
+                    let e = ln.forward(&lin.forward(&xg)?)?;
+                    sum = Some(match sum {
+                        Some(s) => (s + e)?,
+                        None => e,
+                    });
+                }
+                Ok(sum.expect("validated: at least one group"))
+            }
+        }
     }
 }
 
@@ -521,9 +576,7 @@ impl GridMM {
                 inp.view_lens.len()
             )));
         }
-        let view = ie
-            .img_layer_norm
-            .forward(&ie.img_linear.forward(&inp.view_img_fts)?)?;
+        let view = ie.view.forward(&inp.view_img_fts)?;
         let (img, lens) = match &inp.obj_img_fts {
             Some(obj_fts) => {
                 let (b2, no, _) = obj_fts.dims3()?;
@@ -534,9 +587,8 @@ impl GridMM {
                 }
                 let obj = match &ie.obj {
                     Some((lin, ln)) => ln.forward(&lin.forward(obj_fts)?)?,
-                    None => ie
-                        .img_layer_norm
-                        .forward(&ie.img_linear.forward(obj_fts)?)?,
+                    // Objects of the views' width share the view embedding (upstream).
+                    None => ie.view.forward(obj_fts)?,
                 };
                 let lens: Vec<usize> = inp
                     .view_lens

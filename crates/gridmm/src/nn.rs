@@ -14,7 +14,7 @@ use crate::fast::{self, Act};
 
 /// Upstream BERT initialisation (`init_weights`): N(0, 0.02) weights, zero biases, unit LN
 /// gains. Only used by builders that create variables (a `VarMap`); checkpoints ignore it.
-const W_INIT: Init = Init::Randn {
+pub(crate) const W_INIT: Init = Init::Randn {
     mean: 0.0,
     stdev: 0.02,
 };

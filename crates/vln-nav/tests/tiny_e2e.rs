@@ -9,6 +9,7 @@ use vln_data::{DataDir, Task};
 use vln_metrics::{score, ScoreOptions, Trajectory};
 use vln_nav::{NavConfig, Navigator};
 use vln_observe::synthetic::SyntheticObservations;
+use vln_observe::{Observation, Rewrite};
 use vln_scans::ScanSet;
 use vln_tasks::tokenize::InstructionTokenizer;
 
@@ -166,42 +167,6 @@ fn reverie_every_variant_scores() {
     run_task(Task::Reverie, 6);
 }
 
-/// Synthetic observations whose `origin` (where the patches were placed from, as upstream
-/// features give it) is the connectivity pose plus `shift`; `None` leaves it unset.
-struct WithOrigin<'a> {
-    inner: &'a SyntheticObservations,
-    scans: &'a ScanSet,
-    shift: Option<[f64; 3]>,
-}
-
-impl vln_observe::ObservationSource for WithOrigin<'_> {
-    fn setting(&self) -> String {
-        self.inner.setting()
-    }
-    fn view_dim(&self) -> usize {
-        self.inner.view_dim()
-    }
-    fn grid_dim(&self) -> usize {
-        self.inner.grid_dim()
-    }
-    fn obj_dim(&self) -> Option<usize> {
-        self.inner.obj_dim()
-    }
-    fn observe(
-        &self,
-        scan: &str,
-        vp: &str,
-    ) -> Result<vln_observe::Observation, vln_observe::ObserveError> {
-        let mut obs = self.inner.observe(scan, vp)?;
-        if let Some(d) = self.shift {
-            let s = self.scans.get(scan)?;
-            let p = s.viewpoint(s.index_of(vp)?).pos;
-            obs.origin = Some([p.x + d[0], p.y + d[1], p.z + d[2]]);
-        }
-        Ok(obs)
-    }
-}
-
 /// Takes DART's argmax and records every step's fused logits.
 #[derive(Default)]
 struct Record(Vec<Vec<f32>>);
@@ -231,11 +196,17 @@ fn grid_is_centred_on_the_observation_origin() {
         obs: synth,
     } = setup(Task::R2r, 211, 3);
     let logits = |shift: Option<[f64; 3]>| -> Vec<Vec<f32>> {
-        let obs = WithOrigin {
-            inner: &synth,
-            scans: &scans,
-            shift,
-        };
+        // Synthetic observations whose `origin` (where the patches were placed from, as
+        // upstream features give it) is the connectivity pose plus `shift`; `None` leaves it
+        // unset.
+        let obs = Rewrite::new(&synth, |scan: &str, vp: &str, o: &mut Observation| {
+            if let Some(d) = shift {
+                let s = scans.get(scan)?;
+                let p = s.viewpoint(s.index_of(vp)?).pos;
+                o.origin = Some([p.x + d[0], p.y + d[1], p.z + d[2]]);
+            }
+            Ok(())
+        });
         let nav = Navigator {
             model: &model,
             scans: &scans,
@@ -308,7 +279,12 @@ fn prune_removes_floored_slots_from_the_readout_only() {
         "pruning every slot must change the readout"
     );
     // No slot read is no slot written: synthetic observations without patches.
-    let empty = NoPatches(&obs);
+    let empty = Rewrite::new(&obs, |_: &str, _: &str, o: &mut Observation| {
+        o.patches.feats.clear();
+        o.patches.xy.clear();
+        o.patches.valid.clear();
+        Ok(())
+    });
     let nav = Navigator {
         model: &model,
         scans: &scans,
@@ -329,33 +305,6 @@ fn prune_removes_floored_slots_from_the_readout_only() {
 }
 
 /// Synthetic observations with every grid patch removed.
-struct NoPatches<'a>(&'a SyntheticObservations);
-
-impl vln_observe::ObservationSource for NoPatches<'_> {
-    fn setting(&self) -> String {
-        self.0.setting()
-    }
-    fn view_dim(&self) -> usize {
-        self.0.view_dim()
-    }
-    fn grid_dim(&self) -> usize {
-        self.0.grid_dim()
-    }
-    fn obj_dim(&self) -> Option<usize> {
-        self.0.obj_dim()
-    }
-    fn observe(
-        &self,
-        scan: &str,
-        vp: &str,
-    ) -> Result<vln_observe::Observation, vln_observe::ObserveError> {
-        let mut obs = self.0.observe(scan, vp)?;
-        obs.patches.feats.clear();
-        obs.patches.xy.clear();
-        obs.patches.valid.clear();
-        Ok(obs)
-    }
-}
 
 /// Lockstep batches give every episode batch 1's trajectory, stop reason, anti-loop counters
 /// and REVERIE object, for every variant (instructions cut to 12 tokens, so that most

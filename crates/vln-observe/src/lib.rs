@@ -111,3 +111,44 @@ pub trait ObservationSource: Send + Sync {
     /// What the agent perceives at `vp` of `scan`.
     fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError>;
 }
+
+/// Another source's observations, each passed through `rewrite(scan, vp, &mut observation)`
+/// (an episode's feature mask, a blanked feature group, a moved origin). The setting name and
+/// the widths stay the inner source's, so a wrapper that only changes what is observed is this
+/// plus a closure rather than another hand-forwarded implementation of the trait.
+pub struct Rewrite<'a, F> {
+    inner: &'a dyn ObservationSource,
+    rewrite: F,
+}
+
+impl<'a, F> Rewrite<'a, F>
+where
+    F: Fn(&str, &str, &mut Observation) -> Result<(), ObserveError> + Send + Sync,
+{
+    pub fn new(inner: &'a dyn ObservationSource, rewrite: F) -> Self {
+        Rewrite { inner, rewrite }
+    }
+}
+
+impl<F> ObservationSource for Rewrite<'_, F>
+where
+    F: Fn(&str, &str, &mut Observation) -> Result<(), ObserveError> + Send + Sync,
+{
+    fn setting(&self) -> String {
+        self.inner.setting()
+    }
+    fn view_dim(&self) -> usize {
+        self.inner.view_dim()
+    }
+    fn grid_dim(&self) -> usize {
+        self.inner.grid_dim()
+    }
+    fn obj_dim(&self) -> Option<usize> {
+        self.inner.obj_dim()
+    }
+    fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
+        let mut o = self.inner.observe(scan, vp)?;
+        (self.rewrite)(scan, vp, &mut o)?;
+        Ok(o)
+    }
+}

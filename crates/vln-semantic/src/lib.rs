@@ -134,6 +134,36 @@ pub const CAPTION_VIEW_DIM: usize =
 /// Width of a grid slot in the caption setting: the semantic slot, a kind one-hot (REVERIE
 /// object, detection, view caption) and a confidence.
 pub const CAPTION_GRID_DIM: usize = GRID_DIM + 4;
+/// Consecutive column groups of a view feature, for a model that embeds each group on its own
+/// (`gridmm::GridMMConfig::image_feat_groups`): the object-name sum, the nearest object's
+/// name, its three scalars, and the navigable-neighbour columns with the object weight sum.
+pub const VIEW_GROUPS: [usize; 4] = [MINILM_DIM, MINILM_DIM, 3, 5];
+/// The caption setting's view groups: the semantic ones, then the caption, the crop-caption
+/// mean, the class bag, and the two room one-hots with the detection count.
+pub const CAPTION_VIEW_GROUPS: [usize; 8] = [
+    MINILM_DIM,
+    MINILM_DIM,
+    3,
+    5,
+    MINILM_DIM,
+    MINILM_DIM,
+    captions::COCO_CLASSES.len(),
+    2 * captions::NUM_ROOMS + 1,
+];
+const _: () = {
+    let (mut a, mut i) = (0, 0);
+    while i < VIEW_GROUPS.len() {
+        a += VIEW_GROUPS[i];
+        i += 1;
+    }
+    assert!(a == VIEW_DIM);
+    let (mut b, mut j) = (0, 0);
+    while j < CAPTION_VIEW_GROUPS.len() {
+        b += CAPTION_VIEW_GROUPS[j];
+        j += 1;
+    }
+    assert!(b == CAPTION_VIEW_DIM);
+};
 /// Most detections per viewpoint that become grid slots (the most confident).
 pub const DETECTION_SLOTS: usize = 48;
 /// Caption cache format version, checked on open.

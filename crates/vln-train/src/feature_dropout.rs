@@ -9,15 +9,8 @@
 //! consistent within the episode, as the memory expects. REVERIE object candidates are left
 //! whole: their name embeddings are matched against the instruction for grounding.
 
-use vln_observe::{Observation, ObservationSource, ObserveError};
+use vln_observe::{Observation, ObservationSource, ObserveError, Rewrite};
 use vln_rng::Rng;
-
-/// An [`ObservationSource`] that applies one episode's column masks to another source.
-pub struct EpisodeDropout<'a> {
-    inner: &'a dyn ObservationSource,
-    view_mask: Vec<f32>,
-    grid_mask: Vec<f32>,
-}
 
 /// `dim` inverted-dropout factors: 0 with probability `p`, else `1/(1-p)`.
 fn mask(dim: usize, p: f64, rng: &mut Rng) -> Vec<f32> {
@@ -27,17 +20,20 @@ fn mask(dim: usize, p: f64, rng: &mut Rng) -> Vec<f32> {
         .collect()
 }
 
-impl<'a> EpisodeDropout<'a> {
-    /// Masks for one episode, drawn from `rng`; `p` in `[0, 1)` (0 leaves features unchanged).
-    pub fn new(inner: &'a dyn ObservationSource, p: f64, rng: &mut Rng) -> Self {
-        let view_mask = mask(inner.view_dim(), p, rng);
-        let grid_mask = mask(inner.grid_dim(), p, rng);
-        EpisodeDropout {
-            inner,
-            view_mask,
-            grid_mask,
-        }
-    }
+/// `inner` with one episode's column masks, drawn from `rng`; `p` in `[0, 1)` (0 leaves
+/// features unchanged).
+pub fn episode_dropout<'a>(
+    inner: &'a dyn ObservationSource,
+    p: f64,
+    rng: &mut Rng,
+) -> Rewrite<'a, impl Fn(&str, &str, &mut Observation) -> Result<(), ObserveError> + Send + Sync> {
+    let view_mask = mask(inner.view_dim(), p, rng);
+    let grid_mask = mask(inner.grid_dim(), p, rng);
+    Rewrite::new(inner, move |_: &str, _: &str, o: &mut Observation| {
+        apply(&mut o.views, &view_mask);
+        apply(&mut o.patches.feats, &grid_mask);
+        Ok(())
+    })
 }
 
 fn apply(rows: &mut [f32], m: &[f32]) {
@@ -48,27 +44,6 @@ fn apply(rows: &mut [f32], m: &[f32]) {
         for (x, k) in row.iter_mut().zip(m) {
             *x *= k;
         }
-    }
-}
-
-impl ObservationSource for EpisodeDropout<'_> {
-    fn setting(&self) -> String {
-        self.inner.setting()
-    }
-    fn view_dim(&self) -> usize {
-        self.inner.view_dim()
-    }
-    fn grid_dim(&self) -> usize {
-        self.inner.grid_dim()
-    }
-    fn obj_dim(&self) -> Option<usize> {
-        self.inner.obj_dim()
-    }
-    fn observe(&self, scan: &str, vp: &str) -> Result<Observation, ObserveError> {
-        let mut o = self.inner.observe(scan, vp)?;
-        apply(&mut o.views, &self.view_mask);
-        apply(&mut o.patches.feats, &self.grid_mask);
-        Ok(o)
     }
 }
 
@@ -110,7 +85,7 @@ mod tests {
 
     #[test]
     fn one_column_set_per_episode_scaled_to_keep_the_mean() {
-        let d = EpisodeDropout::new(&Ones, 0.4, &mut Rng::derive(0, 7, 3));
+        let d = episode_dropout(&Ones, 0.4, &mut Rng::derive(0, 7, 3));
         let a = d.observe("s", "a").unwrap();
         let b = d.observe("s", "b").unwrap();
         assert_eq!(
@@ -141,13 +116,13 @@ mod tests {
             "same mask per slot"
         );
         // Another episode draws another mask.
-        let e = EpisodeDropout::new(&Ones, 0.4, &mut Rng::derive(0, 8, 3));
+        let e = episode_dropout(&Ones, 0.4, &mut Rng::derive(0, 8, 3));
         assert_ne!(e.observe("s", "a").unwrap().views, a.views);
     }
 
     #[test]
     fn zero_rate_is_the_identity() {
-        let d = EpisodeDropout::new(&Ones, 0.0, &mut Rng::derive(0, 1, 3));
+        let d = episode_dropout(&Ones, 0.0, &mut Rng::derive(0, 1, 3));
         assert_eq!(
             d.observe("s", "a").unwrap(),
             Ones.observe("s", "a").unwrap()

@@ -29,6 +29,14 @@ impl Features {
         }
     }
 
+    /// The setting's view column groups (see [`vln_semantic::VIEW_GROUPS`]).
+    pub fn view_groups(&self) -> Vec<usize> {
+        match self {
+            Features::Semantic { .. } => vln_semantic::VIEW_GROUPS.to_vec(),
+            Features::Captions { .. } => vln_semantic::CAPTION_VIEW_GROUPS.to_vec(),
+        }
+    }
+
     /// View and grid-slot feature widths.
     pub fn dims(&self) -> (usize, usize) {
         match self {

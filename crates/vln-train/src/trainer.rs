@@ -1,7 +1,7 @@
 //! The model under training and its mini-batch step (its `save` and `load` are with the
 //! checkpoint format, in `package.rs`).
 
-use crate::feature_dropout::EpisodeDropout;
+use crate::feature_dropout::episode_dropout;
 use crate::{adamw, expert, Hyper, Result, TrainPolicy};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -127,7 +127,7 @@ impl Trainer {
         let mut nav = self.navigator(ctx);
         if ctx.hyper.feature_dropout > 0.0 {
             let mut r = Rng::derive(ctx.hyper.seed, key, 3);
-            dropped = EpisodeDropout::new(ctx.observations, ctx.hyper.feature_dropout, &mut r);
+            dropped = episode_dropout(ctx.observations, ctx.hyper.feature_dropout, &mut r);
             nav.observations = &dropped;
         }
         let scan = ctx.scans.get(&ep.scan)?;

@@ -44,6 +44,11 @@ pub struct TrainArgs {
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub og_text_match: bool,
+    /// Embeds each column group of the view feature with its own linear map and LayerNorm
+    /// (config `image_feat_groups`: object names, object scalars, navigable geometry,
+    /// caption, crop captions, class bag, rooms) instead of one linear map over all columns.
+    #[arg(long)]
+    pub group_view_features: bool,
     /// Disk cache of the frozen instruction features (default: `text-<task>.safetensors` in the
     /// cache folder); made on the first run, reused after.
     #[arg(long, value_name = "FILE")]
@@ -142,12 +147,14 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.clip_norm = a.clip_norm;
     o.grounding_weight = a.grounding_weight;
     o.stop_weight = a.stop_weight;
+    let mut cfg = vln_train::small_config(a.task, &features);
     if a.task == Task::Reverie && !a.og_text_match {
-        o.model = Some(gridmm::GridMMConfig {
-            og_text_match: false,
-            ..vln_train::small_config(a.task, &features)
-        });
+        cfg.og_text_match = false;
     }
+    if a.group_view_features {
+        cfg.image_feat_groups = features.view_groups();
+    }
+    o.model = Some(cfg);
     o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
         vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))
     }));

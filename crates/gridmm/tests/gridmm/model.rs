@@ -403,3 +403,125 @@ fn og_text_match_adds_the_scaled_name_cosine() {
             > 0.0
     );
 }
+
+fn tiny_panorama(cfg: &GridMMConfig, dev: &Device) -> PanoramaInputs {
+    let (b, nv) = (2usize, 5usize);
+    PanoramaInputs {
+        view_img_fts: Tensor::randn(0f32, 1.0, (b, nv, cfg.image_feat_size), dev).unwrap(),
+        obj_img_fts: None,
+        loc_fts: Tensor::randn(0f32, 1.0, (b, nv, cfg.angle_feat_size + 3), dev).unwrap(),
+        nav_types: Tensor::new(&[[1u32, 1, 0, 0, 0], [1, 0, 0, 0, 0]], dev).unwrap(),
+        view_lens: vec![nv, 3],
+        obj_lens: vec![],
+    }
+}
+
+/// `image_feat_groups`: one group spanning every column is upstream's single `img_linear` +
+/// `img_layer_norm` under other names; with several groups each one's columns reach the
+/// output, and widths that do not add up are refused.
+#[test]
+fn grouped_view_embedding() {
+    let dev = Device::Cpu;
+    let single = GridMMConfig {
+        obj_feat_size: 0,
+        ..GridMMConfig::tiny()
+    };
+    let one = GridMMConfig {
+        image_feat_groups: vec![single.image_feat_size],
+        ..single.clone()
+    };
+    let vm = VarMap::new();
+    GridMM::new(&one, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let grouped: std::collections::HashMap<String, Tensor> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap()))
+        .collect();
+    assert!(grouped.contains_key("img_embeddings.img_group_linear.0.weight"));
+    assert!(!grouped.contains_key("img_embeddings.img_linear.weight"));
+    let renamed = grouped
+        .iter()
+        .map(|(k, v)| {
+            let k = k
+                .replace("img_group_linear.0.", "img_linear.")
+                .replace("img_group_layer_norm.0.", "img_layer_norm.");
+            (k, v.clone())
+        })
+        .collect();
+    let m_one = GridMM::new(&one, VarBuilder::from_tensors(grouped, DType::F32, &dev)).unwrap();
+    let m_single =
+        GridMM::new(&single, VarBuilder::from_tensors(renamed, DType::F32, &dev)).unwrap();
+    let inp = tiny_panorama(&single, &dev);
+    let (a, _) = m_one.forward_panorama(&inp).unwrap();
+    let (b, _) = m_single.forward_panorama(&inp).unwrap();
+    let d = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(d < 1e-6, "one group vs single linear: max diff {d}");
+
+    // Two groups: changing the columns of either one changes the embedding.
+    let w = single.image_feat_size;
+    let two = GridMMConfig {
+        image_feat_groups: vec![w - 3, 3],
+        ..single.clone()
+    };
+    let vm = VarMap::new();
+    let m = GridMM::new(&two, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let inp = tiny_panorama(&two, &dev);
+    let (base, _) = m.forward_panorama(&inp).unwrap();
+    for cols in [0..w - 3, w - 3..w] {
+        let mut x = inp
+            .view_img_fts
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (i, v) in x.iter_mut().enumerate() {
+            if cols.contains(&(i % w)) {
+                *v += 1.0;
+            }
+        }
+        let moved = PanoramaInputs {
+            view_img_fts: Tensor::from_vec(x, inp.view_img_fts.dims(), &dev).unwrap(),
+            ..inp.clone()
+        };
+        let (out, _) = m.forward_panorama(&moved).unwrap();
+        let d = (out - &base)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d > 1e-3, "columns {cols:?} do not reach the embedding");
+    }
+    let names: Vec<String> = gridmm::weights::expected_weights(&two)
+        .unwrap()
+        .into_iter()
+        .map(|(n, _)| n)
+        .filter(|n| n.contains("img_group"))
+        .collect();
+    assert_eq!(names.len(), 8, "{names:?}");
+
+    for (groups, obj) in [(vec![w], w), (vec![w - 1], 0), (vec![w, 0], 0)] {
+        let c = GridMMConfig {
+            image_feat_groups: groups.clone(),
+            obj_feat_size: obj,
+            ..single.clone()
+        };
+        assert!(c.validate().is_err(), "{groups:?} (objects {obj}) accepted");
+    }
+    let ok = GridMMConfig {
+        obj_feat_size: w + 1,
+        ..two.clone()
+    };
+    ok.validate().unwrap();
+}
