@@ -239,15 +239,27 @@ impl ModelArgs {
     }
 }
 
-/// A derived-perception setting (what `features build` and `train` build or train on).
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+/// A derived-perception setting (what `features build` and `train` build or train on):
+/// `semantic` (REVERIE line-of-sight objects, geometry, MiniLM names), or a caption setting
+/// named by [`vln_semantic::CaptionParts`] (per-view captions, detections and room labels on
+/// top of the semantic setting, or the parts of it the name keeps).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Setting {
-    /// REVERIE line-of-sight objects, geometry, MiniLM names.
     Semantic,
-    /// Per-view captions, detections and room labels, on top of the semantic setting.
-    Captions,
-    /// The caption setting without room labels (an ablation).
-    CaptionsNorooms,
-    /// The caption setting without the detections' crop captions (class bag and counts stay).
-    CaptionsNocrops,
+    Captions(vln_semantic::CaptionParts),
+}
+
+impl std::str::FromStr for Setting {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "semantic" {
+            return Ok(Setting::Semantic);
+        }
+        vln_semantic::CaptionParts::from_name(s)
+            .map(Setting::Captions)
+            .ok_or_else(|| {
+                let names: Vec<&str> = vln_semantic::CaptionParts::names().collect();
+                format!("unknown setting {s:?}: semantic, {}", names.join(", "))
+            })
+    }
 }

@@ -25,17 +25,29 @@ const NDET: usize = ROOM_NEXT + NUM_ROOMS;
 const _: () = assert!(NDET + 1 == CAPTION_VIEW_DIM);
 const _: () = assert!(GRID_DIM + 4 == CAPTION_GRID_DIM);
 
+/// The semantic view columns that describe REVERIE objects: names and the nearest one's
+/// scalars, then (apart, after the navigable columns) the sum of their weights.
+const OBJECT_COLS: std::ops::Range<usize> = 0..2 * MINILM_DIM + 3;
+const OBJECT_WEIGHT_COL: usize = VIEW_DIM - 1;
+
 /// Distance at which a view's caption slot is placed when the view has no detection, m.
 const VIEW_SLOT_DIST_M: f32 = 2.5;
 
 /// Which parts of the caption setting a navigator sees, and the setting's name for each choice
-/// (packages' `features`, `--features`, `train --setting`). Every choice keeps the widths.
+/// (packages' `features`, `--features`, `train --setting`): `captions`, then `-norooms`,
+/// `-nocrops`, `-noobjects` for each part left out, in that order. Every choice keeps the
+/// widths.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub struct CaptionParts {
     /// The two room one-hots.
     pub rooms: bool,
     /// The detections' crop captions (their mean columns and the detection grid slots).
     pub crops: bool,
+    /// The semantic setting's REVERIE objects in the views (name, scalar and weight columns)
+    /// and in the grid memory (their slots). Without them the views and the memory hold only
+    /// what the images say and the graph's geometry; REVERIE's object candidates for grounding
+    /// stay, as the benchmark gives them.
+    pub objects: bool,
 }
 
 impl CaptionParts {
@@ -43,52 +55,48 @@ impl CaptionParts {
     pub const ALL: CaptionParts = CaptionParts {
         rooms: true,
         crops: true,
+        objects: true,
     };
-    const NAMES: [(&'static str, CaptionParts); 4] = [
-        ("captions", CaptionParts::ALL),
-        (
-            "captions-norooms",
-            CaptionParts {
-                rooms: false,
-                crops: true,
-            },
-        ),
-        (
-            "captions-nocrops",
-            CaptionParts {
-                rooms: true,
-                crops: false,
-            },
-        ),
-        (
-            "captions-norooms-nocrops",
-            CaptionParts {
-                rooms: false,
-                crops: false,
-            },
-        ),
+    /// Names by the bits of the parts left out (1 rooms, 2 crops, 4 objects).
+    const NAMES: [&'static str; 8] = [
+        "captions",
+        "captions-norooms",
+        "captions-nocrops",
+        "captions-norooms-nocrops",
+        "captions-noobjects",
+        "captions-norooms-noobjects",
+        "captions-nocrops-noobjects",
+        "captions-norooms-nocrops-noobjects",
     ];
+
+    fn bits(self) -> usize {
+        (!self.rooms) as usize | ((!self.crops) as usize) << 1 | ((!self.objects) as usize) << 2
+    }
+
+    fn from_bits(b: usize) -> Self {
+        CaptionParts {
+            rooms: b & 1 == 0,
+            crops: b & 2 == 0,
+            objects: b & 4 == 0,
+        }
+    }
 
     /// The setting's name.
     pub fn name(self) -> &'static str {
-        Self::NAMES
-            .iter()
-            .find(|(_, p)| *p == self)
-            .map(|(n, _)| *n)
-            .expect("every choice is named")
+        Self::NAMES[self.bits()]
     }
 
     /// The parts a setting name stands for; `None` for a name that is not a caption setting.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::NAMES
             .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, p)| *p)
+            .position(|n| *n == name)
+            .map(Self::from_bits)
     }
 
     /// Every caption setting name.
     pub fn names() -> impl Iterator<Item = &'static str> {
-        Self::NAMES.iter().map(|(n, _)| *n)
+        Self::NAMES.iter().copied()
     }
 }
 
@@ -101,6 +109,8 @@ pub struct CaptionFeatures {
     /// False for the setting without crop captions: the detections' crop-caption mean stays
     /// 0 and detections give no grid slots (their class bag and count stay).
     crops: bool,
+    /// False for the setting without REVERIE objects in the views and the memory.
+    objects: bool,
 }
 
 impl CaptionFeatures {
@@ -124,6 +134,7 @@ impl CaptionFeatures {
             caps,
             rooms: true,
             crops: true,
+            objects: true,
         })
     }
 
@@ -154,6 +165,7 @@ impl CaptionFeatures {
         CaptionFeatures {
             rooms: parts.rooms,
             crops: parts.crops,
+            objects: parts.objects,
             ..self
         }
     }
@@ -173,6 +185,10 @@ impl CaptionFeatures {
         for ix in 0..NUM_VIEWS {
             let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
             row[..VIEW_DIM].copy_from_slice(&sem.views[ix * VIEW_DIM..(ix + 1) * VIEW_DIM]);
+            if !self.objects {
+                row[..OBJECT_COLS.end].iter_mut().for_each(|x| *x = 0.0);
+                row[OBJECT_WEIGHT_COL] = 0.0;
+            }
             let s = a.view_sent[r * NUM_VIEWS + ix] as usize;
             self.caps.add_embedding(s, 1.0, &mut row[CAP..DET]);
             if self.rooms && a.vp_room[r] != NO_ROOM {
@@ -210,7 +226,7 @@ impl CaptionFeatures {
 
         // Grid slots: the semantic setting's objects, the most confident detections, and one
         // slot per horizontal view for its caption.
-        let n_sem = sem.patches.len();
+        let n_sem = if self.objects { sem.patches.len() } else { 0 };
         let mut dets: Vec<usize> = (d0..d1).collect();
         dets.sort_by(|&x, &y| {
             a.det_geo[DET_GEO * y]
@@ -230,8 +246,8 @@ impl CaptionFeatures {
                 .extend_from_slice(&sem.patches.feats[k * GRID_DIM..(k + 1) * GRID_DIM]);
             p.feats.extend([1.0, 0.0, 0.0, 1.0]);
         }
-        p.xy.extend_from_slice(&sem.patches.xy);
-        p.valid.extend_from_slice(&sem.patches.valid);
+        p.xy.extend_from_slice(&sem.patches.xy[..n_sem]);
+        p.valid.extend_from_slice(&sem.patches.valid[..n_sem]);
         let mut slot = |sent: usize, heading: f32, dist: f32, dz: f32, kind: usize, conf: f32| {
             let at = p.feats.len();
             p.feats.resize(at + CAPTION_GRID_DIM, 0.0);
@@ -276,11 +292,26 @@ impl CaptionFeatures {
 
 impl ObservationSource for CaptionFeatures {
     fn setting(&self) -> String {
-        match (self.rooms, self.crops) {
-            (true, true) => CAPTION_SETTING.to_string(),
-            (false, true) => crate::CAPTION_SETTING_NO_ROOMS.to_string(),
-            (true, false) => crate::CAPTION_SETTING_NO_CROPS.to_string(),
-            (false, false) => format!("{} (without room labels)", crate::CAPTION_SETTING_NO_CROPS),
+        let parts = CaptionParts {
+            rooms: self.rooms,
+            crops: self.crops,
+            objects: self.objects,
+        };
+        match parts.bits() {
+            0 => CAPTION_SETTING.to_string(),
+            1 => crate::CAPTION_SETTING_NO_ROOMS.to_string(),
+            2 => crate::CAPTION_SETTING_NO_CROPS.to_string(),
+            _ => format!(
+                "caption perception, setting {} (per-view BLIP captions, DETR detections{}{}{}, connectivity geometry; MiniLM-L6 sentence embeddings; no image features)",
+                parts.name(),
+                if self.crops { " with crop captions" } else { " without crop captions" },
+                if self.rooms { ", Matterport3D room labels (scene annotations)" } else { "" },
+                if self.objects {
+                    ", the semantic setting's REVERIE objects (scene annotations)"
+                } else {
+                    "; no REVERIE objects in the views or the memory (object candidates for grounding only)"
+                },
+            ),
         }
     }
 

@@ -91,8 +91,11 @@
 //!
 //! [`CaptionFeatures::without_rooms`] (`captions-norooms`) zeroes both room one-hots;
 //! [`CaptionFeatures::without_crop_captions`] (`captions-nocrops`) zeroes the crop-caption
-//! mean and gives detections no grid slots. Both keep the widths, so one model config serves
-//! all three.
+//! mean and gives detections no grid slots; [`CaptionParts::objects`] off (`captions-noobjects`)
+//! zeroes the REVERIE object columns of the views (names, scalars, weight sum) and leaves their
+//! grid slots out, so the views and the memory hold what the images say plus the graph's
+//! geometry. [`CaptionParts`] names every combination; all keep the widths, so one model
+//! config serves them all.
 //!
 //! ## Full build (90 scans, 10,567 viewpoints; 2 CPU cores)
 //!

@@ -386,12 +386,81 @@ fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
 fn every_caption_setting_name_parses_back_to_its_parts() {
     use vln_semantic::CaptionParts;
     let names: Vec<&str> = CaptionParts::names().collect();
-    assert_eq!(names.len(), 4);
+    assert_eq!(names.len(), 8);
     for n in &names {
         let p = CaptionParts::from_name(n).unwrap();
         assert_eq!(p.name(), *n);
     }
     assert_eq!(CaptionParts::from_name("captions"), Some(CaptionParts::ALL));
+    assert_eq!(
+        CaptionParts::from_name("captions-nocrops-noobjects"),
+        Some(CaptionParts {
+            rooms: true,
+            crops: false,
+            objects: false
+        })
+    );
+    assert_eq!(CaptionParts::from_name("captions-noobjects-nocrops"), None);
     assert_eq!(CaptionParts::from_name("semantic"), None);
     assert_eq!(CaptionParts::from_name("captions-"), None);
+}
+
+#[test]
+fn without_objects_drops_the_object_columns_and_slots_only() {
+    use vln_semantic::CaptionParts;
+    let (_, sem, cap) = caches();
+    let with = CaptionFeatures::open(sem, cap).unwrap();
+    let without = CaptionFeatures::open(sem, cap)
+        .unwrap()
+        .with_parts(CaptionParts::from_name("captions-noobjects").unwrap());
+    assert_ne!(with.setting(), without.setting());
+    assert!(
+        without.setting().contains("captions-noobjects"),
+        "{}",
+        without.setting()
+    );
+    let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
+    // Object names and the nearest one's scalars; the navigable columns; the weight sum.
+    let names = 0..2 * MINILM_DIM + 3;
+    let nav = names.end..VIEW_DIM - 1;
+    let kind =
+        |p: &vln_observe::Patches, k: usize, c: usize| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + c];
+    let (mut dropped_cols, mut dropped_slots) = (0, 0);
+    for i in 0..scan.len() {
+        let vp = &scan.viewpoint(i).id;
+        let (a, b) = (
+            with.observe(SCAN, vp).unwrap(),
+            without.observe(SCAN, vp).unwrap(),
+        );
+        for ix in 0..36 {
+            let (ra, rb) = (
+                &a.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+                &b.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
+            );
+            assert!(rb[names.clone()].iter().all(|&x| x == 0.0) && rb[VIEW_DIM - 1] == 0.0);
+            assert_eq!(ra[nav.clone()], rb[nav.clone()], "{vp} view {ix}");
+            assert_eq!(ra[VIEW_DIM..], rb[VIEW_DIM..], "{vp} view {ix}");
+            dropped_cols += ra[names.clone()].iter().any(|&x| x != 0.0) as usize;
+        }
+        let na = a.patches.valid.len();
+        let obj_a = (0..na).filter(|&k| kind(&a.patches, k, 0) == 1.0).count();
+        let nb = b.patches.valid.len();
+        assert!(
+            (0..nb).all(|k| kind(&b.patches, k, 0) == 0.0),
+            "{vp}: no object slot"
+        );
+        assert_eq!(nb, na - obj_a, "{vp}: only the object slots go");
+        let keep: Vec<usize> = (0..na).filter(|&k| kind(&a.patches, k, 0) == 0.0).collect();
+        for (kb, &ka) in keep.iter().enumerate() {
+            assert_eq!(
+                a.patches.feats[ka * CAPTION_GRID_DIM..(ka + 1) * CAPTION_GRID_DIM],
+                b.patches.feats[kb * CAPTION_GRID_DIM..(kb + 1) * CAPTION_GRID_DIM]
+            );
+            assert_eq!(a.patches.xy[ka], b.patches.xy[kb]);
+        }
+        // REVERIE's object candidates (for grounding) stay.
+        assert_eq!(a.objects, b.objects, "{vp}");
+        dropped_slots += obj_a;
+    }
+    assert!(dropped_cols > 0 && dropped_slots > 0);
 }

@@ -16,7 +16,7 @@ pub enum FeaturesCmd {
 #[derive(clap::Args)]
 pub struct BuildArgs {
     /// Which cache: semantic, or captions (the caption setting also reads the semantic cache).
-    #[arg(long, value_enum, default_value = "semantic")]
+    #[arg(long, default_value = "semantic")]
     pub setting: Setting,
     /// Output file (default: the cache folder, see README).
     #[arg(long)]

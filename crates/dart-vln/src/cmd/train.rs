@@ -80,8 +80,10 @@ pub struct TrainArgs {
     /// Also keep every epoch's weights in --out/epoch-NN/ (a model folder for `eval --model`).
     #[arg(long)]
     pub keep_checkpoints: bool,
-    /// Observation setting: semantic, or captions (per-view captions, detections, rooms).
-    #[arg(long, value_enum, default_value = "semantic")]
+    /// Observation setting: semantic, or captions (per-view captions, detections, rooms) or
+    /// a caption setting without some of its parts: captions-norooms, captions-nocrops,
+    /// captions-noobjects, ... (`-norooms`, `-nocrops`, `-noobjects` in that order).
+    #[arg(long, default_value = "semantic")]
     pub setting: Setting,
     /// Semantic feature cache (default: the cache folder; built if missing).
     #[arg(long, value_name = "FILE")]
@@ -115,7 +117,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     };
     let features = match a.setting {
         Setting::Semantic => vln_train::Features::Semantic { cache: semantic },
-        Setting::Captions | Setting::CaptionsNorooms | Setting::CaptionsNocrops => {
+        Setting::Captions(parts) => {
             let captions = match a.caption_features {
                 Some(f) => f,
                 None => {
@@ -129,10 +131,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             vln_train::Features::Captions {
                 semantic,
                 captions,
-                parts: vln_semantic::CaptionParts {
-                    rooms: a.setting != Setting::CaptionsNorooms,
-                    crops: a.setting != Setting::CaptionsNocrops,
-                },
+                parts,
             }
         }
     };

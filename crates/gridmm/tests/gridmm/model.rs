@@ -404,6 +404,17 @@ fn og_text_match_adds_the_scaled_name_cosine() {
     );
 }
 
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 fn tiny_panorama(cfg: &GridMMConfig, dev: &Device) -> PanoramaInputs {
     let (b, nv) = (2usize, 5usize);
     PanoramaInputs {
@@ -456,14 +467,7 @@ fn grouped_view_embedding() {
     let inp = tiny_panorama(&single, &dev);
     let (a, _) = m_one.forward_panorama(&inp).unwrap();
     let (b, _) = m_single.forward_panorama(&inp).unwrap();
-    let d = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let d = max_abs_diff(&a, &b);
     assert!(d < 1e-6, "one group vs single linear: max diff {d}");
 
     // Two groups: changing the columns of either one changes the embedding.
@@ -493,14 +497,7 @@ fn grouped_view_embedding() {
             ..inp.clone()
         };
         let (out, _) = m.forward_panorama(&moved).unwrap();
-        let d = (out - &base)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&out, &base);
         assert!(d > 1e-3, "columns {cols:?} do not reach the embedding");
     }
     let names: Vec<String> = gridmm::weights::expected_weights(&two)
