@@ -17,3 +17,4 @@ mod shard_merge;
 mod shipped_model;
 mod show;
 mod sweep;
+mod train;

@@ -1,0 +1,114 @@
+//! `train` on a caption setting named by its parts, with the per-group view embedding: the
+//! package it writes records both and `eval` runs it; an unknown setting is refused by name.
+
+use crate::common::{dart_vln, dart_vln_env, tmp};
+
+#[test]
+fn an_unknown_setting_is_refused_with_the_names_it_could_be() {
+    let d = tmp("train-bad-setting");
+    let out = d.join("run");
+    let (ok, _, err) = dart_vln(&[
+        "train",
+        "--setting",
+        "captions-noobjects-nocrops",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("captions-noobjects-nocrops")
+            && err.contains("captions-nocrops-noobjects")
+            && err.contains("semantic"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing is written for a refused setting");
+}
+
+#[test]
+fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
+    let d = tmp("train-noobjects");
+    let cache = d.join("cache");
+    std::fs::create_dir_all(&cache).unwrap();
+    let env = [("DART_VLN_CACHE", cache.to_str().unwrap())];
+    let data = vln_data::DataDir::locate(None).unwrap();
+    let train = vln_tasks::load_split(&data, vln_data::Task::R2r, "train").unwrap();
+    let mut scans: Vec<String> = train.iter().take(3).map(|e| e.scan.clone()).collect();
+    scans.sort();
+    scans.dedup();
+    let caps = d.join("captions.safetensors");
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "features",
+            "build",
+            "--setting",
+            "captions-noobjects",
+            "--scans",
+            &scans.join(","),
+            "--out",
+            caps.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(ok, "{err}");
+    let run = d.join("run");
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "-q",
+            "train",
+            "--task",
+            "r2r",
+            "--setting",
+            "captions-noobjects",
+            "--group-view-features",
+            "--caption-features",
+            caps.to_str().unwrap(),
+            "--limit",
+            "3",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "3",
+            "--val-episodes",
+            "0",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(ok, "{err}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["features"], "captions-noobjects", "{cfg}");
+    let groups: Vec<usize> = serde_json::from_value(cfg["model"]["image_feat_groups"].clone())
+        .unwrap_or_else(|e| panic!("{e}: {cfg}"));
+    assert_eq!(groups, vln_semantic::CAPTION_VIEW_GROUPS.to_vec());
+    let traj = d.join("traj.json");
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            "train",
+            "--limit",
+            "3",
+            "--variant",
+            "decay+anti-loop",
+            "--model",
+            run.to_str().unwrap(),
+            "--features",
+            &format!("captions-noobjects:{}", caps.display()),
+            "--out",
+            traj.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("captions-noobjects"),
+        "the setting is named: {err}"
+    );
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&traj).unwrap()).unwrap();
+    assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
+}
