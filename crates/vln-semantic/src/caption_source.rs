@@ -104,13 +104,8 @@ impl CaptionParts {
 pub struct CaptionFeatures {
     semantic: SemanticFeatures,
     caps: CaptionCache,
-    /// False for the ablation without room labels (their columns stay 0).
-    rooms: bool,
-    /// False for the setting without crop captions: the detections' crop-caption mean stays
-    /// 0 and detections give no grid slots (their class bag and count stay).
-    crops: bool,
-    /// False for the setting without REVERIE objects in the views and the memory.
-    objects: bool,
+    /// The parts of the setting this source gives (the rest stay 0 or are left out).
+    parts: CaptionParts,
 }
 
 impl CaptionFeatures {
@@ -132,19 +127,18 @@ impl CaptionFeatures {
         Ok(CaptionFeatures {
             semantic,
             caps,
-            rooms: true,
-            crops: true,
-            objects: true,
+            parts: CaptionParts::ALL,
         })
     }
 
     /// The same observations without the room labels (both room one-hots 0): the ablation
     /// "captions and detections, no rooms". Same widths, so the same model config.
     pub fn without_rooms(self) -> Self {
-        CaptionFeatures {
+        let parts = CaptionParts {
             rooms: false,
-            ..self
-        }
+            ..self.parts
+        };
+        self.with_parts(parts)
     }
 
     /// The same observations without the detections' crop captions: their mean columns stay 0
@@ -154,20 +148,16 @@ impl CaptionFeatures {
     /// is the setting that tests whether they teach the houses rather than the instructions.
     /// Same widths, so the same model config.
     pub fn without_crop_captions(self) -> Self {
-        CaptionFeatures {
+        let parts = CaptionParts {
             crops: false,
-            ..self
-        }
+            ..self.parts
+        };
+        self.with_parts(parts)
     }
 
     /// The observations with only `parts` of the setting.
     pub fn with_parts(self, parts: CaptionParts) -> Self {
-        CaptionFeatures {
-            rooms: parts.rooms,
-            crops: parts.crops,
-            objects: parts.objects,
-            ..self
-        }
+        CaptionFeatures { parts, ..self }
     }
 
     /// Build statistics of the caption cache.
@@ -185,17 +175,17 @@ impl CaptionFeatures {
         for ix in 0..NUM_VIEWS {
             let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
             row[..VIEW_DIM].copy_from_slice(&sem.views[ix * VIEW_DIM..(ix + 1) * VIEW_DIM]);
-            if !self.objects {
+            if !self.parts.objects {
                 row[..OBJECT_COLS.end].iter_mut().for_each(|x| *x = 0.0);
                 row[OBJECT_WEIGHT_COL] = 0.0;
             }
             let s = a.view_sent[r * NUM_VIEWS + ix] as usize;
             self.caps.add_embedding(s, 1.0, &mut row[CAP..DET]);
-            if self.rooms && a.vp_room[r] != NO_ROOM {
+            if self.parts.rooms && a.vp_room[r] != NO_ROOM {
                 row[ROOM_HERE + a.vp_room[r] as usize] = 1.0;
             }
             let next = a.view_next_room[r * NUM_VIEWS + ix];
-            if self.rooms && next != NO_ROOM {
+            if self.parts.rooms && next != NO_ROOM {
                 row[ROOM_NEXT + next as usize] = 1.0;
             }
         }
@@ -206,7 +196,7 @@ impl CaptionFeatures {
             let ix = a.det_view[j] as usize;
             let g = &a.det_geo[DET_GEO * j..DET_GEO * (j + 1)];
             let row = &mut views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM];
-            if self.crops {
+            if self.parts.crops {
                 self.caps
                     .add_embedding(a.det_sent[j] as usize, g[0], &mut row[DET..CLS]);
             }
@@ -226,14 +216,18 @@ impl CaptionFeatures {
 
         // Grid slots: the semantic setting's objects, the most confident detections, and one
         // slot per horizontal view for its caption.
-        let n_sem = if self.objects { sem.patches.len() } else { 0 };
+        let n_sem = if self.parts.objects {
+            sem.patches.len()
+        } else {
+            0
+        };
         let mut dets: Vec<usize> = (d0..d1).collect();
         dets.sort_by(|&x, &y| {
             a.det_geo[DET_GEO * y]
                 .total_cmp(&a.det_geo[DET_GEO * x])
                 .then(x.cmp(&y))
         });
-        dets.truncate(if self.crops { DETECTION_SLOTS } else { 0 });
+        dets.truncate(if self.parts.crops { DETECTION_SLOTS } else { 0 });
         let n = n_sem + dets.len() + 12;
         let mut p = Patches {
             feats: Vec::with_capacity(n * CAPTION_GRID_DIM),
@@ -292,21 +286,17 @@ impl CaptionFeatures {
 
 impl ObservationSource for CaptionFeatures {
     fn setting(&self) -> String {
-        let parts = CaptionParts {
-            rooms: self.rooms,
-            crops: self.crops,
-            objects: self.objects,
-        };
+        let parts = self.parts;
         match parts.bits() {
             0 => CAPTION_SETTING.to_string(),
             1 => crate::CAPTION_SETTING_NO_ROOMS.to_string(),
             2 => crate::CAPTION_SETTING_NO_CROPS.to_string(),
             _ => format!(
-                "caption perception, setting {} (per-view BLIP captions, DETR detections{}{}{}, connectivity geometry; MiniLM-L6 sentence embeddings; no image features)",
+                "caption perception, setting {} (per-view BLIP captions, DETR detections{}{}, connectivity geometry{}; MiniLM-L6 sentence embeddings; no image features)",
                 parts.name(),
-                if self.crops { " with crop captions" } else { " without crop captions" },
-                if self.rooms { ", Matterport3D room labels (scene annotations)" } else { "" },
-                if self.objects {
+                if parts.crops { " with crop captions" } else { " without crop captions" },
+                if parts.rooms { ", Matterport3D room labels (scene annotations)" } else { "" },
+                if parts.objects {
                     ", the semantic setting's REVERIE objects (scene annotations)"
                 } else {
                     "; no REVERIE objects in the views or the memory (object candidates for grounding only)"
