@@ -330,19 +330,24 @@ fn without_rooms_only_the_room_columns_are_zero() {
     assert!(nonzero > 0);
 }
 
-#[test]
-fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
+/// Observes every viewpoint of the test scan with the whole setting and with `without`, which
+/// must differ from it exactly so: in each view row the columns of `zeroed` are 0 and the rest
+/// equal; the grid slots of kind `kind` (0 REVERIE object, 1 detection, 2 view caption) are left
+/// out and the others kept, in order; the object candidates are the same. Returns how many view
+/// rows had a non-zero `zeroed` column and how many slots went, so a caller can check the
+/// setting took something away.
+fn check_left_out(
+    without: &CaptionFeatures,
+    zeroed: &[std::ops::Range<usize>],
+    kind: usize,
+) -> (usize, usize) {
     let (_, sem, cap) = caches();
     let with = CaptionFeatures::open(sem, cap).unwrap();
-    let without = CaptionFeatures::open(sem, cap)
-        .unwrap()
-        .without_crop_captions();
     assert_ne!(with.setting(), without.setting());
     let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
-    let crops = VIEW_DIM + MINILM_DIM..VIEW_DIM + 2 * MINILM_DIM;
-    // Slot kind one-hot: REVERIE object, detection, view caption.
-    let kind =
-        |p: &vln_observe::Patches, k: usize, c: usize| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + c];
+    let slot_kind =
+        |p: &vln_observe::Patches, k: usize| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + kind];
+    let is_zeroed = |c: usize| zeroed.iter().any(|r| r.contains(&c));
     let (mut dropped_cols, mut dropped_slots) = (0, 0);
     for i in 0..scan.len() {
         let vp = &scan.viewpoint(i).id;
@@ -355,21 +360,28 @@ fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
                 &a.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
                 &b.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
             );
-            assert_eq!(ra[..crops.start], rb[..crops.start], "{vp} view {ix}");
-            assert_eq!(ra[crops.end..], rb[crops.end..], "{vp} view {ix}");
-            assert!(rb[crops.clone()].iter().all(|&x| x == 0.0));
-            dropped_cols += ra[crops.clone()].iter().any(|&x| x != 0.0) as usize;
+            let mut any = false;
+            for c in 0..CAPTION_VIEW_DIM {
+                if is_zeroed(c) {
+                    assert_eq!(rb[c], 0.0, "{vp} view {ix} column {c}");
+                    any |= ra[c] != 0.0;
+                } else {
+                    assert_eq!(ra[c], rb[c], "{vp} view {ix} column {c}");
+                }
+            }
+            dropped_cols += any as usize;
         }
         let na = a.patches.valid.len();
         let nb = b.patches.valid.len();
-        let det_a = (0..na).filter(|&k| kind(&a.patches, k, 1) == 1.0).count();
+        let gone = (0..na).filter(|&k| slot_kind(&a.patches, k) == 1.0).count();
         assert!(
-            (0..nb).all(|k| kind(&b.patches, k, 1) == 0.0),
-            "{vp}: no detection slot"
+            (0..nb).all(|k| slot_kind(&b.patches, k) == 0.0),
+            "{vp}: a slot of kind {kind} is left"
         );
-        assert_eq!(nb, na - det_a, "{vp}: only the detection slots go");
-        // The object and view-caption slots are the same, in the same order.
-        let keep: Vec<usize> = (0..na).filter(|&k| kind(&a.patches, k, 1) == 0.0).collect();
+        assert_eq!(nb, na - gone, "{vp}: only the slots of kind {kind} go");
+        let keep: Vec<usize> = (0..na)
+            .filter(|&k| slot_kind(&a.patches, k) == 0.0)
+            .collect();
         for (kb, &ka) in keep.iter().enumerate() {
             assert_eq!(
                 a.patches.feats[ka * CAPTION_GRID_DIM..(ka + 1) * CAPTION_GRID_DIM],
@@ -377,9 +389,21 @@ fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
             );
             assert_eq!(a.patches.xy[ka], b.patches.xy[kb]);
         }
-        dropped_slots += det_a;
+        assert_eq!(a.objects, b.objects, "{vp}: object candidates");
+        dropped_slots += gone;
     }
-    assert!(dropped_cols > 0 && dropped_slots > 0);
+    (dropped_cols, dropped_slots)
+}
+
+#[test]
+fn without_crop_captions_drops_the_crop_mean_and_the_detection_slots() {
+    let (_, sem, cap) = caches();
+    let without = CaptionFeatures::open(sem, cap)
+        .unwrap()
+        .without_crop_captions();
+    let crops = VIEW_DIM + MINILM_DIM..VIEW_DIM + 2 * MINILM_DIM;
+    let (cols, slots) = check_left_out(&without, &[crops], 1);
+    assert!(cols > 0 && slots > 0);
 }
 
 #[test]
@@ -409,58 +433,17 @@ fn every_caption_setting_name_parses_back_to_its_parts() {
 fn without_objects_drops_the_object_columns_and_slots_only() {
     use vln_semantic::CaptionParts;
     let (_, sem, cap) = caches();
-    let with = CaptionFeatures::open(sem, cap).unwrap();
     let without = CaptionFeatures::open(sem, cap)
         .unwrap()
         .with_parts(CaptionParts::from_name("captions-noobjects").unwrap());
-    assert_ne!(with.setting(), without.setting());
     assert!(
         without.setting().contains("captions-noobjects"),
         "{}",
         without.setting()
     );
-    let scan = vln_scans::Scan::load(&data().connectivity_file(SCAN), SCAN).unwrap();
-    // Object names and the nearest one's scalars; the navigable columns; the weight sum.
+    // Object names and the nearest one's scalars, and the weight sum; the navigable columns
+    // between them stay.
     let names = 0..2 * MINILM_DIM + 3;
-    let nav = names.end..VIEW_DIM - 1;
-    let kind =
-        |p: &vln_observe::Patches, k: usize, c: usize| p.feats[k * CAPTION_GRID_DIM + GRID_DIM + c];
-    let (mut dropped_cols, mut dropped_slots) = (0, 0);
-    for i in 0..scan.len() {
-        let vp = &scan.viewpoint(i).id;
-        let (a, b) = (
-            with.observe(SCAN, vp).unwrap(),
-            without.observe(SCAN, vp).unwrap(),
-        );
-        for ix in 0..36 {
-            let (ra, rb) = (
-                &a.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
-                &b.views[ix * CAPTION_VIEW_DIM..(ix + 1) * CAPTION_VIEW_DIM],
-            );
-            assert!(rb[names.clone()].iter().all(|&x| x == 0.0) && rb[VIEW_DIM - 1] == 0.0);
-            assert_eq!(ra[nav.clone()], rb[nav.clone()], "{vp} view {ix}");
-            assert_eq!(ra[VIEW_DIM..], rb[VIEW_DIM..], "{vp} view {ix}");
-            dropped_cols += ra[names.clone()].iter().any(|&x| x != 0.0) as usize;
-        }
-        let na = a.patches.valid.len();
-        let obj_a = (0..na).filter(|&k| kind(&a.patches, k, 0) == 1.0).count();
-        let nb = b.patches.valid.len();
-        assert!(
-            (0..nb).all(|k| kind(&b.patches, k, 0) == 0.0),
-            "{vp}: no object slot"
-        );
-        assert_eq!(nb, na - obj_a, "{vp}: only the object slots go");
-        let keep: Vec<usize> = (0..na).filter(|&k| kind(&a.patches, k, 0) == 0.0).collect();
-        for (kb, &ka) in keep.iter().enumerate() {
-            assert_eq!(
-                a.patches.feats[ka * CAPTION_GRID_DIM..(ka + 1) * CAPTION_GRID_DIM],
-                b.patches.feats[kb * CAPTION_GRID_DIM..(kb + 1) * CAPTION_GRID_DIM]
-            );
-            assert_eq!(a.patches.xy[ka], b.patches.xy[kb]);
-        }
-        // REVERIE's object candidates (for grounding) stay.
-        assert_eq!(a.objects, b.objects, "{vp}");
-        dropped_slots += obj_a;
-    }
-    assert!(dropped_cols > 0 && dropped_slots > 0);
+    let (cols, slots) = check_left_out(&without, &[names, VIEW_DIM - 1..VIEW_DIM], 0);
+    assert!(cols > 0 && slots > 0);
 }
