@@ -193,6 +193,12 @@ pub fn deltas_svg(s: &CompareSummary) -> String {
     o
 }
 
+/// Stroke width of the `i`-th of `n` lines: the first drawn is the widest, so lines that coincide
+/// (variants with the same cost per step, the usual case) still show as nested bands.
+fn line_width(i: usize, n: usize) -> f64 {
+    2.0 + 2.5 * n.saturating_sub(i + 1) as f64
+}
+
 /// `ms_per_step.svg`: mean model-loop milliseconds per decision step, by 0-based step index,
 /// one line per variant, with a legend sized to its labels.
 pub fn ms_per_step_svg(s: &CompareSummary) -> String {
@@ -279,9 +285,10 @@ pub fn ms_per_step_svg(s: &CompareSummary) -> String {
         };
         let _ = writeln!(
             o,
-            r#"<polyline class="series" data-variant="{}" points="{}" fill="none" stroke="{c}" stroke-width="2.2"{dash}/>"#,
+            r#"<polyline class="series" data-variant="{}" points="{}" fill="none" stroke="{c}" stroke-width="{:.1}"{dash}/>"#,
             esc(&v.variant),
-            pts.join(" ")
+            pts.join(" "),
+            line_width(i, s.variants.len())
         );
     }
     let (lx, ly) = (left + plot_w + 16.0, top);
@@ -300,9 +307,10 @@ pub fn ms_per_step_svg(s: &CompareSummary) -> String {
         };
         let _ = writeln!(
             o,
-            r#"<line x1="{:.1}" y1="{yy:.1}" x2="{:.1}" y2="{yy:.1}" stroke="{c}" stroke-width="2.2"{dash}/><text x="{:.1}" y="{:.1}" font-size="12">{}</text>"#,
+            r#"<line x1="{:.1}" y1="{yy:.1}" x2="{:.1}" y2="{yy:.1}" stroke="{c}" stroke-width="{:.1}"{dash}/><text x="{:.1}" y="{:.1}" font-size="12">{}</text>"#,
             lx + 8.0,
             lx + 36.0,
+            line_width(i, s.variants.len()),
             lx + 44.0,
             yy + 4.0,
             esc(&v.variant)
@@ -324,6 +332,59 @@ mod tests {
         assert_eq!(tick_label(0.5), "+0.5");
         assert_eq!(tick_label(-2.0), "-2");
         assert_eq!(tick_label(0.0), "0");
+    }
+
+    /// Variants that cost the same per step draw coinciding lines; each must still show.
+    #[test]
+    fn coinciding_lines_all_stay_visible() {
+        let variant = |name: &str| VariantReport {
+            variant: name.into(),
+            summary: serde_json::Value::Null,
+            runtime_s: 1.0,
+            episode_seconds_sum: 1.0,
+            resumed_episodes: 0,
+            anti_loop: Default::default(),
+            deltas: vec![],
+            ms_per_step: vec![30.0, 31.0, 29.5, 30.2, 30.0, 28.0, 27.5, 30.0],
+        };
+        let s = CompareSummary {
+            task: "r2r".into(),
+            split: "val_unseen".into(),
+            episodes: 8,
+            observations: String::new(),
+            model: String::new(),
+            text_encoding_s: 0.0,
+            reference: String::new(),
+            shard: None,
+            bootstrap: serde_json::Value::Null,
+            variants: ["baseline", "decay-only", "decay+anti-loop"]
+                .map(variant)
+                .into(),
+        };
+        let svg = ms_per_step_svg(&s);
+        // Hide the legend: its swatches would show every colour whatever the lines do.
+        let svg = svg.replace("<g id=\"legend\">", "<g id=\"legend\" display=\"none\">");
+        let tree = resvg::usvg::Tree::from_str(&svg, &Default::default()).unwrap();
+        let size = tree.size().to_int_size();
+        let mut px = resvg::tiny_skia::Pixmap::new(size.width(), size.height()).unwrap();
+        resvg::render(&tree, Default::default(), &mut px.as_mut());
+        for (i, c) in COLOURS[..3].iter().enumerate().rev() {
+            let rgb: Vec<u8> = (0..3)
+                .map(|k| u8::from_str_radix(&c[1 + 2 * k..3 + 2 * k], 16).unwrap())
+                .collect();
+            let n = px
+                .pixels()
+                .iter()
+                .filter(|p| {
+                    p.alpha() == 255
+                        && [p.red(), p.green(), p.blue()]
+                            .iter()
+                            .zip(&rgb)
+                            .all(|(a, b)| a.abs_diff(*b) < 12)
+                })
+                .count();
+            assert!(n > 150, "line {i} ({c}) shows {n} px");
+        }
     }
 }
 
