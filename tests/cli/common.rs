@@ -67,6 +67,7 @@ pub fn tiny_model_on(
         max_instr_len: 200,
         features: Some(features.into()),
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
+        view_text_match: Vec::new(),
     }
     .write_config(dir)
     .unwrap();

@@ -111,4 +111,92 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
     let t: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&traj).unwrap()).unwrap();
     assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
+
+    // With instruction-match columns: the package records the matched ranges, the model's view
+    // input (and its group list) counts the appended columns, and eval applies them.
+    let run = d.join("run-match");
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "-q",
+            "train",
+            "--task",
+            "r2r",
+            "--setting",
+            "captions-noobjects",
+            "--group-view-features",
+            "--view-text-match",
+            "--caption-features",
+            caps.to_str().unwrap(),
+            "--limit",
+            "3",
+            "--epochs",
+            "1",
+            "--batch-size",
+            "3",
+            "--val-episodes",
+            "0",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(ok, "{err}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    let ranges: Vec<[usize; 2]> = serde_json::from_value(cfg["view_text_match"].clone())
+        .unwrap_or_else(|e| panic!("{e}: {cfg}"));
+    assert_eq!(ranges, vln_semantic::CAPTION_SENTENCE_COLS.to_vec());
+    let extra = ranges.len() * vln_nav::text_match::MATCH_COLS;
+    assert_eq!(
+        cfg["model"]["image_feat_size"],
+        vln_semantic::CAPTION_VIEW_DIM + extra
+    );
+    let groups: Vec<usize> =
+        serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
+    assert_eq!(groups.last(), Some(&extra), "{groups:?}");
+    let traj_match = d.join("traj-match.json");
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            "train",
+            "--limit",
+            "3",
+            "--variant",
+            "baseline",
+            "--model",
+            run.to_str().unwrap(),
+            "--features",
+            &format!("captions-noobjects:{}", caps.display()),
+            "--out",
+            traj_match.to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(ok, "{err}");
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&traj_match).unwrap()).unwrap();
+    assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
+
+    // The semantic setting has no view sentence to match: refused before its cache is read.
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "train",
+            "--task",
+            "r2r",
+            "--view-text-match",
+            "--features",
+            d.join("no-semantic-cache.safetensors").to_str().unwrap(),
+            "--out",
+            d.join("run-refused").to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(
+        !ok && err.contains("--view-text-match needs a caption setting"),
+        "{err}"
+    );
+    assert!(!d.join("run-refused").join("config.json").exists());
 }

@@ -116,8 +116,7 @@ fn main() -> anyhow::Result<()> {
             &text,
             task,
             &eps,
-            pkg.max_action_len,
-            pkg.max_instr_len,
+            pkg.nav_config(dart::DartConfig::default()),
         )?;
         println!(
             "{name:<24} {:>6.2} {:>6.2} {:>6.2} {:>6.2} {:>6.2}",

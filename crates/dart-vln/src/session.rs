@@ -248,10 +248,20 @@ impl Session {
             .max_instr_len
             .min(self.model.config().max_position_embeddings);
         if let Some((text, path)) = disk {
+            // A model that matches views against the instruction's steps encodes those too.
+            let steps: Vec<String> = if nav.cfg.view_text_match.is_empty() {
+                Vec::new()
+            } else {
+                self.episodes
+                    .iter()
+                    .flat_map(|e| vln_text::sub_instructions(&e.instruction))
+                    .collect()
+            };
             let texts: Vec<&str> = self
                 .episodes
                 .iter()
                 .map(|e| e.instruction.as_str())
+                .chain(steps.iter().map(String::as_str))
                 .collect();
             let before = text.cached();
             let hits = text

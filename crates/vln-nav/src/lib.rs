@@ -18,6 +18,7 @@ pub mod env;
 pub mod graph_map;
 pub mod package;
 mod step;
+pub mod text_match;
 
 pub use batch::lockstep_groups;
 
@@ -98,6 +99,10 @@ pub struct NavConfig {
     pub dart: DartConfig,
     /// The [STOP] row of the node position features (a property of the trained model).
     pub stop_pos: env::StopPosFeature,
+    /// Column ranges `[start, end)` of the observed view feature that hold sentence embeddings
+    /// (a caption); each gets [`text_match::MATCH_COLS`] columns of its match with the
+    /// instruction appended (a property of the trained model; empty = none).
+    pub view_text_match: Vec<[usize; 2]>,
 }
 
 impl Default for NavConfig {
@@ -107,6 +112,7 @@ impl Default for NavConfig {
             max_instr_len: 200,
             dart: DartConfig::default(),
             stop_pos: env::StopPosFeature::Upstream,
+            view_text_match: Vec::new(),
         }
     }
 }
@@ -142,6 +148,9 @@ pub struct EpisodeResult {
 /// Encoded instruction of one episode (shared by every variant).
 pub struct EncodedText {
     pub ctx: TextContext,
+    /// Sentence embeddings of the instruction and its steps, when the model matches views
+    /// against them ([`NavConfig::view_text_match`]).
+    pub sub: Option<vln_text::SubInstructionEmbeddings>,
 }
 
 /// What one decision step saw and chose, for checking the loop against a reference
@@ -233,7 +242,19 @@ impl<'a> Navigator<'a> {
             if self.model.config().og_text_match {
                 ctx = ctx.with_text_features(&feats, &masks).map_err(e)?;
             }
-            return Ok(EncodedText { ctx });
+            let sub = if self.cfg.view_text_match.is_empty() {
+                None
+            } else {
+                let max_len = self.cfg.max_instr_len.min(max_pos);
+                Some(
+                    vln_text::SubInstructionEmbeddings::encode(enc, &ep.instruction, max_len)
+                        .map_err(|source| NavError::Text {
+                            instr_id: ep.instr_id.clone(),
+                            source,
+                        })?,
+                )
+            };
+            return Ok(EncodedText { ctx, sub });
         }
         let ids = self
             .tokenizer
@@ -284,7 +305,7 @@ impl<'a> Navigator<'a> {
             .forward_language(&txt_ids, &txt_masks)
             .map_err(e)?;
         let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
-        Ok(EncodedText { ctx })
+        Ok(EncodedText { ctx, sub: None })
     }
 
     /// As [`Self::run`], with actions chosen by `policy` when given (DART's anti-loop is then

@@ -45,6 +45,10 @@ pub struct ModelPackage {
     /// written before the field existed were trained with zeros.
     #[serde(default = "legacy_stop_pos")]
     pub stop_pos: crate::env::StopPosFeature,
+    /// See [`crate::NavConfig::view_text_match`]; `model.image_feat_size` counts the appended
+    /// columns.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub view_text_match: Vec<[usize; 2]>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -90,6 +94,7 @@ impl ModelPackage {
             max_instr_len: self.max_instr_len,
             dart,
             stop_pos: self.stop_pos,
+            view_text_match: self.view_text_match.clone(),
         }
     }
 }
@@ -108,6 +113,7 @@ mod tests {
             max_instr_len: 40,
             features: Some("semantic".into()),
             stop_pos: crate::env::StopPosFeature::Upstream,
+            view_text_match: Vec::new(),
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();

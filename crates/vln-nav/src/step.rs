@@ -65,13 +65,14 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let nav = self.nav;
         let cur = self.cur;
         let cur_id = self.scan.viewpoint(cur).id.clone();
-        let obs = nav
+        let mut obs = nav
             .observations
             .observe(&self.ep.scan, &cur_id)
             .map_err(|source| NavError::Observe {
                 instr_id: self.ep.instr_id.clone(),
                 source,
             })?;
+        self.match_text(&mut obs)?;
         self.check_obs(&obs)?;
         self.loop_state.begin_step(&cur);
         self.gmap.step_ids.insert(cur, t + 1);
@@ -359,6 +360,33 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         } else {
             Step::Move(nodes[a - 1])
         })
+    }
+
+    /// Appends the instruction-match columns the model was trained with (if any).
+    fn match_text(&self, obs: &mut Observation) -> Result<(), NavError> {
+        let ranges = &self.nav.cfg.view_text_match;
+        if ranges.is_empty() {
+            return Ok(());
+        }
+        let bad = |msg: String| NavError::Input {
+            instr_id: self.ep.instr_id.clone(),
+            msg,
+        };
+        let Some(sub) = &self.text.sub else {
+            return Err(bad(
+                "the model matches views against the instruction's sentence embeddings, \
+                 which need a text encoder"
+                    .into(),
+            ));
+        };
+        if let Some([a, b]) = ranges.iter().find(|[a, b]| a >= b || *b > obs.view_dim) {
+            return Err(bad(format!(
+                "view_text_match range {a}..{b} is not inside the {}-wide view feature",
+                obs.view_dim
+            )));
+        }
+        text_match::append_match_columns(obs, ranges, sub);
+        Ok(())
     }
 
     fn check_obs(&self, obs: &Observation) -> Result<(), NavError> {

@@ -137,6 +137,12 @@ pub const CAPTION_VIEW_DIM: usize =
 /// Width of a grid slot in the caption setting: the semantic slot, a kind one-hot (REVERIE
 /// object, detection, view caption) and a confidence.
 pub const CAPTION_GRID_DIM: usize = GRID_DIM + 4;
+/// Column ranges of a caption-setting view that hold sentence embeddings: the view's caption
+/// and the crop-caption mean (what `train --view-text-match` matches against the instruction).
+pub const CAPTION_SENTENCE_COLS: [[usize; 2]; 2] = [
+    [VIEW_DIM, VIEW_DIM + MINILM_DIM],
+    [VIEW_DIM + MINILM_DIM, VIEW_DIM + 2 * MINILM_DIM],
+];
 /// Consecutive column groups of a view feature, for a model that embeds each group on its own
 /// (`gridmm::GridMMConfig::image_feat_groups`): the object-name sum, the nearest object's
 /// name, its three scalars, and the navigable-neighbour columns with the object weight sum.

@@ -10,6 +10,8 @@
 //! * [`TextFeatures`] — what a navigator asks of an external text encoder (token features of
 //!   an instruction); [`MiniLmText`] implements it over MiniLM with an in-memory cache that can
 //!   be saved to and loaded from disk.
+//! * [`sub_instructions`] / [`SubInstructionEmbeddings`] — an instruction's steps and their
+//!   sentence embeddings, pooled from the same cached token features.
 //!
 //! The encoder runs gridmm's layers with candle's composed ops
 //! ([`gridmm::nn::with_composed_ops`]), not the fused inference kernels: the shipped models
@@ -18,9 +20,13 @@
 
 mod cache;
 mod minilm;
+mod sub_instructions;
 
 pub use cache::MiniLmText;
 pub use minilm::{MiniLm, MINILM_DIM};
+pub use sub_instructions::{
+    sentence_embedding, sub_instructions, SubInstructionEmbeddings, MAX_SUB_INSTRUCTIONS,
+};
 
 use candle_core::Tensor;
 use std::path::PathBuf;

@@ -56,8 +56,12 @@ fn main() {
                 &text,
                 task,
                 &eps,
-                max_action_len,
-                max_instr_len,
+                vln_nav::NavConfig {
+                    max_action_len,
+                    max_instr_len,
+                    stop_pos: vln_nav::env::StopPosFeature::Upstream,
+                    ..Default::default()
+                },
             )
         })
         .unwrap();

@@ -37,6 +37,32 @@ impl Features {
         }
     }
 
+    /// The view columns matched against the instruction with `view_text_match` (none when off).
+    pub fn text_match_ranges(&self, on: bool) -> Vec<[usize; 2]> {
+        match self {
+            Features::Captions { .. } if on => vln_semantic::CAPTION_SENTENCE_COLS.to_vec(),
+            _ => Vec::new(),
+        }
+    }
+
+    /// Widens `cfg`'s view input by the instruction-match columns of this setting (one more
+    /// column group when the model embeds groups apart). The semantic setting has no sentence
+    /// of a view to match, so it refuses.
+    pub fn add_text_match(&self, cfg: &mut GridMMConfig) -> crate::Result<()> {
+        let extra = self.text_match_ranges(true).len() * vln_nav::text_match::MATCH_COLS;
+        if extra == 0 {
+            return Err(crate::TrainError::Other(format!(
+                "--view-text-match needs a caption setting (views with captions); {} has none",
+                self.name()
+            )));
+        }
+        cfg.image_feat_size += extra;
+        if !cfg.image_feat_groups.is_empty() {
+            cfg.image_feat_groups.push(extra);
+        }
+        Ok(())
+    }
+
     /// View and grid-slot feature widths.
     pub fn dims(&self) -> (usize, usize) {
         match self {
@@ -143,6 +169,11 @@ pub struct TrainOptions {
     /// Hold these many training scans out of training and validate on their episodes instead
     /// of `val_split` (0 = off): a generalisation check that never reads val unseen.
     pub holdout_scans: usize,
+    /// Append instruction-match columns to the caption setting's views (see
+    /// [`vln_nav::text_match`]); the model config must count them ([`Features::add_text_match`]).
+    /// Left out of the recorded options when off, so runs from before the flag still resume.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub view_text_match: bool,
     /// Model config (default: [`small_config`]).
     pub model: Option<GridMMConfig>,
     /// Encode all training instructions before the first epoch (else on first use, cached the
@@ -184,6 +215,7 @@ impl TrainOptions {
             clip_norm: 10.0,
             feature_dropout: 0.0,
             holdout_scans: 0,
+            view_text_match: false,
             model: None,
             precompute_text: true,
             progress_bar: true,

@@ -64,6 +64,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         max_instr_len: opts.max_instr_len,
         features: Some(opts.features.name().into()),
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
+        view_text_match: opts.features.text_match_ranges(opts.view_text_match),
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -161,11 +162,23 @@ impl Inputs {
 fn prepare_text(opts: &TrainOptions, inputs: &Inputs, log: Log<'_>) -> Result<f64> {
     let (text, max_len) = (&inputs.text, inputs.max_len);
     let t_text = Instant::now();
+    // With `view_text_match` the instruction's steps are encoded (and cached) as well.
+    let steps: Vec<String> = if opts.view_text_match {
+        inputs
+            .train_eps
+            .iter()
+            .chain(inputs.val_eps.iter())
+            .flat_map(|e| vln_text::sub_instructions(&e.instruction))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let all_texts: Vec<&str> = inputs
         .train_eps
         .iter()
         .chain(inputs.val_eps.iter())
         .map(|e| e.instruction.as_str())
+        .chain(steps.iter().map(String::as_str))
         .collect();
     let texts: Vec<&str> = if opts.precompute_text {
         all_texts.clone()
@@ -253,6 +266,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             max_instr_len: opts.max_instr_len,
             dart: DartConfig::for_variant(Variant::Baseline),
             stop_pos: vln_nav::env::StopPosFeature::Upstream,
+            view_text_match: opts.features.text_match_ranges(opts.view_text_match),
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,
@@ -331,8 +345,7 @@ impl Run<'_> {
             &inputs.text,
             self.opts.task,
             &inputs.val_eps,
-            self.opts.max_action_len,
-            self.opts.max_instr_len,
+            self.ctx.nav.clone(),
         )?))
     }
 

@@ -66,8 +66,7 @@ pub fn validate(
     text: &dyn TextFeatures,
     task: Task,
     eps: &[Episode],
-    max_action_len: usize,
-    max_instr_len: usize,
+    nav: NavConfig,
 ) -> Result<ValScores> {
     let t0 = Instant::now();
     let nav = Navigator {
@@ -77,10 +76,8 @@ pub fn validate(
         tokenizer: tok,
         text_features: Some(text),
         cfg: NavConfig {
-            max_action_len,
-            max_instr_len,
             dart: DartConfig::for_variant(Variant::Baseline),
-            stop_pos: vln_nav::env::StopPosFeature::Upstream,
+            ..nav
         },
     };
     let res: std::result::Result<Vec<_>, NavError> = eps

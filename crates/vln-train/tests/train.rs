@@ -126,6 +126,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             max_instr_len: 40,
             dart: Default::default(),
             stop_pos: Default::default(),
+            view_text_match: Vec::new(),
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -200,6 +201,7 @@ fn checkpoint_resume_round_trip() {
         max_instr_len: 40,
         features: Some("synthetic:1".into()),
         stop_pos: Default::default(),
+        view_text_match: Vec::new(),
     };
     let st = TrainState {
         epoch: 2,

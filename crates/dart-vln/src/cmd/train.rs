@@ -49,6 +49,12 @@ pub struct TrainArgs {
     /// caption, crop captions, class bag, rooms) instead of one linear map over all columns.
     #[arg(long)]
     pub group_view_features: bool,
+    /// Caption settings: append to every view, for its caption and its crop-caption mean, the
+    /// cosine with each step of the instruction (best, first, last, whole, where the best lies),
+    /// from MiniLM sentence embeddings of the instruction's sub-instructions (package field
+    /// `view_text_match`; `eval` and `compare` apply it from the model's config).
+    #[arg(long)]
+    pub view_text_match: bool,
     /// Disk cache of the frozen instruction features (default: `text-<task>.safetensors` in the
     /// cache folder); made on the first run, reused after.
     #[arg(long, value_name = "FILE")]
@@ -153,6 +159,10 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     if a.group_view_features {
         cfg.image_feat_groups = features.view_groups();
     }
+    if a.view_text_match {
+        features.add_text_match(&mut cfg)?;
+    }
+    o.view_text_match = a.view_text_match;
     o.model = Some(cfg);
     o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
         vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))

@@ -221,6 +221,7 @@ pub fn check(
                 max_instr_len: cfg.max_position_embeddings,
                 dart: dart_cfg,
                 stop_pos: vln_nav::env::StopPosFeature::Upstream,
+                view_text_match: Vec::new(),
             },
         };
         let mut row = Row {

@@ -1,0 +1,109 @@
+//! Instruction–view match columns, appended to every view feature when a model asks for them
+//! ([`crate::NavConfig::view_text_match`]).
+//!
+//! Why: a model trained from scratch on 14 k instructions learns little grounding through
+//! cross-attention alone (with shuffled instructions the semantic and caption models keep most
+//! of their SR). When a view's feature holds sentence embeddings of what it shows (a caption),
+//! their cosine with the instruction's steps is a direct signal: which view the instruction
+//! talks about, and whether it is the goal the last step describes.
+
+use vln_observe::Observation;
+use vln_text::SubInstructionEmbeddings;
+
+/// Columns appended per matched range: the best cosine over the sub-instructions, the cosine
+/// with the first and with the last sub-instruction, with the whole instruction, and where in
+/// the instruction the best match lies (0 = first step, 1 = last).
+pub const MATCH_COLS: usize = 5;
+
+fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    let (mut ab, mut aa) = (0f32, 0f32);
+    for (x, y) in a.iter().zip(b) {
+        ab += x * y;
+        aa += x * x;
+    }
+    // `b` is a unit embedding; an all-zero range (no caption) matches nothing.
+    if aa > 1e-12 {
+        ab / aa.sqrt()
+    } else {
+        0.0
+    }
+}
+
+/// The [`MATCH_COLS`] columns of one embedding `e` against the instruction.
+pub fn match_columns(e: &[f32], sub: &SubInstructionEmbeddings) -> [f32; MATCH_COLS] {
+    let sims: Vec<f32> = sub.parts.iter().map(|p| cosine(e, p)).collect();
+    let (best_k, best) =
+        sims.iter()
+            .copied()
+            .enumerate()
+            .fold(
+                (0, f32::NEG_INFINITY),
+                |b, (k, s)| if s > b.1 { (k, s) } else { b },
+            );
+    if sims.is_empty() {
+        return [0.0; MATCH_COLS];
+    }
+    let n = sims.len();
+    [
+        best,
+        sims[0],
+        sims[n - 1],
+        cosine(e, &sub.whole),
+        if n > 1 {
+            best_k as f32 / (n - 1) as f32
+        } else {
+            0.0
+        },
+    ]
+}
+
+/// Appends the match columns of each range of `ranges` to every view row of `obs` (the view
+/// width grows by `ranges.len() · MATCH_COLS`). Ranges lie inside the view feature (checked by
+/// the caller against the model).
+pub fn append_match_columns(
+    obs: &mut Observation,
+    ranges: &[[usize; 2]],
+    sub: &SubInstructionEmbeddings,
+) {
+    let dv = obs.view_dim;
+    let extra = ranges.len() * MATCH_COLS;
+    let mut views = Vec::with_capacity(obs.views.len() / dv.max(1) * (dv + extra));
+    for row in obs.views.chunks(dv.max(1)) {
+        views.extend_from_slice(row);
+        for &[a, b] in ranges {
+            views.extend(match_columns(&row[a..b], sub));
+        }
+    }
+    obs.views = views;
+    obs.view_dim = dv + extra;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_view_that_shows_the_last_step_matches_it() {
+        let sub = SubInstructionEmbeddings {
+            whole: vec![0.6, 0.8, 0.0],
+            parts: vec![vec![1.0, 0.0, 0.0], vec![0.0, 1.0, 0.0]],
+        };
+        let c = match_columns(&[0.0, 2.0, 0.0], &sub);
+        assert_eq!(c, [1.0, 0.0, 1.0, 0.8, 1.0]);
+        assert_eq!(match_columns(&[0.0; 3], &sub), [0.0, 0.0, 0.0, 0.0, 0.0]);
+        let mut obs = Observation {
+            views: vec![1.0, 0.0, 0.0, 9.0, 0.0, 1.0, 0.0, 9.0],
+            view_dim: 4,
+            ..Default::default()
+        };
+        append_match_columns(&mut obs, &[[0, 3]], &sub);
+        assert_eq!(obs.view_dim, 9);
+        assert_eq!(
+            obs.views,
+            [
+                1.0, 0.0, 0.0, 9.0, 1.0, 1.0, 0.0, 0.6, 0.0, //
+                0.0, 1.0, 0.0, 9.0, 1.0, 0.0, 1.0, 0.8, 1.0
+            ]
+        );
+    }
+}
