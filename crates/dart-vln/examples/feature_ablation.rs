@@ -53,13 +53,6 @@ fn main() -> anyhow::Result<()> {
             dir.display()
         )
     })?;
-    if pkg.stop_pos != vln_nav::env::StopPosFeature::Upstream {
-        // vln_train::validate runs the loop as training does, with upstream's [STOP] row.
-        anyhow::bail!(
-            "{}: trained with another [STOP] row than this probe runs",
-            dir.display()
-        );
-    }
     let task = if pkg.model.obj_feat_size > 0 {
         Task::Reverie
     } else {

@@ -21,13 +21,6 @@ fn main() -> anyhow::Result<()> {
     let split = args.next().unwrap_or_else(|| "val_seen".into());
     let n: Option<usize> = args.next().map(|s| s.parse()).transpose()?;
     let pkg = vln_nav::ModelPackage::open(&dir)?;
-    if pkg.stop_pos != vln_nav::env::StopPosFeature::Upstream {
-        // vln_train::validate runs the loop as training does, with upstream's [STOP] row.
-        anyhow::bail!(
-            "{}: trained with another [STOP] row than this probe runs",
-            dir.display()
-        );
-    }
     let setting = pkg.features.clone().unwrap_or_default();
     let cache = vln_data::cache_dir();
     let semantic = cache.join(vln_semantic::CACHE_FILE);
