@@ -24,6 +24,70 @@ fn an_unknown_setting_is_refused_with_the_names_it_could_be() {
     assert!(!out.exists(), "nothing is written for a refused setting");
 }
 
+/// Trains a caption-noobjects model on 3 episodes into `run` (with `flags`), evaluates it on 3
+/// training episodes into `out` (3 trajectories checked) and returns its config.json.
+fn train_and_eval_captions(
+    caps: &std::path::Path,
+    env: &[(&str, &str)],
+    run: &std::path::Path,
+    flags: &[&str],
+    out: &std::path::Path,
+) -> serde_json::Value {
+    let mut args = vec![
+        "-q",
+        "train",
+        "--task",
+        "r2r",
+        "--setting",
+        "captions-noobjects",
+        "--caption-features",
+        caps.to_str().unwrap(),
+        "--limit",
+        "3",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "3",
+        "--val-episodes",
+        "0",
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    args.extend_from_slice(flags);
+    let (ok, _, err) = dart_vln_env(&args, env);
+    assert!(ok, "{err}");
+    let features = format!("captions-noobjects:{}", caps.display());
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            "train",
+            "--limit",
+            "3",
+            "--variant",
+            "decay+anti-loop",
+            "--model",
+            run.to_str().unwrap(),
+            "--features",
+            &features,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        env,
+    );
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("captions-noobjects"),
+        "the setting is named: {err}"
+    );
+    let t: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+    assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
+    serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
     let d = tmp("train-noobjects");
@@ -50,99 +114,28 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         &env,
     );
     assert!(ok, "{err}");
-    let run = d.join("run");
-    let (ok, _, err) = dart_vln_env(
-        &[
-            "-q",
-            "train",
-            "--task",
-            "r2r",
-            "--setting",
-            "captions-noobjects",
-            "--group-view-features",
-            "--caption-features",
-            caps.to_str().unwrap(),
-            "--limit",
-            "3",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "3",
-            "--val-episodes",
-            "0",
-            "--out",
-            run.to_str().unwrap(),
-        ],
+    let cfg = train_and_eval_captions(
+        &caps,
         &env,
+        &d.join("run"),
+        &["--group-view-features"],
+        &d.join("traj.json"),
     );
-    assert!(ok, "{err}");
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
     assert_eq!(cfg["features"], "captions-noobjects", "{cfg}");
     let groups: Vec<usize> = serde_json::from_value(cfg["model"]["image_feat_groups"].clone())
         .unwrap_or_else(|e| panic!("{e}: {cfg}"));
     assert_eq!(groups, vln_semantic::CAPTION_VIEW_GROUPS.to_vec());
-    let traj = d.join("traj.json");
-    let (ok, _, err) = dart_vln_env(
-        &[
-            "eval",
-            "--task",
-            "r2r",
-            "--split",
-            "train",
-            "--limit",
-            "3",
-            "--variant",
-            "decay+anti-loop",
-            "--model",
-            run.to_str().unwrap(),
-            "--features",
-            &format!("captions-noobjects:{}", caps.display()),
-            "--out",
-            traj.to_str().unwrap(),
-        ],
-        &env,
-    );
-    assert!(ok, "{err}");
-    assert!(
-        err.contains("captions-noobjects"),
-        "the setting is named: {err}"
-    );
-    let t: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&traj).unwrap()).unwrap();
-    assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
+    assert!(cfg.get("view_text_match").is_none(), "{cfg}");
 
     // With instruction-match columns: the package records the matched ranges, the model's view
     // input (and its group list) counts the appended columns, and eval applies them.
-    let run = d.join("run-match");
-    let (ok, _, err) = dart_vln_env(
-        &[
-            "-q",
-            "train",
-            "--task",
-            "r2r",
-            "--setting",
-            "captions-noobjects",
-            "--group-view-features",
-            "--view-text-match",
-            "--caption-features",
-            caps.to_str().unwrap(),
-            "--limit",
-            "3",
-            "--epochs",
-            "1",
-            "--batch-size",
-            "3",
-            "--val-episodes",
-            "0",
-            "--out",
-            run.to_str().unwrap(),
-        ],
+    let cfg = train_and_eval_captions(
+        &caps,
         &env,
+        &d.join("run-match"),
+        &["--group-view-features", "--view-text-match"],
+        &d.join("traj-match.json"),
     );
-    assert!(ok, "{err}");
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
     let ranges: Vec<[usize; 2]> = serde_json::from_value(cfg["view_text_match"].clone())
         .unwrap_or_else(|e| panic!("{e}: {cfg}"));
     assert_eq!(ranges, vln_semantic::CAPTION_SENTENCE_COLS.to_vec());
@@ -154,31 +147,6 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
     let groups: Vec<usize> =
         serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
     assert_eq!(groups.last(), Some(&extra), "{groups:?}");
-    let traj_match = d.join("traj-match.json");
-    let (ok, _, err) = dart_vln_env(
-        &[
-            "eval",
-            "--task",
-            "r2r",
-            "--split",
-            "train",
-            "--limit",
-            "3",
-            "--variant",
-            "baseline",
-            "--model",
-            run.to_str().unwrap(),
-            "--features",
-            &format!("captions-noobjects:{}", caps.display()),
-            "--out",
-            traj_match.to_str().unwrap(),
-        ],
-        &env,
-    );
-    assert!(ok, "{err}");
-    let t: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&traj_match).unwrap()).unwrap();
-    assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
 
     // The semantic setting has no view sentence to match: refused before its cache is read.
     let (ok, _, err) = dart_vln_env(
