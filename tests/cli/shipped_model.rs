@@ -3,13 +3,14 @@
 //! R2R, SR and RGS for REVERIE.
 
 use crate::common::{dart_vln, tmp};
-use std::path::Path;
 
 /// Evaluates the shipped model of `task` on its card's slice (the command, without
 /// --model: eval finds the shipped model itself) and returns (card, scores).
 fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
-    let dir =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../models/{task}-semantic-small"));
+    let dir = dart_vln::default_model(match task {
+        "r2r" => vln_data::Task::R2r,
+        _ => vln_data::Task::Reverie,
+    });
     let card: serde_json::Value = serde_json::from_slice(
         &std::fs::read(dir.join("card.json")).unwrap_or_else(|e| panic!("{}: {e}", dir.display())),
     )

@@ -3,7 +3,8 @@
 //!
 //! The crate is the command line ([`run_cli`], called by the `dart-vln` binary) and, for
 //! embedders such as the Python package, the main job as a function ([`compare`]) that takes
-//! the same flags and returns what the command writes.
+//! the same flags and returns what the command writes, and where the shipped model of a task
+//! lies ([`default_model`]).
 //!
 //! Layout: `cmd/` has one module per subcommand, and only this root (which dispatches to them)
 //! imports them. What commands share sits beside it: `session` (episodes + scans + navigator
@@ -36,6 +37,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 pub use cmd::compare::Compared;
+pub use session::default_model;
 pub use summary::{CompareSummary, VariantReport};
 
 #[derive(Parser)]

@@ -16,10 +16,13 @@ use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 
-/// The shipped model of a task: `models/<task>-semantic-small` beside the working directory or
-/// in the checkout this binary was built from.
+/// The shipped model of a task (`models/<name>` beside the working directory or in the
+/// checkout this binary was built from): R2R's reads captions, REVERIE's the semantic setting.
 pub fn default_model(task: Task) -> PathBuf {
-    let name = format!("{}-semantic-small", task.name());
+    let name = match task {
+        Task::R2r => "r2r-captions-small",
+        Task::Reverie => "reverie-semantic-small",
+    };
     let here = PathBuf::from("models").join(&name);
     if here.is_dir() {
         return here;
