@@ -252,7 +252,7 @@ impl Session {
             .min(self.model.config().max_position_embeddings);
         if let Some((text, path)) = disk {
             // A model that matches views against the instruction's steps encodes those too.
-            let steps: Vec<String> = if nav.cfg.view_text_match.is_empty() {
+            let mut steps: Vec<String> = if nav.cfg.view_text_match.is_empty() {
                 Vec::new()
             } else {
                 self.episodes
@@ -260,28 +260,39 @@ impl Session {
                     .flat_map(|e| vln_text::sub_instructions(&e.instruction))
                     .collect()
             };
+            steps.sort();
+            steps.dedup();
             let texts: Vec<&str> = self
                 .episodes
                 .iter()
                 .map(|e| e.instruction.as_str())
-                .chain(steps.iter().map(String::as_str))
                 .collect();
+            let steps: Vec<&str> = steps.iter().map(String::as_str).collect();
             let before = text.cached();
-            let hits = text
-                .load_disk(path, &texts, max_len)
-                .with_context(|| format!("reading the text cache {}", path.display()))?;
+            let read = |list: &[&str]| {
+                text.load_disk(path, list, max_len)
+                    .with_context(|| format!("reading the text cache {}", path.display()))
+            };
+            let hits = read(&texts)?;
+            let step_hits = if steps.is_empty() { 0 } else { read(&steps)? };
             tracing::info!(
-                "text cache {}: {hits} of {} instructions found",
+                "text cache {}: {hits} of {} instructions found{}",
                 path.display(),
-                texts.len()
+                texts.len(),
+                if steps.is_empty() {
+                    String::new()
+                } else {
+                    format!(", {step_hits} of {} instruction steps", steps.len())
+                }
             );
             let encoded = self.encode_episodes(nav)?;
-            if text.cached() > before + hits {
+            // Saturating: an instruction that is its own single step is counted by both reads.
+            let new = text.cached().saturating_sub(before + hits + step_hits);
+            if new > 0 {
                 text.save_disk(path, max_len)
                     .with_context(|| format!("writing the text cache {}", path.display()))?;
                 tracing::info!(
-                    "text cache: {} instructions encoded and saved",
-                    text.cached() - before - hits
+                    "text cache: {new} texts (instructions and their steps) encoded and saved"
                 );
             }
             return Ok(encoded);
