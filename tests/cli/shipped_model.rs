@@ -5,7 +5,8 @@
 use crate::common::{dart_vln, tmp};
 
 /// Evaluates the shipped model of `task` on its card's slice (the command, without
-/// --model: eval finds the shipped model itself) and returns (card, scores).
+/// --model: eval finds the shipped model itself) and returns (card, scores). Its log must name
+/// the instruction-match columns exactly when the package's config has them.
 fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
     let dir = dart_vln::default_model(match task {
         "r2r" => vln_data::Task::R2r,
@@ -31,6 +32,16 @@ fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
         out.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("config.json")).unwrap()).unwrap();
+    let matched = config["view_text_match"]
+        .as_array()
+        .is_some_and(|a| !a.is_empty());
+    assert_eq!(
+        err.contains("instruction-match columns"),
+        matched,
+        "eval's log and the package's view_text_match disagree: {err}"
+    );
     let (ok, js, err) = dart_vln(&[
         "score",
         "--task",

@@ -223,6 +223,16 @@ impl Session {
         }
     }
 
+    /// The observation setting as reports print it: the source's own description, plus the
+    /// instruction-match columns when the package appends them (they change what the model sees).
+    pub fn observations_summary(&self) -> String {
+        let mut d = self.observations.setting();
+        if !self.package.view_text_match.is_empty() {
+            d.push_str("; plus per-view instruction-match columns (cosines of the caption and crop captions with each step of the instruction)");
+        }
+        d
+    }
+
     /// What makes this session's results what they are — the weights, the model config, the
     /// observation setting and the loop/DART settings of `nav` — as a short hash. Journals carry
     /// it, so resuming under another model or variant is refused.

@@ -129,7 +129,7 @@ pub fn execute(ctx: &Ctx, a: &CompareArgs) -> anyhow::Result<Compared> {
         task: a.task,
         split: a.split.clone(),
         model: model_dir.display().to_string(),
-        observations: session.observations.setting(),
+        observations: session.observations_summary(),
         text_encoding_s,
         resamples: a.resamples,
         seed: a.seed,

@@ -58,7 +58,7 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
         a.task,
         a.split,
         a.variant,
-        session.observations.setting(),
+        session.observations_summary(),
         secs,
         a.out.display()
     );

@@ -254,7 +254,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         a.seed,
     )?;
     let model_dir = a.m.model_dir(a.task).display().to_string();
-    let observations = tune.session.observations.setting();
+    let observations = tune.session.observations_summary();
     let tune_episodes = tune.session.episodes.len();
     drop(tune);
 
