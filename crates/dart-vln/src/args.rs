@@ -185,7 +185,7 @@ impl DartArgs {
 /// `compare` and `show`).
 #[derive(clap::Args)]
 pub struct ModelArgs {
-    /// Navigator folder: config.json + model.safetensors (default: the shipped model of the task, models/r2r-captions-small or models/reverie-semantic-small).
+    /// Navigator folder: config.json + model.safetensors (default: the shipped model of the task, models/r2r-captions-small or models/reverie-captions-small).
     #[arg(long, value_name = "DIR")]
     pub model: Option<PathBuf>,
     /// Observations: `semantic[:FILE]`, `synthetic[:SEED]` or `upstream:DIR` (default: what the model's config names).

@@ -21,7 +21,7 @@ use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 pub fn default_model(task: Task) -> PathBuf {
     let name = match task {
         Task::R2r => "r2r-captions-small",
-        Task::Reverie => "reverie-semantic-small",
+        Task::Reverie => "reverie-captions-small",
     };
     let here = PathBuf::from("models").join(&name);
     if here.is_dir() {
