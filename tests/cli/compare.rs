@@ -83,6 +83,27 @@ fn compare_writes_tables_and_is_deterministic_across_thread_counts() {
         .map(|d| d["metric"].as_str().unwrap())
         .collect();
     assert_eq!(metrics, ["SR", "SPL", "TL", "NE", "backtrack_rate"]);
+    // How episodes ended: each counted once, as its journal line says, and shown in Table III.
+    for v in vs {
+        let name = v["variant"].as_str().unwrap();
+        let count = |k: &str| {
+            v["endings"][k]
+                .as_u64()
+                .unwrap_or_else(|| panic!("{name}: {k}"))
+        };
+        let journal = std::fs::read_to_string(a.join(format!("{name}.jsonl"))).unwrap();
+        let at_limit = journal
+            .lines()
+            .filter(|l| l.contains("\"stop_reason\":\"max_steps\""))
+            .count() as u64;
+        assert_eq!(count("max_steps"), at_limit, "{name}");
+        assert_eq!(
+            count("stop") + count("max_steps") + count("no_node_left"),
+            16,
+            "{name}"
+        );
+    }
+    assert!(tables.contains("at the decision limit (%)"), "{tables}");
     let strip = |v: &serde_json::Value| {
         let mut v = v.clone();
         for x in v["variants"].as_array_mut().unwrap() {

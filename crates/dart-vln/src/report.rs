@@ -3,7 +3,7 @@
 //! `compare` and `merge` both end here, so a merged run is computed exactly as a single one;
 //! `eval` and `export` write the leaderboard format from here.
 
-use crate::summary::{CompareSummary, VariantReport, SUMMARY_FILE};
+use crate::summary::{CompareSummary, Endings, VariantReport, SUMMARY_FILE};
 use dart::Variant;
 use serde_json::json;
 use std::fmt::Write as _;
@@ -117,6 +117,7 @@ pub fn finish(
             episode_seconds_sum: run.results.iter().map(|r| r.seconds).sum(),
             resumed_episodes: run.resumed,
             anti_loop: run.results.iter().map(|r| r.anti_loop).sum(),
+            endings: Endings::of(&run.results),
             deltas,
             ms_per_step: per_step.iter().map(|(s, n)| s / *n as f64).collect(),
         });
@@ -259,17 +260,18 @@ fn tables_md(s: &CompareSummary, sums: &[&Summary]) -> String {
             );
         }
     }
-    let _ = writeln!(t, "\n## Table III — behaviour\n\n| variant | backtrack rate (%) | avg steps | avg TL | anti-loop triggers | backtrack penalties | revisit penalties | actions changed |\n|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(t, "\n## Table III — behaviour\n\n| variant | backtrack rate (%) | avg steps | avg TL | at the decision limit (%) | anti-loop triggers | backtrack penalties | revisit penalties | actions changed |\n|---|---|---|---|---|---|---|---|---|");
     for (r, m) in s.variants.iter().zip(sums) {
         let c = &r.anti_loop;
         let _ = writeln!(
             t,
-            "| {} | {:.2}{} | {:.2} | {:.2} | {} | {} | {} | {} |",
+            "| {} | {:.2}{} | {:.2} | {:.2} | {:.2} | {} | {} | {} | {} |",
             r.variant,
             m.backtrack_rate,
             delta_cell(r, "backtrack_rate"),
             m.steps,
             m.tl,
+            r.endings.at_limit_pct(),
             c.anti_loop_trigger_count,
             c.backtrack_penalty_count,
             c.revisit_penalty_count,

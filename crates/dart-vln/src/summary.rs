@@ -22,9 +22,46 @@ pub struct VariantReport {
     /// Episodes taken from the journal of an interrupted run (their wall time is not in runtime_s).
     pub resumed_episodes: usize,
     pub anti_loop: AntiLoopCounters,
+    /// How the episodes ended (absent in folders written before it existed).
+    #[serde(default)]
+    pub endings: Endings,
     pub deltas: Vec<Delta>,
     /// Mean ms per decision step, by 0-based step index.
     pub ms_per_step: Vec<f64>,
+}
+
+/// How a variant's episodes ended. An episode that never chooses STOP runs to the decision
+/// limit and then moves to the visited node with the highest STOP probability (upstream's rule),
+/// so `max_steps` counts the walks that did not know where to stop.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Endings {
+    pub stop: usize,
+    pub max_steps: usize,
+    pub no_node_left: usize,
+}
+
+impl Endings {
+    pub fn of(results: &[vln_nav::EpisodeResult]) -> Self {
+        let mut e = Endings::default();
+        for r in results {
+            match r.stop_reason {
+                vln_nav::StopReason::Stop => e.stop += 1,
+                vln_nav::StopReason::MaxSteps => e.max_steps += 1,
+                vln_nav::StopReason::NoNodeLeft => e.no_node_left += 1,
+            }
+        }
+        e
+    }
+
+    /// Share (%) of episodes that ended at the decision limit.
+    pub fn at_limit_pct(&self) -> f64 {
+        let n = self.stop + self.max_steps + self.no_node_left;
+        if n == 0 {
+            0.0
+        } else {
+            100.0 * self.max_steps as f64 / n as f64
+        }
+    }
 }
 
 #[derive(Serialize, serde::Deserialize)]
