@@ -344,6 +344,7 @@ mod tests {
             episode_seconds_sum: 1.0,
             resumed_episodes: 0,
             anti_loop: Default::default(),
+            endings: Default::default(),
             deltas: vec![],
             ms_per_step: vec![30.0, 31.0, 29.5, 30.2, 30.0, 28.0, 27.5, 30.0],
         };
