@@ -17,7 +17,7 @@ use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 
 /// The shipped model of a task (`models/<name>` beside the working directory or in the
-/// checkout this binary was built from): R2R's reads captions, REVERIE's the semantic setting.
+/// checkout this binary was built from); both read the caption setting.
 pub fn default_model(task: Task) -> PathBuf {
     let name = match task {
         Task::R2r => "r2r-captions-small",
