@@ -1,6 +1,6 @@
 //! The shipped models on a fixed slice of val unseen (the first 200 episodes) must stay within
-//! 5 points of the figures their model cards give for that slice (`models/*/card.json`): SR for
-//! R2R, SR and RGS for REVERIE.
+//! 5 points of the figures their model cards give for that slice (`models/*/card.json`): SR and
+//! SPL for R2R, SR and RGS for REVERIE.
 
 use crate::common::{dart_vln, tmp};
 
@@ -42,6 +42,11 @@ fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
         matched,
         "eval's log and the package's view_text_match disagree: {err}"
     );
+    assert_eq!(
+        err.contains("decoding: STOP wherever its probability reaches"),
+        config["stop_threshold"].is_number(),
+        "eval's log and the package's stop_threshold disagree: {err}"
+    );
     let (ok, js, err) = dart_vln(&[
         "score",
         "--task",
@@ -70,9 +75,56 @@ fn within_5(card: &serde_json::Value, scores: &serde_json::Value, card_key: &str
 }
 
 #[test]
-fn shipped_r2r_model_keeps_its_slice_sr() {
+fn shipped_r2r_model_keeps_its_slice_sr_and_spl() {
     let (card, s) = slice_scores("r2r");
     within_5(&card, &s, "sr", "SR");
+    within_5(&card, &s, "spl", "SPL");
+}
+
+/// `--stop-threshold` overrides the package's decoding: `off` is upstream's plain argmax, and
+/// a probability of 1e-6 stops every episode where it starts; out-of-range values are refused.
+#[test]
+fn stop_threshold_flag_overrides_the_package() {
+    let dir = tmp("stop-threshold");
+    let eval = |flag: &str, name: &str| {
+        let out = dir.join(name);
+        let r = dart_vln(&[
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            "val_unseen",
+            "--limit",
+            "12",
+            "--stop-threshold",
+            flag,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        (r, out)
+    };
+    let ((ok, _, err), _) = eval("off", "off.json");
+    assert!(ok, "{err}");
+    assert!(!err.contains("decoding: STOP"), "{err}");
+    let ((ok, _, err), out) = eval("0.000001", "all.json");
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("decoding: STOP wherever its probability reaches 0.000001"),
+        "{err}"
+    );
+    let text = std::fs::read_to_string(out).unwrap();
+    let trajs: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    assert_eq!(trajs.len(), 12);
+    for t in &trajs {
+        assert_eq!(t["trajectory"].as_array().map(|p| p.len()), Some(1), "{t}");
+    }
+    for bad in ["0", "1.5", "often"] {
+        let ((ok, _, err), _) = eval(bad, "bad.json");
+        assert!(
+            !ok && err.contains("expected a probability in (0, 1] or `off`"),
+            "{bad}: {err}"
+        );
+    }
 }
 
 #[test]

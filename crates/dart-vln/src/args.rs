@@ -198,6 +198,23 @@ pub struct ModelArgs {
     /// (instructions of one length share a batch). Results equal batch 1's; only speed differs.
     #[arg(long, default_value_t = DEFAULT_BATCH, value_name = "N")]
     pub batch: usize,
+    /// STOP wherever STOP's probability reaches P, even where a node scores higher (default: the model's config.json `stop_threshold`; `off` = upstream's plain argmax).
+    #[arg(long, value_name = "P|off", value_parser = parse_stop_threshold)]
+    pub stop_threshold: Option<StopThreshold>,
+}
+
+/// A `--stop-threshold` value: a probability, or none (`off`).
+#[derive(Debug, Clone, Copy)]
+pub struct StopThreshold(pub Option<f32>);
+
+fn parse_stop_threshold(s: &str) -> Result<StopThreshold, String> {
+    if s == "off" {
+        return Ok(StopThreshold(None));
+    }
+    match s.parse::<f32>() {
+        Ok(p) if p > 0.0 && p <= 1.0 => Ok(StopThreshold(Some(p))),
+        _ => Err(format!("{s:?}: expected a probability in (0, 1] or `off`")),
+    }
 }
 
 /// Default `--batch`: see the README's latency table for how it was chosen.
@@ -235,6 +252,9 @@ impl ModelArgs {
             },
         )?;
         s.batch = self.batch;
+        if let Some(StopThreshold(p)) = self.stop_threshold {
+            s.package.stop_threshold = p;
+        }
         Ok(s)
     }
 }

@@ -233,6 +233,18 @@ impl Session {
         d
     }
 
+    /// The model folder as reports name it, with its decoding rule where that is not
+    /// upstream's plain argmax.
+    pub fn model_summary(&self, model_dir: &Path) -> String {
+        match self.package.stop_threshold {
+            Some(p) => format!(
+                "{} (decoding: STOP wherever its probability reaches {p})",
+                model_dir.display()
+            ),
+            None => model_dir.display().to_string(),
+        }
+    }
+
     /// What makes this session's results what they are — the weights, the model config, the
     /// observation setting and the loop/DART settings of `nav` — as a short hash. Journals carry
     /// it, so resuming under another model or variant is refused.
@@ -242,7 +254,7 @@ impl Session {
         h.update(self.weights_sha256.as_bytes());
         h.update(serde_json::to_vec(&self.package.model)?);
         h.update(self.observations.setting().as_bytes());
-        h.update(format!("{:?}", nav.cfg).as_bytes());
+        h.update(nav.cfg.fingerprint().as_bytes());
         Ok(h.finalize()
             .iter()
             .take(8)

@@ -103,6 +103,34 @@ pub struct NavConfig {
     /// (a caption); each gets [`text_match::MATCH_COLS`] columns of its match with the
     /// instruction appended (a property of the trained model; empty = none).
     pub view_text_match: Vec<[usize; 2]>,
+    /// Decoding: STOP wherever STOP's probability reaches this, even where a node scores
+    /// higher (a property of the trained model, chosen on val seen; `None` = upstream's plain
+    /// argmax). Applied after DART's anti-loop; never during training's own action choice.
+    pub stop_threshold: Option<f32>,
+}
+
+impl NavConfig {
+    /// Every setting as text, for run ids that guard resumed journals. It is the derived
+    /// `Debug` of the fields that existed first; later fields are appended only when set, so
+    /// journals written before they existed still resume.
+    pub fn fingerprint(&self) -> String {
+        let NavConfig {
+            max_action_len,
+            max_instr_len,
+            dart,
+            stop_pos,
+            view_text_match,
+            stop_threshold,
+        } = self;
+        let mut s = format!(
+            "NavConfig {{ max_action_len: {max_action_len:?}, max_instr_len: {max_instr_len:?}, \
+             dart: {dart:?}, stop_pos: {stop_pos:?}, view_text_match: {view_text_match:?} }}"
+        );
+        if let Some(t) = stop_threshold {
+            s.push_str(&format!(" stop_threshold: {t:?}"));
+        }
+        s
+    }
 }
 
 impl Default for NavConfig {
@@ -113,6 +141,7 @@ impl Default for NavConfig {
             dart: DartConfig::default(),
             stop_pos: env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
+            stop_threshold: None,
         }
     }
 }
@@ -500,5 +529,25 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             prev = h;
         }
         self.cur = target;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fingerprint_keeps_the_ids_of_runs_made_before_the_stop_threshold() {
+        let mut c = NavConfig::default();
+        // What `format!("{:?}", cfg)` gave before the field existed (run ids hashed it).
+        let old = format!(
+            "NavConfig {{ max_action_len: 15, max_instr_len: 200, dart: {:?}, stop_pos: Upstream, \
+             view_text_match: [] }}",
+            c.dart
+        );
+        assert_eq!(c.fingerprint(), old);
+        c.stop_threshold = Some(0.25);
+        assert_ne!(c.fingerprint(), old);
+        assert!(c.fingerprint().ends_with("stop_threshold: 0.25"));
     }
 }

@@ -49,6 +49,9 @@ pub struct ModelPackage {
     /// columns.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub view_text_match: Vec<[usize; 2]>,
+    /// See [`crate::NavConfig::stop_threshold`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_threshold: Option<f32>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -95,6 +98,7 @@ impl ModelPackage {
             dart,
             stop_pos: self.stop_pos,
             view_text_match: self.view_text_match.clone(),
+            stop_threshold: self.stop_threshold,
         }
     }
 }
@@ -114,6 +118,7 @@ mod tests {
             features: Some("semantic".into()),
             stop_pos: crate::env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
+            stop_threshold: Some(0.4),
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
@@ -147,9 +152,10 @@ mod tests {
                 min.max_action_len,
                 min.max_instr_len,
                 min.features,
-                min.stop_pos
+                min.stop_pos,
+                min.stop_threshold
             ),
-            (15, 200, None, crate::env::StopPosFeature::Zeros)
+            (15, 200, None, crate::env::StopPosFeature::Zeros, None)
         );
         // Malformed config names the file.
         std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();

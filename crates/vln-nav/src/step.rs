@@ -331,6 +331,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                         source,
                     })?;
                 self.counters.record(&outcome);
+                let action = match nav.cfg.stop_threshold {
+                    Some(tau) if outcome.action != 0 && probs[0] >= tau => 0,
+                    _ => outcome.action,
+                };
                 if let Some(trace) = self.trace.as_mut() {
                     trace.push(StepTrace {
                         viewpoint: self.scan.viewpoint(cur).id.clone(),
@@ -345,10 +349,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                             .collect(),
                         fused_logits: logits.clone(),
                         probs: probs.clone(),
-                        action: outcome.action,
+                        action,
                     });
                 }
-                outcome.action
+                action
             }
         };
         Ok(if a == 0 {

@@ -304,8 +304,6 @@ fn prune_removes_floored_slots_from_the_readout_only() {
     assert_eq!(all_pruned, rec.0);
 }
 
-/// Synthetic observations with every grid patch removed.
-
 /// Lockstep batches give every episode batch 1's trajectory, stop reason, anti-loop counters
 /// and REVERIE object, for every variant (instructions cut to 12 tokens, so that most
 /// episodes share a length and batches are full).
@@ -392,4 +390,65 @@ fn lockstep_refuses_instructions_of_different_lengths() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("cannot share a batch"), "{err}");
+}
+
+/// The stop threshold ends an episode at the first decision whose STOP probability reaches
+/// it: 0 stops every episode where it starts, one above 1 never fires, and between them every
+/// episode ends no later than without it and follows the same path up to its end.
+#[test]
+fn stop_threshold_stops_at_the_first_decision_that_reaches_it() {
+    let s = setup(Task::R2r, 53, 12);
+    let run = |tau: Option<f32>| -> Vec<(vln_nav::EpisodeResult, Vec<vln_nav::StepTrace>)> {
+        let nav = navigator(
+            &s,
+            NavConfig {
+                stop_threshold: tau,
+                ..NavConfig::default()
+            },
+        );
+        s.episodes
+            .iter()
+            .map(|e| {
+                let t = nav.encode_text(e).unwrap();
+                nav.run_traced(e, &t).unwrap()
+            })
+            .collect()
+    };
+    let plain = run(None);
+    for (r, _) in run(Some(0.0)) {
+        assert_eq!((r.decisions, r.path.len()), (1, 1), "{}", r.instr_id);
+        assert_eq!(r.stop_reason, vln_nav::StopReason::Stop);
+    }
+    let never = run(Some(1.5));
+    for ((a, _), (b, _)) in plain.iter().zip(&never) {
+        assert_eq!((&a.path, a.decisions), (&b.path, b.decisions));
+    }
+    // A threshold inside the range of STOP probabilities the plain run saw.
+    let mut p0: Vec<f32> = plain
+        .iter()
+        .flat_map(|(_, tr)| tr.iter().map(|x| x.probs[0]))
+        .collect();
+    p0.sort_by(f32::total_cmp);
+    let tau = p0[p0.len() / 2];
+    let mut changed = 0;
+    for ((a, ta), (b, tb)) in plain.iter().zip(&run(Some(tau))) {
+        let first = ta.iter().position(|x| x.probs[0] >= tau);
+        match first {
+            Some(k) => {
+                assert_eq!(b.decisions, k + 1, "{}", a.instr_id);
+                assert_eq!(tb.last().unwrap().action, 0);
+                assert_eq!(b.stop_reason, vln_nav::StopReason::Stop);
+                changed += usize::from(b.decisions < a.decisions);
+            }
+            None => assert_eq!((&a.path, a.decisions), (&b.path, b.decisions)),
+        }
+        // The same decisions up to the threshold's stop.
+        for (x, y) in ta.iter().zip(tb).take(b.decisions - 1) {
+            assert_eq!((&x.viewpoint, x.action), (&y.viewpoint, y.action));
+        }
+    }
+    assert!(
+        changed > 0,
+        "a median threshold must end some episode earlier"
+    );
 }

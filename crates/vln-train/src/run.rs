@@ -65,6 +65,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         features: Some(opts.features.name().into()),
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: opts.features.text_match_ranges(opts.view_text_match),
+        stop_threshold: None,
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -267,6 +268,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             dart: DartConfig::for_variant(Variant::Baseline),
             stop_pos: vln_nav::env::StopPosFeature::Upstream,
             view_text_match: opts.features.text_match_ranges(opts.view_text_match),
+            stop_threshold: None,
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,

@@ -127,6 +127,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             dart: Default::default(),
             stop_pos: Default::default(),
             view_text_match: Vec::new(),
+            stop_threshold: None,
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -202,6 +203,7 @@ fn checkpoint_resume_round_trip() {
         features: Some("synthetic:1".into()),
         stop_pos: Default::default(),
         view_text_match: Vec::new(),
+        stop_threshold: None,
     };
     let st = TrainState {
         epoch: 2,

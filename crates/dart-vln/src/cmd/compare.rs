@@ -128,7 +128,7 @@ pub fn execute(ctx: &Ctx, a: &CompareArgs) -> anyhow::Result<Compared> {
     let meta = RunMeta {
         task: a.task,
         split: a.split.clone(),
-        model: model_dir.display().to_string(),
+        model: session.model_summary(&model_dir),
         observations: session.observations_summary(),
         text_encoding_s,
         resamples: a.resamples,

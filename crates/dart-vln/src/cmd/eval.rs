@@ -53,11 +53,12 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
     let text = serde_json::to_vec(&leaderboard_json(&results))?;
     vln_data::io::write_atomic(&a.out, &text)?;
     tracing::info!(
-        "{} episodes of {} {} with variant {} ({}) in {:.1} s; trajectories in {}",
+        "{} episodes of {} {} with variant {} of {} ({}) in {:.1} s; trajectories in {}",
         results.len(),
         a.task,
         a.split,
         a.variant,
+        session.model_summary(&a.m.model_dir(a.task)),
         session.observations_summary(),
         secs,
         a.out.display()

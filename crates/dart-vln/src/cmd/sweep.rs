@@ -253,7 +253,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         a.resamples,
         a.seed,
     )?;
-    let model_dir = a.m.model_dir(a.task).display().to_string();
+    let model_dir = tune.session.model_summary(&a.m.model_dir(a.task));
     let observations = tune.session.observations_summary();
     let tune_episodes = tune.session.episodes.len();
     drop(tune);

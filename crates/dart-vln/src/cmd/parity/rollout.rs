@@ -222,6 +222,7 @@ pub fn check(
                 dart: dart_cfg,
                 stop_pos: vln_nav::env::StopPosFeature::Upstream,
                 view_text_match: Vec::new(),
+                stop_threshold: None,
             },
         };
         let mut row = Row {
