@@ -1,5 +1,6 @@
 //! `train` on a caption setting named by its parts, with the per-group view embedding: the
-//! package it writes records both and `eval` runs it; an unknown setting is refused by name.
+//! package it writes records both and `eval` runs it; an unknown setting is refused by name;
+//! `--init` fine-tunes from a package's weights and refuses one of another model.
 
 use crate::common::{dart_vln, dart_vln_env, tmp};
 
@@ -147,6 +148,71 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
     let groups: Vec<usize> =
         serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
     assert_eq!(groups.last(), Some(&extra), "{groups:?}");
+
+    // Fine-tuning: `--init` starts from that package's weights, so at lr 0 the written
+    // weights are its own; a package of another model is refused by its differing fields.
+    train_and_eval_captions(
+        &caps,
+        &env,
+        &d.join("run-init"),
+        &[
+            "--group-view-features",
+            "--view-text-match",
+            "--lr",
+            "0",
+            "--init",
+            d.join("run-match").to_str().unwrap(),
+        ],
+        &d.join("traj-init.json"),
+    );
+    let weights = |run: &str| {
+        let mut t: Vec<(String, Vec<f32>)> = candle_core::safetensors::load(
+            d.join(run).join("model.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (k, v.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
+        t.sort_by(|a, b| a.0.cmp(&b.0));
+        t
+    };
+    assert!(
+        weights("run-init") == weights("run-match"),
+        "--init weights were not loaded"
+    );
+    assert!(
+        weights("run-init") != weights("run"),
+        "different models, different weights"
+    );
+    let (ok, _, err) = dart_vln_env(
+        &[
+            "train",
+            "--task",
+            "r2r",
+            "--setting",
+            "captions-noobjects",
+            "--caption-features",
+            caps.to_str().unwrap(),
+            "--limit",
+            "3",
+            "--epochs",
+            "1",
+            "--val-episodes",
+            "0",
+            "--init",
+            d.join("run-match").to_str().unwrap(),
+            "--out",
+            d.join("run-init-bad").to_str().unwrap(),
+        ],
+        &env,
+    );
+    assert!(
+        !ok && err.contains("--init")
+            && err.contains("describes another model")
+            && err.contains("image_feat_size"),
+        "{err}"
+    );
 
     // The semantic setting has no view sentence to match: refused before its cache is read.
     let (ok, _, err) = dart_vln_env(

@@ -185,6 +185,11 @@ pub struct TrainOptions {
     /// Also keep each epoch's weights in `epoch-NN/` (config.json + model.safetensors), so the
     /// best epoch on the validation subset is not lost when the next one overwrites the checkpoint.
     pub keep_checkpoints: bool,
+    /// Start from this model package's weights (fresh optimizer and schedule) instead of the
+    /// seed's initialisation; ignored when a checkpoint is resumed. Left out of the recorded
+    /// options when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 impl TrainOptions {
@@ -221,6 +226,7 @@ impl TrainOptions {
             progress_bar: true,
             log_every: 50,
             keep_checkpoints: false,
+            init: None,
         }
     }
 }

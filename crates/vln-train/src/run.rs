@@ -248,10 +248,52 @@ fn start_or_resume(
             options: state.options,
             ..s
         };
-    } else if !opts.resume {
-        let _ = std::fs::remove_file(&log_path);
+    } else {
+        if !opts.resume {
+            let _ = std::fs::remove_file(&log_path);
+        }
+        if let Some(dir) = &opts.init {
+            init_from(&mut trainer, dir, cfg)?;
+            log(&format!(
+                "initialised from the weights of {} (fresh optimizer and schedule)",
+                dir.display()
+            ));
+        }
     }
     Ok((trainer, state))
+}
+
+/// Loads the weights of the package in `dir` into `trainer`, whose model it must describe.
+fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -> Result<()> {
+    let pkg = ModelPackage::open(dir)?;
+    let (want, got) = (
+        serde_json::to_value(cfg).expect("json"),
+        serde_json::to_value(&pkg.model).expect("json"),
+    );
+    if want != got {
+        let differ: Vec<String> = want
+            .as_object()
+            .into_iter()
+            .flatten()
+            .filter(|(k, v)| got.get(k.as_str()) != Some(v))
+            .map(|(k, v)| {
+                format!(
+                    "{k} (this run {v}, the package {})",
+                    got.get(k.as_str()).unwrap_or(&serde_json::Value::Null)
+                )
+            })
+            .collect();
+        return Err(crate::TrainError::Other(format!(
+            "--init {}: its config.json describes another model: {}",
+            dir.display(),
+            differ.join(", ")
+        )));
+    }
+    let path = ModelPackage::weights_path(dir);
+    trainer
+        .varmap
+        .load(&path)
+        .map_err(|e| io_err(&path, format!("loading the --init weights: {e}")))
 }
 
 /// What the rollouts of this run see: its inputs, navigation limits, the DART baseline

@@ -83,6 +83,11 @@ pub struct TrainArgs {
     /// Continue from the last checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// Fine-tune: start from the weights of this model folder (its config.json must describe
+    /// the model this run builds) with a fresh optimizer and schedule. A resumed run continues
+    /// from its own checkpoint instead.
+    #[arg(long, value_name = "DIR")]
+    pub init: Option<PathBuf>,
     /// Also keep every epoch's weights in --out/epoch-NN/ (a model folder for `eval --model`).
     #[arg(long)]
     pub keep_checkpoints: bool,
@@ -181,6 +186,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.feature_dropout = a.feature_dropout;
     o.holdout_scans = a.holdout_scans;
     o.resume = a.resume;
+    o.init = a.init;
     o.keep_checkpoints = a.keep_checkpoints;
     o.limit = a.limit;
     o.threads = a.threads;
