@@ -170,6 +170,14 @@ fn a_second_eval_encodes_no_instruction() {
         err.contains("12 of 12 instructions found") && !err.contains("encoded and saved"),
         "{err}"
     );
+    // The shipped model matches views against the instruction's steps: all found too.
+    let steps = err
+        .split(" instruction steps")
+        .next()
+        .and_then(|h| h.rsplit(", ").next())
+        .unwrap_or_default();
+    let (found, of) = steps.split_once(" of ").unwrap_or_else(|| panic!("{err}"));
+    assert!(found == of && found != "0", "{err}");
     assert!(
         first == second,
         "the cached features changed the trajectories"

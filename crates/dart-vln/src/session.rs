@@ -290,26 +290,25 @@ impl Session {
                 .map(|e| e.instruction.as_str())
                 .collect();
             let steps: Vec<&str> = steps.iter().map(String::as_str).collect();
-            let before = text.cached();
-            let read = |list: &[&str]| {
-                text.load_disk(path, list, max_len)
-                    .with_context(|| format!("reading the text cache {}", path.display()))
-            };
-            let hits = read(&texts)?;
-            let step_hits = if steps.is_empty() { 0 } else { read(&steps)? };
+            // One read of the file for both lists (a one-step instruction is in both).
+            let wanted: Vec<&str> = texts.iter().chain(&steps).copied().collect();
+            text.load_disk(path, &wanted, max_len)
+                .with_context(|| format!("reading the text cache {}", path.display()))?;
+            let found = |list: &[&str]| list.iter().filter(|t| text.contains(t, max_len)).count();
             tracing::info!(
-                "text cache {}: {hits} of {} instructions found{}",
+                "text cache {}: {} of {} instructions found{}",
                 path.display(),
+                found(&texts),
                 texts.len(),
                 if steps.is_empty() {
                     String::new()
                 } else {
-                    format!(", {step_hits} of {} instruction steps", steps.len())
+                    format!(", {} of {} instruction steps", found(&steps), steps.len())
                 }
             );
+            let loaded = text.cached();
             let encoded = self.encode_episodes(nav)?;
-            // Saturating: an instruction that is its own single step is counted by both reads.
-            let new = text.cached().saturating_sub(before + hits + step_hits);
+            let new = text.cached() - loaded;
             if new > 0 {
                 text.save_disk(path, max_len)
                     .with_context(|| format!("writing the text cache {}", path.display()))?;

@@ -43,6 +43,14 @@ impl MiniLmText {
         self.cache.read().expect("text cache lock").len()
     }
 
+    /// Whether the features of `text` at `max_len` are in memory.
+    pub fn contains(&self, text: &str, max_len: usize) -> bool {
+        self.cache
+            .read()
+            .expect("text cache lock")
+            .contains_key(&(max_len, text.to_string()))
+    }
+
     fn compute(&self, text: &str, max_len: usize) -> Result<Tensor, TextError> {
         let mut ids = self.encoder.tokenize(text)?;
         ids.truncate(max_len.max(1));
