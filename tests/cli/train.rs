@@ -25,15 +25,13 @@ fn an_unknown_setting_is_refused_with_the_names_it_could_be() {
     assert!(!out.exists(), "nothing is written for a refused setting");
 }
 
-/// Trains a caption-noobjects model on 3 episodes into `run` (with `flags`), evaluates it on 3
-/// training episodes into `out` (3 trajectories checked) and returns its config.json.
-fn train_and_eval_captions(
+/// `train` of a caption-noobjects model on 3 episodes into `run` (with `flags`): (ok, stderr).
+fn train_captions(
     caps: &std::path::Path,
     env: &[(&str, &str)],
     run: &std::path::Path,
     flags: &[&str],
-    out: &std::path::Path,
-) -> serde_json::Value {
+) -> (bool, String) {
     let mut args = vec![
         "-q",
         "train",
@@ -56,6 +54,19 @@ fn train_and_eval_captions(
     ];
     args.extend_from_slice(flags);
     let (ok, _, err) = dart_vln_env(&args, env);
+    (ok, err)
+}
+
+/// Trains as [`train_captions`], evaluates the model on 3 training episodes into `out` (3
+/// trajectories checked) and returns its config.json.
+fn train_and_eval_captions(
+    caps: &std::path::Path,
+    env: &[(&str, &str)],
+    run: &std::path::Path,
+    flags: &[&str],
+    out: &std::path::Path,
+) -> serde_json::Value {
+    let (ok, err) = train_captions(caps, env, run, flags);
     assert!(ok, "{err}");
     let features = format!("captions-noobjects:{}", caps.display());
     let (ok, _, err) = dart_vln_env(
@@ -185,27 +196,11 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         weights("run-init") != weights("run"),
         "different models, different weights"
     );
-    let (ok, _, err) = dart_vln_env(
-        &[
-            "train",
-            "--task",
-            "r2r",
-            "--setting",
-            "captions-noobjects",
-            "--caption-features",
-            caps.to_str().unwrap(),
-            "--limit",
-            "3",
-            "--epochs",
-            "1",
-            "--val-episodes",
-            "0",
-            "--init",
-            d.join("run-match").to_str().unwrap(),
-            "--out",
-            d.join("run-init-bad").to_str().unwrap(),
-        ],
+    let (ok, err) = train_captions(
+        &caps,
         &env,
+        &d.join("run-init-bad"),
+        &["--init", d.join("run-match").to_str().unwrap()],
     );
     assert!(
         !ok && err.contains("--init")
