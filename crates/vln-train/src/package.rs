@@ -34,11 +34,16 @@ impl Trainer {
         Ok(())
     }
 
+    /// Replaces the weights (in place, so the optimizer keeps its variables) with `path`'s.
+    pub fn load_weights(&mut self, path: &Path) -> Result<()> {
+        Ok(self.varmap.load(path)?)
+    }
+
     /// Restores weights, optimizer moments and returns the state saved by [`Self::save`].
     pub fn load(&mut self, dir: &Path) -> Result<TrainState> {
         let sp = dir.join("train_state.json");
         let state: TrainState = read_json(&sp)?;
-        self.varmap.load(dir.join("model.safetensors"))?;
+        self.load_weights(&ModelPackage::weights_path(dir))?;
         self.opt.load(&dir.join("optimizer.safetensors"))?;
         self.opt.step_t = state.optimizer_steps;
         Ok(state)

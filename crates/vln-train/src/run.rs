@@ -291,8 +291,7 @@ fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -
     }
     let path = ModelPackage::weights_path(dir);
     trainer
-        .varmap
-        .load(&path)
+        .load_weights(&path)
         .map_err(|e| io_err(&path, format!("loading the --init weights: {e}")))
 }
 
