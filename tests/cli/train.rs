@@ -57,8 +57,8 @@ fn train_captions(
     (ok, err)
 }
 
-/// Trains as [`train_captions`], evaluates the model on 3 training episodes into `out` (3
-/// trajectories checked) and returns its config.json.
+/// Trains as [`train_captions`], evaluates the model as [`eval_captions`] and returns its
+/// config.json.
 fn train_and_eval_captions(
     caps: &std::path::Path,
     env: &[(&str, &str)],
@@ -68,6 +68,17 @@ fn train_and_eval_captions(
 ) -> serde_json::Value {
     let (ok, err) = train_captions(caps, env, run, flags);
     assert!(ok, "{err}");
+    eval_captions(caps, env, run, out);
+    serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap()
+}
+
+/// Evaluates the package `model` on 3 training episodes into `out` (3 trajectories checked).
+fn eval_captions(
+    caps: &std::path::Path,
+    env: &[(&str, &str)],
+    model: &std::path::Path,
+    out: &std::path::Path,
+) {
     let features = format!("captions-noobjects:{}", caps.display());
     let (ok, _, err) = dart_vln_env(
         &[
@@ -81,7 +92,7 @@ fn train_and_eval_captions(
             "--variant",
             "decay+anti-loop",
             "--model",
-            run.to_str().unwrap(),
+            model.to_str().unwrap(),
             "--features",
             &features,
             "--out",
@@ -97,7 +108,6 @@ fn train_and_eval_captions(
     let t: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
     assert_eq!(t.as_array().map(|a| a.len()), Some(3), "{t}");
-    serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap()
 }
 
 #[test]
@@ -195,6 +205,30 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
     assert!(
         weights("run-init") != weights("run"),
         "different models, different weights"
+    );
+    // Weight averaging: run-match and run-init hold the same weights, so their mean is them
+    // exactly; the averaged package evaluates like any other; another model is refused.
+    let avg = d.join("run-avg");
+    let pkgs = |b: &str| [d.join("run-match"), d.join(b)].map(|p| p.to_str().unwrap().to_string());
+    let [a, b] = pkgs("run-init");
+    let (ok, _, err) = dart_vln(&["average", "--out", avg.to_str().unwrap(), &a, &b]);
+    assert!(ok, "{err}");
+    assert!(
+        weights("run-avg") == weights("run-match"),
+        "mean of equal weights"
+    );
+    eval_captions(&caps, &env, &avg, &d.join("traj-avg.json"));
+    let [a, b] = pkgs("run");
+    let (ok, _, err) = dart_vln(&[
+        "average",
+        "--out",
+        d.join("run-avg-bad").to_str().unwrap(),
+        &a,
+        &b,
+    ]);
+    assert!(
+        !ok && err.contains("different models or settings") && err.contains("image_feat_size"),
+        "{err}"
     );
     let (ok, err) = train_captions(
         &caps,

@@ -26,8 +26,8 @@ mod summary;
 mod svg;
 
 use cmd::{
-    bench, compare, convert, data, eval, export, features, merge, parity, score, setup, show,
-    sweep, train,
+    average, bench, compare, convert, data, eval, export, features, merge, parity, score, setup,
+    show, sweep, train,
 };
 
 use clap::{Parser, Subcommand};
@@ -80,6 +80,8 @@ enum Command {
     Show(show::ShowArgs),
     /// Train the project's small GridMM on semantic observations (imitation learning).
     Train(train::TrainArgs),
+    /// Average the weights of packages of one model (e.g. a run's last epochs) into a new package.
+    Average(average::AverageArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
     /// Benchmark data: verify a folder against the checksum manifest.
@@ -138,6 +140,7 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
         Command::Show(a) => show::run(&ctx, a),
         Command::Setup(a) => setup::run(a),
         Command::Merge(a) => merge::run(&ctx, a),
+        Command::Average(a) => average::run(a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Data(c) => data::run(&ctx, c),

@@ -10,6 +10,7 @@
 //!   episodes in parallel (each thread backpropagates its episode; gradients are summed per
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
+//! * [`average_packages`]: checkpoint weight averaging (SWA) into a new package;
 //! * [`train`]: the whole run (text features once, epochs, validation, log, checkpoints, resume);
 //!
 //! Resume restores the weights, the AdamW moments and step count, and the epoch counter; the
@@ -19,6 +20,7 @@
 pub mod adamw;
 pub mod expert;
 
+mod average;
 mod error;
 mod feature_dropout;
 mod hyper;
@@ -34,6 +36,7 @@ mod tokenizer;
 mod trainer;
 mod validate;
 
+pub use average::average_packages;
 pub use error::{Result, TrainError};
 pub use hyper::Hyper;
 pub use options::{small_config, Features, TrainOptions};

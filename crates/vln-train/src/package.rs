@@ -66,6 +66,35 @@ pub(crate) fn keep_epoch(dir: &Path, epoch: usize) -> Result<()> {
     Ok(())
 }
 
+/// The top-level fields in which two `config.json` values differ, each as
+/// `field (<a_label> value, <b_label> value)`; empty when they are equal.
+pub(crate) fn differing_fields(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    a_label: &dyn std::fmt::Display,
+    b_label: &dyn std::fmt::Display,
+) -> Vec<String> {
+    let (Some(a_obj), Some(b_obj)) = (a.as_object(), b.as_object()) else {
+        return match a == b {
+            true => Vec::new(),
+            false => vec![format!("({a_label} {a}, {b_label} {b})")],
+        };
+    };
+    let mut keys: Vec<&String> = a_obj.keys().chain(b_obj.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    let null = serde_json::Value::Null;
+    keys.into_iter()
+        .filter_map(|k| {
+            let (x, y) = (
+                a.get(k.as_str()).unwrap_or(&null),
+                b.get(k.as_str()).unwrap_or(&null),
+            );
+            (x != y).then(|| format!("{k} ({a_label} {x}, {b_label} {y})"))
+        })
+        .collect()
+}
+
 /// `train_state.json`: where a run stands after a checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainState {

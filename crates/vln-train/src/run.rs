@@ -270,19 +270,8 @@ fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -
         serde_json::to_value(cfg).expect("json"),
         serde_json::to_value(&pkg.model).expect("json"),
     );
-    if want != got {
-        let differ: Vec<String> = want
-            .as_object()
-            .into_iter()
-            .flatten()
-            .filter(|(k, v)| got.get(k.as_str()) != Some(v))
-            .map(|(k, v)| {
-                format!(
-                    "{k} (this run {v}, the package {})",
-                    got.get(k.as_str()).unwrap_or(&serde_json::Value::Null)
-                )
-            })
-            .collect();
+    let differ = crate::package::differing_fields(&want, &got, &"this run", &"the package");
+    if !differ.is_empty() {
         return Err(crate::TrainError::Other(format!(
             "--init {}: its config.json describes another model: {}",
             dir.display(),

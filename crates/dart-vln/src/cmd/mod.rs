@@ -1,6 +1,7 @@
 //! One module per subcommand. Each serves its own command only: what two commands share lives
 //! beside this folder (`session`, `report`, `journal`, `args`, `feature_cache`) or in a crate.
 
+pub mod average;
 pub mod bench;
 pub mod compare;
 pub mod convert;
