@@ -33,7 +33,7 @@ def mean(xs):
 
 print(f"{folder} {variant}: {len(journal)} episodes")
 print("ending        n      %     SR    OSR    SPL    RGS     TL  backtracks  revisited hops (%)")
-for ending in ("stop", "max_steps", "no_node_left"):
+for ending in ("stop", "max_steps", "no_node_left", "patience"):
     ids = [i for i, d in journal.items() if d["stop_reason"] == ending]
     if not ids:
         continue

@@ -69,6 +69,7 @@ pub fn tiny_model_on(
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: Vec::new(),
         stop_threshold: None,
+        stop_patience: None,
     }
     .write_config(dir)
     .unwrap();

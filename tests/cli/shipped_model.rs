@@ -81,28 +81,37 @@ fn shipped_r2r_model_keeps_its_slice_sr_and_spl() {
     within_5(&card, &s, "spl", "SPL");
 }
 
+/// `eval` of the shipped R2R model on the first 12 val unseen episodes with `flag value`, into
+/// `dir/name`: ((ok, stdout, stderr), the trajectory file).
+fn eval_12(
+    dir: &std::path::Path,
+    flag: &str,
+    value: &str,
+    name: &str,
+) -> ((bool, String, String), std::path::PathBuf) {
+    let out = dir.join(name);
+    let r = dart_vln(&[
+        "eval",
+        "--task",
+        "r2r",
+        "--split",
+        "val_unseen",
+        "--limit",
+        "12",
+        flag,
+        value,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    (r, out)
+}
+
 /// `--stop-threshold` overrides the package's decoding: `off` is upstream's plain argmax, and
 /// a probability of 1e-6 stops every episode where it starts; out-of-range values are refused.
 #[test]
 fn stop_threshold_flag_overrides_the_package() {
     let dir = tmp("stop-threshold");
-    let eval = |flag: &str, name: &str| {
-        let out = dir.join(name);
-        let r = dart_vln(&[
-            "eval",
-            "--task",
-            "r2r",
-            "--split",
-            "val_unseen",
-            "--limit",
-            "12",
-            "--stop-threshold",
-            flag,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        (r, out)
-    };
+    let eval = |flag: &str, name: &str| eval_12(&dir, "--stop-threshold", flag, name);
     let ((ok, _, err), _) = eval("off", "off.json");
     assert!(ok, "{err}");
     assert!(!err.contains("decoding: STOP"), "{err}");
@@ -122,6 +131,49 @@ fn stop_threshold_flag_overrides_the_package() {
         let ((ok, _, err), _) = eval(bad, "bad.json");
         assert!(
             !ok && err.contains("expected a probability in (0, 1] or `off`"),
+            "{bad}: {err}"
+        );
+    }
+}
+
+/// `--stop-patience K` ends episodes K decisions after their best STOP probability: the log
+/// names the rule, no episode takes more decisions than without it, and bad values are refused.
+#[test]
+fn stop_patience_flag_shortens_episodes_and_is_named() {
+    let dir = tmp("stop-patience");
+    let eval = |flag: &str, name: &str| eval_12(&dir, "--stop-patience", flag, name);
+    let hops = |out: &std::path::Path| -> Vec<usize> {
+        let t: Vec<serde_json::Value> =
+            serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+        t.iter()
+            .map(|e| e["trajectory"].as_array().unwrap().len())
+            .collect()
+    };
+    let ((ok, _, err), off) = eval("off", "off.json");
+    assert!(ok, "{err}");
+    assert!(
+        !err.contains("without a new best STOP probability"),
+        "{err}"
+    );
+    let ((ok, _, err), one) = eval("1", "one.json");
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("end after 1 decisions without a new best STOP probability"),
+        "{err}"
+    );
+    let (off, one) = (hops(&off), hops(&one));
+    assert!(
+        off.iter().zip(&one).all(|(a, b)| b <= a),
+        "{off:?} vs {one:?}"
+    );
+    assert!(
+        one != off,
+        "a patience of 1 must end some episode earlier: {one:?}"
+    );
+    for bad in ["0", "1.5", "often"] {
+        let ((ok, _, err), _) = eval(bad, "bad.json");
+        assert!(
+            !ok && err.contains("expected a number of decisions"),
             "{bad}: {err}"
         );
     }

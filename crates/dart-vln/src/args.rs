@@ -201,6 +201,25 @@ pub struct ModelArgs {
     /// STOP wherever STOP's probability reaches P, even where a node scores higher (default: the model's config.json `stop_threshold`; `off` = upstream's plain argmax).
     #[arg(long, value_name = "P|off", value_parser = parse_stop_threshold)]
     pub stop_threshold: Option<StopThreshold>,
+    /// End an episode (on its best-STOP node, as at the decision limit) after K decisions without a new best STOP probability (default: the model's config.json `stop_patience`; `off` = upstream: STOP or the limit only).
+    #[arg(long, value_name = "K|off", value_parser = parse_stop_patience)]
+    pub stop_patience: Option<StopPatience>,
+}
+
+/// A `--stop-patience` value: a number of decisions, or none (`off`).
+#[derive(Debug, Clone, Copy)]
+pub struct StopPatience(pub Option<usize>);
+
+fn parse_stop_patience(s: &str) -> Result<StopPatience, String> {
+    if s == "off" {
+        return Ok(StopPatience(None));
+    }
+    match s.parse::<usize>() {
+        Ok(k) if k >= 1 => Ok(StopPatience(Some(k))),
+        _ => Err(format!(
+            "{s:?}: expected a number of decisions (at least 1) or `off`"
+        )),
+    }
 }
 
 /// A `--stop-threshold` value: a probability, or none (`off`).
@@ -254,6 +273,9 @@ impl ModelArgs {
         s.batch = self.batch;
         if let Some(StopThreshold(p)) = self.stop_threshold {
             s.package.stop_threshold = p;
+        }
+        if let Some(StopPatience(k)) = self.stop_patience {
+            s.package.stop_patience = k;
         }
         Ok(s)
     }

@@ -236,12 +236,18 @@ impl Session {
     /// The model folder as reports name it, with its decoding rule where that is not
     /// upstream's plain argmax.
     pub fn model_summary(&self, model_dir: &Path) -> String {
-        match self.package.stop_threshold {
-            Some(p) => format!(
-                "{} (decoding: STOP wherever its probability reaches {p})",
-                model_dir.display()
-            ),
-            None => model_dir.display().to_string(),
+        let mut rules = Vec::new();
+        if let Some(p) = self.package.stop_threshold {
+            rules.push(format!("STOP wherever its probability reaches {p}"));
+        }
+        if let Some(k) = self.package.stop_patience {
+            rules.push(format!(
+                "end after {k} decisions without a new best STOP probability"
+            ));
+        }
+        match rules.is_empty() {
+            true => model_dir.display().to_string(),
+            false => format!("{} (decoding: {})", model_dir.display(), rules.join("; ")),
         }
     }
 

@@ -38,6 +38,9 @@ pub struct Endings {
     pub stop: usize,
     pub max_steps: usize,
     pub no_node_left: usize,
+    /// Ended by `stop_patience` (absent in folders written before it existed).
+    #[serde(default)]
+    pub patience: usize,
 }
 
 impl Endings {
@@ -48,6 +51,7 @@ impl Endings {
                 vln_nav::StopReason::Stop => e.stop += 1,
                 vln_nav::StopReason::MaxSteps => e.max_steps += 1,
                 vln_nav::StopReason::NoNodeLeft => e.no_node_left += 1,
+                vln_nav::StopReason::Patience => e.patience += 1,
             }
         }
         e
@@ -55,7 +59,7 @@ impl Endings {
 
     /// Share (%) of episodes that ended at the decision limit.
     pub fn at_limit_pct(&self) -> f64 {
-        let n = self.stop + self.max_steps + self.no_node_left;
+        let n = self.stop + self.max_steps + self.no_node_left + self.patience;
         if n == 0 {
             0.0
         } else {

@@ -107,6 +107,11 @@ pub struct NavConfig {
     /// higher (a property of the trained model, chosen on val seen; `None` = upstream's plain
     /// argmax). Applied after DART's anti-loop; never during training's own action choice.
     pub stop_threshold: Option<f32>,
+    /// Decoding: end the episode (moving to the visited node with the best STOP probability, as
+    /// at the decision limit) once this many decisions have passed without a new best STOP
+    /// probability (`None` = upstream: only STOP or the limit end it). Chosen on val seen;
+    /// never during training's own action choice.
+    pub stop_patience: Option<usize>,
 }
 
 impl NavConfig {
@@ -121,6 +126,7 @@ impl NavConfig {
             stop_pos,
             view_text_match,
             stop_threshold,
+            stop_patience,
         } = self;
         let mut s = format!(
             "NavConfig {{ max_action_len: {max_action_len:?}, max_instr_len: {max_instr_len:?}, \
@@ -128,6 +134,9 @@ impl NavConfig {
         );
         if let Some(t) = stop_threshold {
             s.push_str(&format!(" stop_threshold: {t:?}"));
+        }
+        if let Some(k) = stop_patience {
+            s.push_str(&format!(" stop_patience: {k:?}"));
         }
         s
     }
@@ -142,6 +151,7 @@ impl Default for NavConfig {
             stop_pos: env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
             stop_threshold: None,
+            stop_patience: None,
         }
     }
 }
@@ -153,6 +163,8 @@ pub enum StopReason {
     Stop,
     NoNodeLeft,
     MaxSteps,
+    /// `stop_patience` decisions passed without a new best STOP probability.
+    Patience,
 }
 
 /// One navigated episode.
@@ -386,6 +398,9 @@ struct Rollout<'n, 'a, 'p> {
     elevation: f64,
     path: Vec<usize>,
     headings: Vec<(f64, f64)>,
+    /// The best STOP probability seen so far and the decision at which it was seen
+    /// ([`NavConfig::stop_patience`]).
+    best_stop_seen: (f32, usize),
     /// Per-step record, kept only by [`Navigator::run_traced`].
     trace: Option<Vec<StepTrace>>,
 }
@@ -428,6 +443,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             elevation,
             path: vec![start],
             headings: vec![(heading, elevation)],
+            best_stop_seen: (f32::NEG_INFINITY, 0),
             trace: None,
         })
     }

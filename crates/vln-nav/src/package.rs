@@ -52,6 +52,9 @@ pub struct ModelPackage {
     /// See [`crate::NavConfig::stop_threshold`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop_threshold: Option<f32>,
+    /// See [`crate::NavConfig::stop_patience`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_patience: Option<usize>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -99,6 +102,7 @@ impl ModelPackage {
             stop_pos: self.stop_pos,
             view_text_match: self.view_text_match.clone(),
             stop_threshold: self.stop_threshold,
+            stop_patience: self.stop_patience,
         }
     }
 }
@@ -119,6 +123,7 @@ mod tests {
             stop_pos: crate::env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
             stop_threshold: Some(0.4),
+            stop_patience: Some(3),
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
@@ -153,9 +158,10 @@ mod tests {
                 min.max_instr_len,
                 min.features,
                 min.stop_pos,
-                min.stop_threshold
+                min.stop_threshold,
+                min.stop_patience
             ),
-            (15, 200, None, crate::env::StopPosFeature::Zeros, None)
+            (15, 200, None, crate::env::StopPosFeature::Zeros, None, None)
         );
         // Malformed config names the file.
         std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();

@@ -286,6 +286,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             _ => None,
         };
         self.gmap.record_stop(cur, probs[0], og);
+        if probs[0] > self.best_stop_seen.0 {
+            self.best_stop_seen = (probs[0], t);
+        }
+        let decoding = self.policy.is_none();
 
         let a = match self.policy.as_deref_mut() {
             Some(policy) => {
@@ -361,6 +365,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             Step::End(StopReason::NoNodeLeft)
         } else if t + 1 == nav.cfg.max_action_len {
             Step::End(StopReason::MaxSteps)
+        } else if decoding
+            && nav
+                .cfg
+                .stop_patience
+                .is_some_and(|k| t >= self.best_stop_seen.1 + k)
+        {
+            Step::End(StopReason::Patience)
         } else {
             Step::Move(nodes[a - 1])
         })

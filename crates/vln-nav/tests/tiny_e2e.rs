@@ -392,27 +392,35 @@ fn lockstep_refuses_instructions_of_different_lengths() {
     assert!(err.contains("cannot share a batch"), "{err}");
 }
 
+/// Every episode of `s` run alone under `cfg`, with its per-step trace.
+fn traced_runs(
+    s: &Setup,
+    cfg: NavConfig,
+) -> Vec<(vln_nav::EpisodeResult, Vec<vln_nav::StepTrace>)> {
+    let nav = navigator(s, cfg);
+    s.episodes
+        .iter()
+        .map(|e| {
+            let t = nav.encode_text(e).unwrap();
+            nav.run_traced(e, &t).unwrap()
+        })
+        .collect()
+}
+
 /// The stop threshold ends an episode at the first decision whose STOP probability reaches
 /// it: 0 stops every episode where it starts, one above 1 never fires, and between them every
 /// episode ends no later than without it and follows the same path up to its end.
 #[test]
 fn stop_threshold_stops_at_the_first_decision_that_reaches_it() {
     let s = setup(Task::R2r, 53, 12);
-    let run = |tau: Option<f32>| -> Vec<(vln_nav::EpisodeResult, Vec<vln_nav::StepTrace>)> {
-        let nav = navigator(
+    let run = |tau: Option<f32>| {
+        traced_runs(
             &s,
             NavConfig {
                 stop_threshold: tau,
                 ..NavConfig::default()
             },
-        );
-        s.episodes
-            .iter()
-            .map(|e| {
-                let t = nav.encode_text(e).unwrap();
-                nav.run_traced(e, &t).unwrap()
-            })
-            .collect()
+        )
     };
     let plain = run(None);
     for (r, _) in run(Some(0.0)) {
@@ -451,4 +459,55 @@ fn stop_threshold_stops_at_the_first_decision_that_reaches_it() {
         changed > 0,
         "a median threshold must end some episode earlier"
     );
+}
+
+/// Stop patience ends an episode at the first decision that comes K decisions after the best
+/// STOP probability so far (unless STOP, a dead end or the limit ends it first), on the
+/// best-STOP node, with the same decisions before; a patience beyond the limit never fires.
+#[test]
+fn stop_patience_ends_k_decisions_after_the_best_stop_probability() {
+    let s = setup(Task::R2r, 54, 12);
+    let run = |k: Option<usize>| {
+        traced_runs(
+            &s,
+            NavConfig {
+                stop_patience: k,
+                ..NavConfig::default()
+            },
+        )
+    };
+    let plain = run(None);
+    for ((a, _), (b, _)) in plain
+        .iter()
+        .zip(&run(Some(NavConfig::default().max_action_len)))
+    {
+        assert_eq!((&a.path, a.decisions), (&b.path, b.decisions));
+    }
+    let k = 2;
+    let mut ended = 0;
+    for ((a, ta), (b, tb)) in plain.iter().zip(&run(Some(k))) {
+        let mut best = (f32::NEG_INFINITY, 0);
+        let mut fires = None;
+        for (t, x) in ta.iter().enumerate() {
+            if x.probs[0] > best.0 {
+                best = (x.probs[0], t);
+            }
+            if t + 1 < a.decisions && t >= best.1 + k {
+                fires = Some(t);
+                break;
+            }
+        }
+        match fires {
+            Some(t) => {
+                assert_eq!(b.decisions, t + 1, "{}", a.instr_id);
+                assert_eq!(b.stop_reason, vln_nav::StopReason::Patience);
+                ended += 1;
+            }
+            None => assert_eq!((&a.path, a.decisions), (&b.path, b.decisions)),
+        }
+        for (x, y) in ta.iter().zip(tb).take(b.decisions) {
+            assert_eq!((&x.viewpoint, x.action), (&y.viewpoint, y.action));
+        }
+    }
+    assert!(ended > 0, "a patience of {k} must end some episode earlier");
 }

@@ -66,6 +66,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: opts.features.text_match_ranges(opts.view_text_match),
         stop_threshold: None,
+        stop_patience: None,
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -299,6 +300,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             stop_pos: vln_nav::env::StopPosFeature::Upstream,
             view_text_match: opts.features.text_match_ranges(opts.view_text_match),
             stop_threshold: None,
+            stop_patience: None,
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,

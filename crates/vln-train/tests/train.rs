@@ -128,6 +128,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             stop_pos: Default::default(),
             view_text_match: Vec::new(),
             stop_threshold: None,
+            stop_patience: None,
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -204,6 +205,7 @@ fn checkpoint_resume_round_trip() {
         stop_pos: Default::default(),
         view_text_match: Vec::new(),
         stop_threshold: None,
+        stop_patience: None,
     };
     let st = TrainState {
         epoch: 2,

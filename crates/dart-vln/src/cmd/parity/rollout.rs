@@ -223,6 +223,7 @@ pub fn check(
                 stop_pos: vln_nav::env::StopPosFeature::Upstream,
                 view_text_match: Vec::new(),
                 stop_threshold: None,
+                stop_patience: None,
             },
         };
         let mut row = Row {
