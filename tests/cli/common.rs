@@ -70,6 +70,7 @@ pub fn tiny_model_on(
         view_text_match: Vec::new(),
         stop_threshold: None,
         stop_patience: None,
+        distance_penalty: None,
     }
     .write_config(dir)
     .unwrap();

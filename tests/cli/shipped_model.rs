@@ -179,6 +179,36 @@ fn stop_patience_flag_shortens_episodes_and_is_named() {
     }
 }
 
+/// `--distance-penalty G` lowers node probabilities by G per metre: the log names the rule, a
+/// huge G leaves STOP the only choice at the start, and bad values are refused.
+#[test]
+fn distance_penalty_flag_is_named_and_checked() {
+    let dir = tmp("distance-penalty");
+    let eval = |flag: &str, name: &str| eval_12(&dir, "--distance-penalty", flag, name);
+    let ((ok, _, err), _) = eval("off", "off.json");
+    assert!(ok, "{err}");
+    assert!(!err.contains("per metre of walk"), "{err}");
+    let ((ok, _, err), out) = eval("1000", "huge.json");
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("node probabilities lowered by 1000 per metre of walk"),
+        "{err}"
+    );
+    let trajs: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+    assert_eq!(trajs.len(), 12);
+    for t in &trajs {
+        assert_eq!(t["trajectory"].as_array().map(|p| p.len()), Some(1), "{t}");
+    }
+    for bad in ["0", "inf", "often"] {
+        let ((ok, _, err), _) = eval(bad, "bad.json");
+        assert!(
+            !ok && err.contains("expected a positive probability per metre or `off`"),
+            "{bad}: {err}"
+        );
+    }
+}
+
 #[test]
 fn shipped_reverie_model_keeps_its_slice_sr_and_rgs() {
     let (card, s) = slice_scores("reverie");

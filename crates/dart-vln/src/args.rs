@@ -200,40 +200,53 @@ pub struct ModelArgs {
     pub batch: usize,
     /// STOP wherever STOP's probability reaches P, even where a node scores higher (default: the model's config.json `stop_threshold`; `off` = upstream's plain argmax).
     #[arg(long, value_name = "P|off", value_parser = parse_stop_threshold)]
-    pub stop_threshold: Option<StopThreshold>,
+    pub stop_threshold: Option<OffOr<f32>>,
     /// End an episode (on its best-STOP node, as at the decision limit) after K decisions without a new best STOP probability (default: the model's config.json `stop_patience`; `off` = upstream: STOP or the limit only).
     #[arg(long, value_name = "K|off", value_parser = parse_stop_patience)]
-    pub stop_patience: Option<StopPatience>,
+    pub stop_patience: Option<OffOr<usize>>,
+    /// Lower each node's probability by G per metre of the walk to it on the explored graph before the argmax (STOP: no walk, never lowered) (default: the model's config.json `distance_penalty`; `off` = upstream).
+    #[arg(long, value_name = "G|off", value_parser = parse_distance_penalty)]
+    pub distance_penalty: Option<OffOr<f32>>,
 }
 
-/// A `--stop-patience` value: a number of decisions, or none (`off`).
+/// A flag value that is a number or none (`off`), for the decoding rules whose default is the
+/// model's config.json.
 #[derive(Debug, Clone, Copy)]
-pub struct StopPatience(pub Option<usize>);
+pub struct OffOr<T>(pub Option<T>);
 
-fn parse_stop_patience(s: &str) -> Result<StopPatience, String> {
+/// Parses `off` or a `T` that passes `valid` (`expected` names the valid values).
+fn parse_off_or<T: std::str::FromStr>(
+    s: &str,
+    valid: impl Fn(&T) -> bool,
+    expected: &str,
+) -> Result<OffOr<T>, String> {
     if s == "off" {
-        return Ok(StopPatience(None));
+        return Ok(OffOr(None));
     }
-    match s.parse::<usize>() {
-        Ok(k) if k >= 1 => Ok(StopPatience(Some(k))),
-        _ => Err(format!(
-            "{s:?}: expected a number of decisions (at least 1) or `off`"
-        )),
+    match s.parse::<T>() {
+        Ok(v) if valid(&v) => Ok(OffOr(Some(v))),
+        _ => Err(format!("{s:?}: expected {expected} or `off`")),
     }
 }
 
-/// A `--stop-threshold` value: a probability, or none (`off`).
-#[derive(Debug, Clone, Copy)]
-pub struct StopThreshold(pub Option<f32>);
+fn parse_stop_threshold(s: &str) -> Result<OffOr<f32>, String> {
+    parse_off_or(
+        s,
+        |p: &f32| *p > 0.0 && *p <= 1.0,
+        "a probability in (0, 1]",
+    )
+}
 
-fn parse_stop_threshold(s: &str) -> Result<StopThreshold, String> {
-    if s == "off" {
-        return Ok(StopThreshold(None));
-    }
-    match s.parse::<f32>() {
-        Ok(p) if p > 0.0 && p <= 1.0 => Ok(StopThreshold(Some(p))),
-        _ => Err(format!("{s:?}: expected a probability in (0, 1] or `off`")),
-    }
+fn parse_stop_patience(s: &str) -> Result<OffOr<usize>, String> {
+    parse_off_or(s, |k: &usize| *k >= 1, "a number of decisions (at least 1)")
+}
+
+fn parse_distance_penalty(s: &str) -> Result<OffOr<f32>, String> {
+    parse_off_or(
+        s,
+        |g: &f32| g.is_finite() && *g > 0.0,
+        "a positive probability per metre",
+    )
 }
 
 /// Default `--batch`: see the README's latency table for how it was chosen.
@@ -271,11 +284,14 @@ impl ModelArgs {
             },
         )?;
         s.batch = self.batch;
-        if let Some(StopThreshold(p)) = self.stop_threshold {
+        if let Some(OffOr(p)) = self.stop_threshold {
             s.package.stop_threshold = p;
         }
-        if let Some(StopPatience(k)) = self.stop_patience {
+        if let Some(OffOr(k)) = self.stop_patience {
             s.package.stop_patience = k;
+        }
+        if let Some(OffOr(g)) = self.distance_penalty {
+            s.package.distance_penalty = g;
         }
         Ok(s)
     }

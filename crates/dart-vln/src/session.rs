@@ -245,6 +245,11 @@ impl Session {
                 "end after {k} decisions without a new best STOP probability"
             ));
         }
+        if let Some(g) = self.package.distance_penalty {
+            rules.push(format!(
+                "node probabilities lowered by {g} per metre of walk"
+            ));
+        }
         match rules.is_empty() {
             true => model_dir.display().to_string(),
             false => format!("{} (decoding: {})", model_dir.display(), rules.join("; ")),

@@ -112,6 +112,12 @@ pub struct NavConfig {
     /// probability (`None` = upstream: only STOP or the limit end it). Chosen on val seen;
     /// never during training's own action choice.
     pub stop_patience: Option<usize>,
+    /// Decoding: before the argmax, each node's probability (after DART's anti-loop) drops by
+    /// this much per metre of the explored-graph walk from the current node to it; STOP, which
+    /// walks nowhere, keeps its own. Far jumps back to old frontier nodes are what lengthens
+    /// the paths of a navigator that acts on the whole graph (SPL). `None` = upstream. Chosen
+    /// on val seen; never during training's own action choice.
+    pub distance_penalty: Option<f32>,
 }
 
 impl NavConfig {
@@ -127,6 +133,7 @@ impl NavConfig {
             view_text_match,
             stop_threshold,
             stop_patience,
+            distance_penalty,
         } = self;
         let mut s = format!(
             "NavConfig {{ max_action_len: {max_action_len:?}, max_instr_len: {max_instr_len:?}, \
@@ -137,6 +144,9 @@ impl NavConfig {
         }
         if let Some(k) = stop_patience {
             s.push_str(&format!(" stop_patience: {k:?}"));
+        }
+        if let Some(g) = distance_penalty {
+            s.push_str(&format!(" distance_penalty: {g:?}"));
         }
         s
     }
@@ -152,6 +162,7 @@ impl Default for NavConfig {
             view_text_match: Vec::new(),
             stop_threshold: None,
             stop_patience: None,
+            distance_penalty: None,
         }
     }
 }

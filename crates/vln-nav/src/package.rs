@@ -55,6 +55,9 @@ pub struct ModelPackage {
     /// See [`crate::NavConfig::stop_patience`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop_patience: Option<usize>,
+    /// See [`crate::NavConfig::distance_penalty`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_penalty: Option<f32>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -103,6 +106,7 @@ impl ModelPackage {
             view_text_match: self.view_text_match.clone(),
             stop_threshold: self.stop_threshold,
             stop_patience: self.stop_patience,
+            distance_penalty: self.distance_penalty,
         }
     }
 }
@@ -124,6 +128,7 @@ mod tests {
             view_text_match: Vec::new(),
             stop_threshold: Some(0.4),
             stop_patience: Some(3),
+            distance_penalty: Some(0.02),
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
@@ -159,9 +164,18 @@ mod tests {
                 min.features,
                 min.stop_pos,
                 min.stop_threshold,
-                min.stop_patience
+                min.stop_patience,
+                min.distance_penalty
             ),
-            (15, 200, None, crate::env::StopPosFeature::Zeros, None, None)
+            (
+                15,
+                200,
+                None,
+                crate::env::StopPosFeature::Zeros,
+                None,
+                None,
+                None
+            )
         );
         // Malformed config names the file.
         std::fs::write(dir.join(CONFIG_FILE), b"{\"model\": ").unwrap();

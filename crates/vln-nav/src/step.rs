@@ -335,9 +335,19 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                         source,
                     })?;
                 self.counters.record(&outcome);
+                let chosen = match nav.cfg.distance_penalty {
+                    Some(g) => {
+                        let mut q = outcome.probs.clone();
+                        for (qv, &v) in q[1..].iter_mut().zip(&nodes) {
+                            *qv -= g * self.gmap.distance(cur, v) as f32;
+                        }
+                        dart::argmax_selectable(&q, &selectable)
+                    }
+                    None => outcome.action,
+                };
                 let action = match nav.cfg.stop_threshold {
-                    Some(tau) if outcome.action != 0 && probs[0] >= tau => 0,
-                    _ => outcome.action,
+                    Some(tau) if chosen != 0 && probs[0] >= tau => 0,
+                    _ => chosen,
                 };
                 if let Some(trace) = self.trace.as_mut() {
                     trace.push(StepTrace {

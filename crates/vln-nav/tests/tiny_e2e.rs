@@ -511,3 +511,68 @@ fn stop_patience_ends_k_decisions_after_the_best_stop_probability() {
     }
     assert!(ended > 0, "a patience of {k} must end some episode earlier");
 }
+
+/// The distance penalty: at every decision the action is the first argmax of the probabilities
+/// after anti-loop minus `g` per metre of the explored-graph walk to each node (the graph
+/// rebuilt here from the decision nodes and their scan neighbours, as the navigator builds
+/// it); STOP is never lowered, so a huge `g` stops every episode where it starts.
+#[test]
+fn distance_penalty_picks_the_best_probability_minus_walk() {
+    let s = setup(Task::R2r, 55, 12);
+    let run = |g: Option<f32>| {
+        traced_runs(
+            &s,
+            NavConfig {
+                distance_penalty: g,
+                ..NavConfig::default()
+            },
+        )
+    };
+    for (r, _) in run(Some(1e6)) {
+        assert_eq!((r.decisions, r.path.len()), (1, 1), "{}", r.instr_id);
+        assert_eq!(r.stop_reason, vln_nav::StopReason::Stop);
+    }
+    let plain = run(None);
+    let mut changed = 0;
+    for g in [0.002f32, 0.01] {
+        for (e, ((a, ta), (b, tb))) in s.episodes.iter().zip(plain.iter().zip(&run(Some(g)))) {
+            let scan = s.scans.get(&e.scan).unwrap();
+            let idx = |vp: &str| scan.index_of(vp).unwrap();
+            // The navigator's own edge length (`GraphMap::update_graph`).
+            let metres = |u: usize, v: usize| {
+                let (p, q) = (scan.viewpoint(u).pos, scan.viewpoint(v).pos);
+                ((q.x - p.x).powi(2) + (q.y - p.y).powi(2) + (q.z - p.z).powi(2)).sqrt()
+            };
+            let mut graph = dart::FloydGraph::new();
+            for x in tb {
+                let cur = idx(&x.viewpoint);
+                for c in scan.candidates(cur) {
+                    graph.add_edge(&cur, &c.viewpoint, metres(cur, c.viewpoint));
+                }
+                graph.update(&cur);
+                let q: Vec<f32> = (0..x.probs.len())
+                    .map(|j| match j {
+                        0 => x.probs[0] - x.penalties[0],
+                        _ => {
+                            let d = graph.distance(&cur, &idx(&x.nodes[j - 1])).unwrap();
+                            x.probs[j] - x.penalties[j] - g * d as f32
+                        }
+                    })
+                    .collect();
+                let selectable: Vec<bool> = x.fused_logits.iter().map(|l| l.is_finite()).collect();
+                assert_eq!(
+                    x.action,
+                    dart::argmax_selectable(&q, &selectable),
+                    "{} g={g}",
+                    a.instr_id
+                );
+            }
+            changed += usize::from(ta.iter().zip(tb).any(|(x, y)| x.action != y.action));
+            assert!(b.decisions >= 1);
+        }
+    }
+    assert!(
+        changed > 0,
+        "a small distance penalty must change some decision"
+    );
+}

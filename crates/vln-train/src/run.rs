@@ -67,6 +67,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         view_text_match: opts.features.text_match_ranges(opts.view_text_match),
         stop_threshold: None,
         stop_patience: None,
+        distance_penalty: None,
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -301,6 +302,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             view_text_match: opts.features.text_match_ranges(opts.view_text_match),
             stop_threshold: None,
             stop_patience: None,
+            distance_penalty: None,
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,

@@ -129,6 +129,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             view_text_match: Vec::new(),
             stop_threshold: None,
             stop_patience: None,
+            distance_penalty: None,
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -206,6 +207,7 @@ fn checkpoint_resume_round_trip() {
         view_text_match: Vec::new(),
         stop_threshold: None,
         stop_patience: None,
+        distance_penalty: None,
     };
     let st = TrainState {
         epoch: 2,

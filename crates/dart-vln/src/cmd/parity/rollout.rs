@@ -224,6 +224,7 @@ pub fn check(
                 view_text_match: Vec::new(),
                 stop_threshold: None,
                 stop_patience: None,
+                distance_penalty: None,
             },
         };
         let mut row = Row {
