@@ -19,6 +19,9 @@ pub struct GraphMap {
     /// Stop probability (and REVERIE grounded object) recorded at each decision node, in
     /// first-visit order so ties go to the earliest node as upstream.
     stop_scores: Vec<(Node, f32, Option<String>)>,
+    /// The best STOP probability of any decision so far (a node's revisit may lower its entry
+    /// in `stop_scores`, never this) and that decision's index ([`crate::NavConfig::stop_patience`]).
+    best_decision: (f32, usize),
     pub start: Node,
 }
 
@@ -31,6 +34,7 @@ impl GraphMap {
             embeds: HashMap::new(),
             step_ids: HashMap::new(),
             stop_scores: Vec::new(),
+            best_decision: (f32::NEG_INFINITY, 0),
             start,
         }
     }
@@ -102,13 +106,22 @@ impl GraphMap {
         self.graph.distance(&a, &b).unwrap_or(f64::INFINITY)
     }
 
-    pub fn record_stop(&mut self, n: Node, p: f32, og: Option<String>) {
+    /// Records decision `t`'s stop probability `p` (and grounded object) at node `n`.
+    pub fn record_stop(&mut self, n: Node, t: usize, p: f32, og: Option<String>) {
+        if p > self.best_decision.0 {
+            self.best_decision = (p, t);
+        }
         if let Some(e) = self.stop_scores.iter_mut().find(|e| e.0 == n) {
             e.1 = p;
             e.2 = og;
         } else {
             self.stop_scores.push((n, p, og));
         }
+    }
+
+    /// The decision with the highest stop probability so far (the first on ties; 0 before any).
+    pub fn best_stop_decision(&self) -> usize {
+        self.best_decision.1
     }
 
     /// The decision node with the highest recorded stop probability (first on ties).

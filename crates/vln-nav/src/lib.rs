@@ -409,9 +409,6 @@ struct Rollout<'n, 'a, 'p> {
     elevation: f64,
     path: Vec<usize>,
     headings: Vec<(f64, f64)>,
-    /// The best STOP probability seen so far and the decision at which it was seen
-    /// ([`NavConfig::stop_patience`]).
-    best_stop_seen: (f32, usize),
     /// Per-step record, kept only by [`Navigator::run_traced`].
     trace: Option<Vec<StepTrace>>,
 }
@@ -454,7 +451,6 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             elevation,
             path: vec![start],
             headings: vec![(heading, elevation)],
-            best_stop_seen: (f32::NEG_INFINITY, 0),
             trace: None,
         })
     }

@@ -285,10 +285,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             }
             _ => None,
         };
-        self.gmap.record_stop(cur, probs[0], og);
-        if probs[0] > self.best_stop_seen.0 {
-            self.best_stop_seen = (probs[0], t);
-        }
+        self.gmap.record_stop(cur, t, probs[0], og);
         let decoding = self.policy.is_none();
 
         let a = match self.policy.as_deref_mut() {
@@ -379,7 +376,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             && nav
                 .cfg
                 .stop_patience
-                .is_some_and(|k| t >= self.best_stop_seen.1 + k)
+                .is_some_and(|k| t >= self.gmap.best_stop_decision() + k)
         {
             Step::End(StopReason::Patience)
         } else {
