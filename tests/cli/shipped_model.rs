@@ -106,6 +106,15 @@ fn eval_12(
     (r, out)
 }
 
+/// The number of viewpoints of each trajectory of a leaderboard file.
+fn hops(out: &std::path::Path) -> Vec<usize> {
+    let t: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
+    t.iter()
+        .map(|e| e["trajectory"].as_array().unwrap().len())
+        .collect()
+}
+
 /// `--stop-threshold` overrides the package's decoding: `off` is upstream's plain argmax, and
 /// a probability of 1e-6 stops every episode where it starts; out-of-range values are refused.
 #[test]
@@ -121,12 +130,7 @@ fn stop_threshold_flag_overrides_the_package() {
         err.contains("decoding: STOP wherever its probability reaches 0.000001"),
         "{err}"
     );
-    let text = std::fs::read_to_string(out).unwrap();
-    let trajs: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
-    assert_eq!(trajs.len(), 12);
-    for t in &trajs {
-        assert_eq!(t["trajectory"].as_array().map(|p| p.len()), Some(1), "{t}");
-    }
+    assert_eq!(hops(&out), vec![1; 12]);
     for bad in ["0", "1.5", "often"] {
         let ((ok, _, err), _) = eval(bad, "bad.json");
         assert!(
@@ -142,13 +146,6 @@ fn stop_threshold_flag_overrides_the_package() {
 fn stop_patience_flag_shortens_episodes_and_is_named() {
     let dir = tmp("stop-patience");
     let eval = |flag: &str, name: &str| eval_12(&dir, "--stop-patience", flag, name);
-    let hops = |out: &std::path::Path| -> Vec<usize> {
-        let t: Vec<serde_json::Value> =
-            serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
-        t.iter()
-            .map(|e| e["trajectory"].as_array().unwrap().len())
-            .collect()
-    };
     let ((ok, _, err), off) = eval("off", "off.json");
     assert!(ok, "{err}");
     assert!(
@@ -194,12 +191,7 @@ fn distance_penalty_flag_is_named_and_checked() {
         err.contains("node probabilities lowered by 1000 per metre of walk"),
         "{err}"
     );
-    let trajs: Vec<serde_json::Value> =
-        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap();
-    assert_eq!(trajs.len(), 12);
-    for t in &trajs {
-        assert_eq!(t["trajectory"].as_array().map(|p| p.len()), Some(1), "{t}");
-    }
+    assert_eq!(hops(&out), vec![1; 12]);
     for bad in ["0", "inf", "often"] {
         let ((ok, _, err), _) = eval(bad, "bad.json");
         assert!(
