@@ -263,6 +263,24 @@ fn bad_inputs_get_clear_errors() {
     );
 }
 
+/// A file that cannot be read is named once with its cause, the cause not repeated.
+#[test]
+fn missing_file_is_named_with_its_cause_once() {
+    let p = tmp("missing").join("none.json");
+    let (ok, _, err) = score(&["--task", "r2r", "--split", "val_seen"], &p);
+    assert!(!ok);
+    let line = err.lines().find(|l| l.starts_with("error:")).unwrap_or("");
+    assert!(
+        line.contains(&format!("cannot read {}", p.display())),
+        "{err}"
+    );
+    assert_eq!(
+        line.matches("No such file or directory").count(),
+        1,
+        "{err}"
+    );
+}
+
 #[test]
 fn unknown_scan_and_split_are_named() {
     // A data folder whose only episode lives in a building without a connectivity file.

@@ -22,7 +22,7 @@ create_exception!(
 
 /// The error as the command line prints it (`error: …` without the prefix).
 fn err(e: impl Into<anyhow::Error>) -> PyErr {
-    DartVlnError::new_err(format!("{:#}", e.into()))
+    DartVlnError::new_err(dart_vln::error_text(&e.into()))
 }
 
 fn task(name: &str) -> PyResult<Task> {

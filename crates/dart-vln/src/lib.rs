@@ -152,10 +152,27 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// An error and its causes on one line, `outer: cause: ...`, leaving out a cause whose text the
+/// line already ends with (the file errors name their source in their own message, and anyhow's
+/// `{:#}` would print it twice).
+pub fn error_text(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.is_empty() {
+            line = text;
+        } else if !line.ends_with(&text) {
+            line.push_str(": ");
+            line.push_str(&text);
+        }
+    }
+    line
 }
 
 /// With `GRIDMM_PROFILE=1`, where the model calls spent their time (wall ms summed over

@@ -469,7 +469,7 @@ fn fetch(ctx: &crate::ctx::Ctx, a: FetchArgs) -> anyhow::Result<()> {
                 }
             }
             Err(e) => {
-                bar.suspend(|| eprintln!("error: {e:#}"));
+                bar.suspend(|| eprintln!("error: {}", crate::error_text(&e)));
                 failed.push(rel.clone());
             }
         }
