@@ -281,3 +281,92 @@ fn lockstep_batches_write_the_trajectories_of_batch_one() {
     let (ok, _, err) = dart_vln(&["eval", "--batch", "0", "--out", "x.json"]);
     assert!(!ok && err.contains("--batch 0"), "{err}");
 }
+
+/// `--trace` writes one line per episode with every decision, and the same trajectories as a
+/// batched run: a decision's probabilities sum to 1 over STOP and its nodes, the first decision
+/// stands where the trajectory starts, every later one where the previous action led, and a
+/// STOP ends the trajectory where it was taken.
+#[test]
+fn trace_writes_every_decision_of_the_same_trajectories() {
+    let d = tmp("trace");
+    let run = |name: &str, extra: &[&str]| {
+        let out = d.join(name);
+        let mut args = vec![
+            "-q",
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            "val_unseen",
+            "--variant",
+            "decay+anti-loop",
+            "--limit",
+            "12",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (ok, _, err) = dart_vln(&args);
+        (ok, err, out)
+    };
+    let trace = d.join("t.jsonl");
+    let (ok, err, plain) = run("plain.json", &[]);
+    assert!(ok, "{err}");
+    let (ok, err, traced) = run("traced.json", &["--trace", trace.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert_eq!(
+        std::fs::read(&plain).unwrap(),
+        std::fs::read(&traced).unwrap()
+    );
+    let trajs: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(&traced).unwrap()).unwrap();
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&trace)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 12);
+    let mut stops = 0;
+    for (t, l) in trajs.iter().zip(&lines) {
+        assert_eq!(t["instr_id"], l["instr_id"]);
+        let id = &l["instr_id"];
+        let path: Vec<&str> = t["trajectory"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p[0].as_str().unwrap())
+            .collect();
+        let steps = l["steps"].as_array().unwrap();
+        assert!(!steps.is_empty() && steps.len() <= 15, "{id}");
+        assert_eq!(steps[0]["viewpoint"], path[0]);
+        let target = |s: &serde_json::Value| -> Option<String> {
+            let a = s["action"].as_u64().unwrap() as usize;
+            (a > 0).then(|| s["nodes"][a - 1].as_str().unwrap().to_string())
+        };
+        for w in steps.windows(2) {
+            assert_eq!(target(&w[0]).as_deref(), w[1]["viewpoint"].as_str(), "{id}");
+        }
+        for s in steps {
+            let probs: Vec<f64> = s["probs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| p.as_f64().unwrap())
+                .collect();
+            assert_eq!(probs.len(), s["nodes"].as_array().unwrap().len() + 1);
+            assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{s}");
+        }
+        // A STOP ends where it was taken (the limit moves to the best-STOP node instead).
+        let last = steps.last().unwrap();
+        if last["action"] == 0 {
+            assert_eq!(last["viewpoint"].as_str(), path.last().copied(), "{id}");
+            stops += 1;
+        }
+    }
+    assert!(stops > 0, "some of the 12 episodes end with STOP");
+    let (ok, err, _) = run(
+        "same.json",
+        &["--trace", d.join("same.json").to_str().unwrap()],
+    );
+    assert!(!ok && err.contains("the same file as --out"), "{err}");
+}

@@ -364,19 +364,7 @@ impl Session {
         let todo: Vec<usize> = (0..self.episodes.len())
             .filter(|&i| !done.contains_key(&self.episodes[i].instr_id))
             .collect();
-        let bar = if quiet {
-            ProgressBar::hidden()
-        } else {
-            ProgressBar::new(self.episodes.len() as u64)
-        };
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
-            )
-            .expect("valid template")
-            .progress_chars("=> "),
-        );
-        bar.set_message(label.to_string());
+        let bar = progress_bar(self.episodes.len(), label, quiet);
         bar.set_position(done.len() as u64);
         // Lockstep batches of one instruction length, run in parallel; batch 1 = one episode
         // per group. Each finished batch is journaled at once.
@@ -419,4 +407,46 @@ impl Session {
             .map(|e| by_id.remove(&e.instr_id).expect("every episode ran"))
             .collect())
     }
+
+    /// Runs every episode alone (batch 1) with its per-decision trace, in split order. No
+    /// journal: a trace is for reading decisions, and a split's run takes minutes.
+    pub fn run_traced(
+        &self,
+        nav: &Navigator<'_>,
+        texts: &[EncodedText],
+        label: &str,
+        quiet: bool,
+    ) -> anyhow::Result<Vec<(EpisodeResult, Vec<vln_nav::StepTrace>)>> {
+        let bar = progress_bar(self.episodes.len(), label, quiet);
+        let out = self
+            .episodes
+            .par_iter()
+            .zip(texts)
+            .map(|(e, t)| {
+                let r = nav.run_traced(e, t)?;
+                bar.inc(1);
+                Ok(r)
+            })
+            .collect::<anyhow::Result<_>>();
+        bar.finish_and_clear();
+        out
+    }
+}
+
+/// The progress bar of a run of `n` episodes labelled `label` (hidden when `quiet`).
+fn progress_bar(n: usize, label: &str, quiet: bool) -> ProgressBar {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(n as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg:>16} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(label.to_string());
+    bar
 }

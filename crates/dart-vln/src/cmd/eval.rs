@@ -33,6 +33,11 @@ pub struct EvalArgs {
     pub shard: Option<Shard>,
     #[command(flatten)]
     pub dart: DartArgs,
+    /// Also write every decision as JSON lines, one episode per line: where the agent stood,
+    /// the graph nodes, fused scores, probabilities, anti-loop penalties and the action taken.
+    /// Runs the episodes one at a time (same results as batches) and without a journal.
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<PathBuf>,
 }
 
 pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
@@ -41,14 +46,32 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
     let nav = session.navigator(cfg);
     let t0 = std::time::Instant::now();
     let texts = session.encode_all(&nav)?;
-    let journal = a.out.with_extension("jsonl");
-    let results = session.run(
-        &nav,
-        &texts,
-        &a.variant.to_string(),
-        ctx.quiet,
-        Some(&journal),
-    )?;
+    let label = a.variant.to_string();
+    let results = match &a.trace {
+        None => session.run(
+            &nav,
+            &texts,
+            &label,
+            ctx.quiet,
+            Some(&a.out.with_extension("jsonl")),
+        )?,
+        Some(path) => {
+            if *path == a.out {
+                anyhow::bail!("--trace {}: the same file as --out", path.display());
+            }
+            let traced = session.run_traced(&nav, &texts, &label, ctx.quiet)?;
+            let mut lines = Vec::new();
+            for (r, steps) in &traced {
+                serde_json::to_writer(
+                    &mut lines,
+                    &serde_json::json!({"instr_id": r.instr_id, "steps": steps}),
+                )?;
+                lines.push(b'\n');
+            }
+            vln_data::io::write_atomic(path, &lines)?;
+            traced.into_iter().map(|(r, _)| r).collect()
+        }
+    };
     let secs = t0.elapsed().as_secs_f64();
     let text = serde_json::to_vec(&leaderboard_json(&results))?;
     vln_data::io::write_atomic(&a.out, &text)?;
