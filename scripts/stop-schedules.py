@@ -70,6 +70,17 @@ for i, st in steps.items():
             sys.exit(f"{i}: STOP was not the argmax; trace a run with --stop-threshold off")
 
 
+def quartiles(xs):
+    xs = sorted(xs)
+    return " / ".join(f"{xs[min(len(xs) - 1, int(q * len(xs)))]:.3f}" for q in (0.25, 0.5, 0.75)) if xs else "-"
+
+
+stopped = [st[-1]["probs"][0] for st in steps.values() if st and st[-1]["action"] == 0]
+walked_on = [max(s["probs"][0] for s in st) for st in steps.values() if st and st[-1]["action"] != 0]
+print(f"{len(stopped)} episodes chose STOP, at a STOP probability of {quartiles(stopped)} (quartiles);")
+print(f"{len(walked_on)} never did; their best STOP probability on the way: {quartiles(walked_on)}\n")
+
+
 def replay(tau0, turn, tau1):
     out = []
     for t in trajs:
