@@ -205,8 +205,8 @@ pub struct EncodedText {
     pub sub: Option<vln_text::SubInstructionEmbeddings>,
 }
 
-/// What one decision step saw and chose, for checking the loop against a reference
-/// ([`Navigator::run_traced`]).
+/// What one decision step saw and chose ([`Navigator::run_traced`]): for checking the loop
+/// against a reference, and what `dart-vln eval --trace` writes.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct StepTrace {
     /// Where the agent stood.

@@ -34,8 +34,9 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub dart: DartArgs,
     /// Also write every decision as JSON lines, one episode per line: where the agent stood,
-    /// the graph nodes, fused scores, probabilities, anti-loop penalties and the action taken.
-    /// Runs the episodes one at a time (same results as batches) and without a journal.
+    /// the graph nodes, fused scores (null where a node cannot be chosen), probabilities,
+    /// anti-loop penalties and the action taken (0 = STOP, k = node k). Runs the episodes one
+    /// at a time (same results as batches) and without a journal.
     #[arg(long, value_name = "FILE")]
     pub trace: Option<PathBuf>,
 }
