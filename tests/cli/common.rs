@@ -71,6 +71,7 @@ pub fn tiny_model_on(
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,
+        stop_head: None,
     }
     .write_config(dir)
     .unwrap();

@@ -16,5 +16,6 @@ mod setup;
 mod shard_merge;
 mod shipped_model;
 mod show;
+mod stop_head;
 mod sweep;
 mod train;

@@ -207,6 +207,9 @@ pub struct ModelArgs {
     /// Lower each node's probability by G per metre of the walk to it on the explored graph before the argmax (STOP: no walk, never lowered) (default: the model's config.json `distance_penalty`; `off` = upstream).
     #[arg(long, value_name = "G|off", value_parser = parse_distance_penalty)]
     pub distance_penalty: Option<OffOr<f32>>,
+    /// STOP wherever the model's STOP critic (`stop-head.safetensors`, from `train-stop-head`) gives stopping here a success probability of at least P (default: the model's config.json `stop_head`; `off` = the navigator's own STOP score only).
+    #[arg(long, value_name = "P|off", value_parser = parse_stop_threshold)]
+    pub stop_head: Option<OffOr<f32>>,
 }
 
 /// A flag value that is a number or none (`off`), for the decoding rules whose default is the
@@ -293,6 +296,10 @@ impl ModelArgs {
         if let Some(OffOr(g)) = self.distance_penalty {
             s.package.distance_penalty = g;
         }
+        if let Some(OffOr(p)) = self.stop_head {
+            s.package.stop_head = p;
+        }
+        s.load_stop_head(&self.model_dir(task))?;
         Ok(s)
     }
 }

@@ -27,7 +27,7 @@ mod svg;
 
 use cmd::{
     average, bench, compare, convert, data, eval, export, features, merge, parity, score, setup,
-    show, sweep, train,
+    show, sweep, train, train_stop_head,
 };
 
 use clap::{Parser, Subcommand};
@@ -80,6 +80,8 @@ enum Command {
     Show(show::ShowArgs),
     /// Train the project's small GridMM on semantic observations (imitation learning).
     Train(train::TrainArgs),
+    /// Fit a navigator's STOP critic to its own decisions on the train split (a new package).
+    TrainStopHead(train_stop_head::TrainStopHeadArgs),
     /// Average the weights of packages of one model (e.g. a run's last epochs) into a new package.
     Average(average::AverageArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
@@ -141,6 +143,7 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
         Command::Setup(a) => setup::run(a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Average(a) => average::run(a),
+        Command::TrainStopHead(a) => train_stop_head::run(&ctx, a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),
         Command::Data(c) => data::run(&ctx, c),

@@ -145,6 +145,9 @@ pub struct Session {
     weights_sha256: String,
     /// Episodes per lockstep batch in [`Self::run`] (1 = one episode per model call).
     pub batch: usize,
+    /// The STOP critic and the SHA-256 of its file, when the `stop_head` rule is set
+    /// ([`Self::load_stop_head`]).
+    stop_head: Option<(vln_nav::StopHead, String)>,
 }
 
 impl Session {
@@ -206,7 +209,21 @@ impl Session {
             tokenizer,
             weights_sha256,
             batch: 1,
+            stop_head: None,
         })
+    }
+
+    /// Loads the STOP critic of the package in `model_dir` when the package's (or the
+    /// flags') `stop_head` rule is set; without the rule, none is used.
+    pub fn load_stop_head(&mut self, model_dir: &Path) -> anyhow::Result<()> {
+        self.stop_head = match self.package.load_stop_head(model_dir)? {
+            Some(head) => {
+                let file = model_dir.join(vln_nav::stop_head::STOP_HEAD_FILE);
+                Some((head, vln_data::io::sha256_file(&file)?))
+            }
+            None => None,
+        };
+        Ok(())
     }
 
     pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
@@ -220,6 +237,7 @@ impl Session {
                 .as_ref()
                 .map(|t| t as &dyn vln_text::TextFeatures),
             cfg: self.package.nav_config(dart),
+            stop_head: self.stop_head.as_ref().map(|(h, _)| h),
         }
     }
 
@@ -250,6 +268,11 @@ impl Session {
                 "node probabilities lowered by {g} per metre of walk"
             ));
         }
+        if let Some(p) = self.package.stop_head {
+            rules.push(format!(
+                "STOP wherever the STOP critic gives success at least {p}"
+            ));
+        }
         match rules.is_empty() {
             true => model_dir.display().to_string(),
             false => format!("{} (decoding: {})", model_dir.display(), rules.join("; ")),
@@ -266,6 +289,9 @@ impl Session {
         h.update(serde_json::to_vec(&self.package.model)?);
         h.update(self.observations.setting().as_bytes());
         h.update(nav.cfg.fingerprint().as_bytes());
+        if let Some((_, sha)) = &self.stop_head {
+            h.update(sha.as_bytes());
+        }
         Ok(h.finalize()
             .iter()
             .take(8)
@@ -408,14 +434,16 @@ impl Session {
             .collect())
     }
 
-    /// Runs every episode alone (batch 1) with its per-decision trace, in split order. No
-    /// journal: a trace is for reading decisions, and a split's run takes minutes.
+    /// Runs every episode alone (batch 1) with its per-decision trace, in split order; with
+    /// `keep_states`, each decision also keeps the STOP critic's input. No journal: a trace is
+    /// for reading decisions, and a split's run takes minutes.
     pub fn run_traced(
         &self,
         nav: &Navigator<'_>,
         texts: &[EncodedText],
         label: &str,
         quiet: bool,
+        keep_states: bool,
     ) -> anyhow::Result<Vec<(EpisodeResult, Vec<vln_nav::StepTrace>)>> {
         let bar = progress_bar(self.episodes.len(), label, quiet);
         let out = self
@@ -423,7 +451,10 @@ impl Session {
             .par_iter()
             .zip(texts)
             .map(|(e, t)| {
-                let r = nav.run_traced(e, t)?;
+                let r = match keep_states {
+                    true => nav.run_collecting(e, t)?,
+                    false => nav.run_traced(e, t)?,
+                };
                 bar.inc(1);
                 Ok(r)
             })

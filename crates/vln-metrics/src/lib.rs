@@ -165,6 +165,24 @@ impl Summary {
     }
 }
 
+/// Whether an episode that ends at viewpoint `vp` succeeds ([`score_episode`]'s rule):
+/// R2R within [`measures::SUCCESS_RADIUS`] of the reference path's end, REVERIE at one of
+/// `goals`. `reference` and `goals` hold viewpoint indices of `scan`.
+pub fn success_at(
+    task: Task,
+    scan: &Scan,
+    vp: usize,
+    reference: &[usize],
+    goals: &[usize],
+) -> bool {
+    match task {
+        Task::R2r => reference
+            .last()
+            .is_some_and(|&g| scan.distance(vp, g) < measures::SUCCESS_RADIUS),
+        Task::Reverie => goals.contains(&vp),
+    }
+}
+
 /// Scores one validated episode; `path` holds viewpoint indices, one per hop.
 pub fn score_episode(
     task: Task,
@@ -181,17 +199,8 @@ pub fn score_episode(
     let last = *path.last().expect("validated path is non-empty");
     let goal_end = *reference.last().expect("reference is non-empty");
     let ne = d(last, goal_end);
-    let (success, oracle) = match task {
-        Task::R2r => (
-            ne < measures::SUCCESS_RADIUS,
-            path.iter()
-                .any(|&p| d(p, goal_end) < measures::SUCCESS_RADIUS),
-        ),
-        Task::Reverie => (
-            goals.contains(&last),
-            path.iter().any(|p| goals.contains(p)),
-        ),
-    };
+    let at = |vp: usize| success_at(task, scan, vp, reference, goals);
+    let (success, oracle) = (at(last), path.iter().any(|&p| at(p)));
     let success = success as u8 as f64;
     let eff = measures::efficiency(ref_len, tl);
     let ndtw = measures::ndtw(path, reference, &d);

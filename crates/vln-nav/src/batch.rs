@@ -221,7 +221,8 @@ impl<'a> Navigator<'a> {
                     .transpose()
                     .map_err(tensor_err)?;
                 let r = lanes[i].rollout.as_mut().expect("active lane");
-                match r.decide(t, pend, &fused, obj.as_ref())? {
+                let states = r.stop_states(&out, k)?;
+                match r.decide(t, pend, &fused, obj.as_ref(), states)? {
                     Step::Move(target) => r.move_to(target),
                     Step::End(reason) => ended.push((i, reason)),
                 }

@@ -18,12 +18,14 @@ pub mod env;
 pub mod graph_map;
 pub mod package;
 mod step;
+pub mod stop_head;
 pub mod text_match;
 
 pub use batch::lockstep_groups;
 
 pub use graph_map::GraphMap;
 pub use package::{ModelPackage, PackageError};
+pub use stop_head::StopHead;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use dart::{AntiLoop, AntiLoopCounters, AntiLoopState, DartConfig, SlotMemory};
@@ -118,6 +120,12 @@ pub struct NavConfig {
     /// the paths of a navigator that acts on the whole graph (SPL). `None` = upstream. Chosen
     /// on val seen; never during training's own action choice.
     pub distance_penalty: Option<f32>,
+    /// Decoding: STOP wherever the STOP critic ([`StopHead`], [`Navigator::stop_head`]) gives
+    /// stopping here at least this probability of success (the end-of-episode relocation still
+    /// ranks nodes by the navigator's STOP probability: ranking by the critic walked further
+    /// and lost SPL on val seen). `None` = the navigator's own STOP score only. Chosen on val
+    /// seen; never during training.
+    pub stop_head: Option<f32>,
 }
 
 impl NavConfig {
@@ -134,6 +142,7 @@ impl NavConfig {
             stop_threshold,
             stop_patience,
             distance_penalty,
+            stop_head,
         } = self;
         let mut s = format!(
             "NavConfig {{ max_action_len: {max_action_len:?}, max_instr_len: {max_instr_len:?}, \
@@ -147,6 +156,9 @@ impl NavConfig {
         }
         if let Some(g) = distance_penalty {
             s.push_str(&format!(" distance_penalty: {g:?}"));
+        }
+        if let Some(p) = stop_head {
+            s.push_str(&format!(" stop_head: {p:?}"));
         }
         s
     }
@@ -163,6 +175,7 @@ impl Default for NavConfig {
             stop_threshold: None,
             stop_patience: None,
             distance_penalty: None,
+            stop_head: None,
         }
     }
 }
@@ -221,6 +234,12 @@ pub struct StepTrace {
     pub penalties: Vec<f32>,
     /// The score index taken (0 = STOP).
     pub action: usize,
+    /// The STOP critic's probability that stopping here succeeds (with the `stop_head` rule).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stop_head: Option<f32>,
+    /// The critic's input ([`stop_head::stop_features`]), kept by [`Navigator::run_collecting`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stop_features: Option<Vec<f32>>,
 }
 
 /// What a [`Policy`] sees at one decision step.
@@ -257,6 +276,8 @@ pub struct Navigator<'a> {
     /// Required when the model takes text features (`text_feature_size > 0`).
     pub text_features: Option<&'a dyn TextFeatures>,
     pub cfg: NavConfig,
+    /// The STOP critic, required by the `stop_head` decoding rule.
+    pub stop_head: Option<&'a StopHead>,
 }
 
 impl<'a> Navigator<'a> {
@@ -329,7 +350,17 @@ impl<'a> Navigator<'a> {
         ep: &Episode,
         text: &EncodedText,
     ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
-        self.rollout(ep, text, None, true)
+        self.rollout(ep, text, None, Tracing::Decisions)
+    }
+
+    /// As [`Self::run_traced`], each decision also keeping the STOP critic's input
+    /// ([`StepTrace::stop_features`]): what `dart-vln train-stop-head` learns from.
+    pub fn run_collecting(
+        &self,
+        ep: &Episode,
+        text: &EncodedText,
+    ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
+        self.rollout(ep, text, None, Tracing::WithStates)
     }
 
     /// Encodes tokenized instruction ids: [`Self::encode_text`]'s token path, and what a
@@ -368,7 +399,7 @@ impl<'a> Navigator<'a> {
         text: &EncodedText,
         policy: Option<&mut (dyn Policy + 'p)>,
     ) -> Result<EpisodeResult, NavError> {
-        Ok(self.rollout(ep, text, policy, false)?.0)
+        Ok(self.rollout(ep, text, policy, Tracing::Off)?.0)
     }
 
     /// One episode through [`Rollout`], with its per-step trace when `trace` is set.
@@ -377,7 +408,7 @@ impl<'a> Navigator<'a> {
         ep: &Episode,
         text: &EncodedText,
         policy: Option<&mut (dyn Policy + 'p)>,
-        trace: bool,
+        tracing: Tracing,
     ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
         let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
             instr_id: ep.instr_id.clone(),
@@ -385,9 +416,18 @@ impl<'a> Navigator<'a> {
         })?;
         let mut r = Rollout::new(self, ep, &scan, text)?;
         r.policy = policy;
-        r.trace = trace.then(Vec::new);
+        r.trace = (tracing != Tracing::Off).then(Vec::new);
+        r.collect_states = tracing == Tracing::WithStates;
         r.run()
     }
+}
+
+/// What a rollout records per decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Tracing {
+    Off,
+    Decisions,
+    WithStates,
 }
 
 /// Per-episode state of the loop.
@@ -411,6 +451,10 @@ struct Rollout<'n, 'a, 'p> {
     headings: Vec<(f64, f64)>,
     /// Per-step record, kept only by [`Navigator::run_traced`].
     trace: Option<Vec<StepTrace>>,
+    /// Whether traced decisions keep the STOP critic's input.
+    collect_states: bool,
+    /// The navigator's best STOP probability at the decisions so far (a critic input).
+    best_stop_prob: f32,
 }
 
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
@@ -420,6 +464,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         scan: &'n Scan,
         text: &'n EncodedText,
     ) -> Result<Self, NavError> {
+        if nav.cfg.stop_head.is_some() && nav.stop_head.is_none() {
+            return Err(NavError::Input {
+                instr_id: ep.instr_id.clone(),
+                msg: "the stop_head decoding rule is set but no STOP critic was given".into(),
+            });
+        }
         let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan {
             instr_id: ep.instr_id.clone(),
             source,
@@ -452,6 +502,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             path: vec![start],
             headings: vec![(heading, elevation)],
             trace: None,
+            collect_states: false,
+            best_stop_prob: 0.0,
         })
     }
 

@@ -58,6 +58,10 @@ pub struct ModelPackage {
     /// See [`crate::NavConfig::distance_penalty`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub distance_penalty: Option<f32>,
+    /// See [`crate::NavConfig::stop_head`]; the critic's weights are
+    /// [`crate::stop_head::STOP_HEAD_FILE`] in the package folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stop_head: Option<f32>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -96,6 +100,16 @@ impl ModelPackage {
             .map_err(|source| PackageError::Weights { path, source })
     }
 
+    /// The STOP critic of the package in `dir`, when its decoding rule is set.
+    pub fn load_stop_head(
+        &self,
+        dir: &Path,
+    ) -> Result<Option<crate::StopHead>, crate::stop_head::StopHeadError> {
+        self.stop_head
+            .map(|_| crate::StopHead::load(&dir.join(crate::stop_head::STOP_HEAD_FILE)))
+            .transpose()
+    }
+
     /// The loop settings of this package with the given DART controls.
     pub fn nav_config(&self, dart: dart::DartConfig) -> crate::NavConfig {
         crate::NavConfig {
@@ -107,6 +121,7 @@ impl ModelPackage {
             stop_threshold: self.stop_threshold,
             stop_patience: self.stop_patience,
             distance_penalty: self.distance_penalty,
+            stop_head: self.stop_head,
         }
     }
 }
@@ -129,6 +144,7 @@ mod tests {
             stop_threshold: Some(0.4),
             stop_patience: Some(3),
             distance_penalty: Some(0.02),
+            stop_head: Some(0.6),
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();

@@ -29,6 +29,12 @@ impl Prepared {
     }
 }
 
+/// The model states the STOP critic reads ([`crate::stop_head::stop_features`]).
+pub(crate) struct StopStates {
+    stop_token: Vec<f32>,
+    cur_token: Vec<f32>,
+}
+
 /// A step up to the navigation call.
 pub(crate) struct Pending {
     local: Local,
@@ -57,7 +63,25 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let out = model
             .forward_navigation(&self.text.ctx, &pend.inputs)
             .map_err(|e| self.m_err(e))?;
-        self.decide(t, pend, &out.fused_logits, out.obj_logits.as_ref())
+        let states = self.stop_states(&out, 0)?;
+        self.decide(t, pend, &out.fused_logits, out.obj_logits.as_ref(), states)
+    }
+
+    /// Batch row `k`'s [STOP] and current-viewpoint tokens, when the STOP critic is used or
+    /// its input is collected.
+    pub(crate) fn stop_states(
+        &self,
+        out: &gridmm::NavigationOutputs,
+        k: usize,
+    ) -> Result<Option<StopStates>, NavError> {
+        if self.nav.cfg.stop_head.is_none() && !self.collect_states {
+            return Ok(None);
+        }
+        let first = |x: &Tensor| x.i((k, 0)).and_then(|r| r.to_vec1::<f32>());
+        Ok(Some(StopStates {
+            stop_token: first(&out.gmap_embeds).map_err(|e| self.t_err(e))?,
+            cur_token: first(&out.vp_embeds).map_err(|e| self.t_err(e))?,
+        }))
     }
 
     /// Observation, graph-map update and the panorama inputs of step `t`.
@@ -252,6 +276,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         pend: Pending,
         fused_logits: &Tensor,
         obj_logits: Option<&Tensor>,
+        states: Option<StopStates>,
     ) -> Result<Step, NavError> {
         let nav = self.nav;
         let cur = self.cur;
@@ -282,6 +307,40 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     .enumerate()
                     .fold(0, |b, (k, &s)| if s > scores[b] { k } else { b });
                 Some(local.obj_ids[best].clone())
+            }
+            _ => None,
+        };
+        let features = states.map(|s| {
+            let ctx = stop_head::StopContext {
+                stop_prob: probs[0],
+                best_stop_prob_before: self.best_stop_prob,
+                t,
+                max_len: nav.cfg.max_action_len,
+                walked: self
+                    .path
+                    .windows(2)
+                    .map(|w| self.scan.distance(w[0], w[1]))
+                    .sum(),
+                from_start: self.scan.euclidean(self.path[0], cur),
+                visited: visited.len(),
+                instr_words: self.ep.instruction.split_whitespace().count(),
+            };
+            stop_head::stop_features(&s.stop_token, &s.cur_token, &ctx)
+        });
+        self.best_stop_prob = self.best_stop_prob.max(probs[0]);
+        let critic = match (nav.cfg.stop_head, nav.stop_head, &features) {
+            (Some(_), Some(head), Some(x)) => {
+                if x.len() != head.inputs() {
+                    return Err(NavError::Input {
+                        instr_id: self.ep.instr_id.clone(),
+                        msg: format!(
+                            "the STOP critic takes {} inputs, this model gives {}",
+                            head.inputs(),
+                            x.len()
+                        ),
+                    });
+                }
+                Some(head.prob(x))
             }
             _ => None,
         };
@@ -346,6 +405,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     Some(tau) if chosen != 0 && probs[0] >= tau => 0,
                     _ => chosen,
                 };
+                let action = match (nav.cfg.stop_head, critic) {
+                    (Some(tau), Some(p)) if p >= tau => 0,
+                    _ => action,
+                };
                 if let Some(trace) = self.trace.as_mut() {
                     trace.push(StepTrace {
                         viewpoint: self.scan.viewpoint(cur).id.clone(),
@@ -361,6 +424,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                         fused_logits: logits.clone(),
                         probs: probs.clone(),
                         action,
+                        stop_head: critic,
+                        stop_features: features.filter(|_| self.collect_states),
                     });
                 }
                 action

@@ -70,6 +70,7 @@ fn setup(task: Task, step: usize, n: usize) -> Setup {
 /// The navigator of `s` with loop settings `cfg`.
 fn navigator(s: &Setup, cfg: NavConfig) -> Navigator<'_> {
     Navigator {
+        stop_head: None,
         model: &s.model,
         scans: &s.scans,
         observations: &s.obs,
@@ -91,6 +92,7 @@ fn run_task(task: Task, n: usize) {
     let mut moved = 0.0;
     for v in Variant::ALL {
         let nav = Navigator {
+            stop_head: None,
             model: &model,
             scans: &scans,
             observations: &obs,
@@ -143,6 +145,7 @@ fn run_task(task: Task, n: usize) {
     assert!(moved > 0.0, "no variant ever moved the agent");
     // Re-running the baseline gives the same trajectories (no hidden state across runs).
     let nav = Navigator {
+        stop_head: None,
         model: &model,
         scans: &scans,
         observations: &obs,
@@ -208,6 +211,7 @@ fn grid_is_centred_on_the_observation_origin() {
             Ok(())
         });
         let nav = Navigator {
+            stop_head: None,
             model: &model,
             scans: &scans,
             observations: &obs,
@@ -248,6 +252,7 @@ fn prune_removes_floored_slots_from_the_readout_only() {
     } = setup(Task::R2r, 211, 3);
     let logits = |dart: DartConfig| -> Vec<Vec<f32>> {
         let nav = Navigator {
+            stop_head: None,
             model: &model,
             scans: &scans,
             observations: &obs,
@@ -286,6 +291,7 @@ fn prune_removes_floored_slots_from_the_readout_only() {
         Ok(())
     });
     let nav = Navigator {
+        stop_head: None,
         model: &model,
         scans: &scans,
         observations: &empty,
@@ -574,5 +580,176 @@ fn distance_penalty_picks_the_best_probability_minus_walk() {
     assert!(
         changed > 0,
         "a small distance penalty must change some decision"
+    );
+}
+
+/// The STOP critic. A collecting run keeps each decision's critic input: the [STOP] and
+/// current-viewpoint token states (hidden size each), STOP's probability now and its best
+/// before, t / limit, and the progress cues. A
+/// critic that reads only STOP's probability, `sigmoid(k·(p − c))`, at threshold 0.5 is the
+/// stop threshold c, relocation included (it ranks nodes as p does): same paths. A critic that
+/// reads the token states gives, at every decision, its own arithmetic on the collected input,
+/// and an episode stops at the first decision whose critic probability reaches the threshold.
+/// The rule without a critic is refused, naming the episode.
+#[test]
+fn stop_head_stops_where_the_critic_reaches_its_threshold() {
+    use vln_nav::StopHead;
+    let s = setup(Task::R2r, 53, 12);
+    let hidden = s.model.config().hidden_size;
+    let d = 2 * hidden + vln_nav::stop_head::SCALAR_FEATURES;
+    let plain_nav = navigator(&s, NavConfig::default());
+    let collected: Vec<_> = s
+        .episodes
+        .iter()
+        .map(|e| {
+            plain_nav
+                .run_collecting(e, &plain_nav.encode_text(e).unwrap())
+                .unwrap()
+        })
+        .collect();
+    for (r, tr) in &collected {
+        let mut best = 0.0f32;
+        for (t, x) in tr.iter().enumerate() {
+            let f = x
+                .stop_features
+                .as_ref()
+                .expect("a collecting run keeps the input");
+            assert_eq!(f.len(), d);
+            let scalars = &f[2 * hidden..];
+            assert_eq!(
+                scalars[..3],
+                [x.probs[0], best, t as f32 / 15.0],
+                "{}",
+                r.instr_id
+            );
+            assert!(
+                scalars[3] >= scalars[4] - 1e-6,
+                "walked at least the straight line"
+            );
+            let ep = s
+                .episodes
+                .iter()
+                .find(|e| e.instr_id == r.instr_id)
+                .unwrap();
+            let words = ep.instruction.split_whitespace().count();
+            assert_eq!(scalars[6], words as f32 / 30.0);
+            assert!(x.stop_head.is_none());
+            best = best.max(x.probs[0]);
+        }
+    }
+    let mut p0: Vec<f32> = collected
+        .iter()
+        .flat_map(|(_, tr)| tr.iter().map(|x| x.probs[0]))
+        .collect();
+    p0.sort_by(f32::total_cmp);
+    let c = p0[p0.len() / 2];
+
+    let ones = vec![1.0f32; d];
+    let mut reads_p = vec![0.0f32; d];
+    reads_p[2 * hidden] = 1.0; // STOP's probability now
+    let threshold_like = StopHead {
+        mean: vec![0.0; d],
+        std: ones.clone(),
+        w1: reads_p,
+        b1: vec![0.0],
+        w2: vec![10.0],
+        b2: -10.0 * c,
+    };
+    let with = |head: &StopHead, tau: Option<f32>, cfg: NavConfig| {
+        let nav = Navigator {
+            stop_head: Some(head),
+            cfg: NavConfig {
+                stop_head: tau,
+                ..cfg
+            },
+            ..navigator(&s, NavConfig::default())
+        };
+        s.episodes
+            .iter()
+            .map(|e| nav.run_traced(e, &nav.encode_text(e).unwrap()).unwrap())
+            .collect::<Vec<_>>()
+    };
+    let by_threshold = traced_runs(
+        &s,
+        NavConfig {
+            stop_threshold: Some(c),
+            ..NavConfig::default()
+        },
+    );
+    let by_head = with(&threshold_like, Some(0.5), NavConfig::default());
+    for ((a, _), (b, _)) in by_threshold.iter().zip(&by_head) {
+        assert_eq!(
+            (&a.path, a.decisions),
+            (&b.path, b.decisions),
+            "{}",
+            a.instr_id
+        );
+    }
+
+    // A critic on the token states (seeded weights).
+    let mut rng = vln_rng::Rng::derive(7, 0, 0);
+    let h = 8;
+    let reads_states = StopHead {
+        mean: vec![0.0; d],
+        std: ones,
+        w1: (0..h * d).map(|_| rng.uniform_f32() - 0.5).collect(),
+        b1: vec![0.1; h],
+        w2: (0..h).map(|_| rng.uniform_f32() - 0.5).collect(),
+        b2: 0.0,
+    };
+    let probe = with(&reads_states, Some(1.5), NavConfig::default());
+    let mut q: Vec<f32> = Vec::new();
+    for ((a, ta), (b, tb)) in collected.iter().zip(&probe) {
+        // A threshold above 1 never fires: the plain run.
+        assert_eq!(
+            (&a.path, a.decisions),
+            (&b.path, b.decisions),
+            "{}",
+            a.instr_id
+        );
+        for (x, y) in ta.iter().zip(tb) {
+            let want = reads_states.prob(x.stop_features.as_ref().unwrap());
+            assert_eq!(y.stop_head, Some(want));
+            assert_eq!((&x.viewpoint, x.action), (&y.viewpoint, y.action));
+            q.push(want);
+        }
+    }
+    q.sort_by(f32::total_cmp);
+    let tau = q[q.len() / 2];
+    let mut earlier = 0;
+    for ((a, _), (b, tb)) in
+        collected
+            .iter()
+            .zip(&with(&reads_states, Some(tau), NavConfig::default()))
+    {
+        match tb.iter().position(|x| x.stop_head.unwrap() >= tau) {
+            Some(k) => {
+                assert_eq!(b.decisions, k + 1, "{}", a.instr_id);
+                assert_eq!(tb[k].action, 0);
+                earlier += usize::from(b.decisions < a.decisions);
+            }
+            None => assert_eq!(a.decisions, b.decisions),
+        }
+    }
+    assert!(
+        earlier > 0,
+        "a median critic threshold must end some episode earlier"
+    );
+
+    let no_critic = navigator(
+        &s,
+        NavConfig {
+            stop_head: Some(0.5),
+            ..NavConfig::default()
+        },
+    );
+    let e = &s.episodes[0];
+    let err = no_critic
+        .run(e, &no_critic.encode_text(e).unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&e.instr_id) && err.contains("STOP critic"),
+        "{err}"
     );
 }

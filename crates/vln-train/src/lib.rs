@@ -10,6 +10,8 @@
 //!   episodes in parallel (each thread backpropagates its episode; gradients are summed per
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
+//! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
+//!   navigator's own decisions;
 //! * [`average_packages`]: checkpoint weight averaging (SWA) into a new package;
 //! * [`train`]: the whole run (text features once, epochs, validation, log, checkpoints, resume);
 //!
@@ -31,6 +33,7 @@ mod progress;
 mod report;
 mod run;
 mod schedule;
+mod stop_critic;
 mod stream;
 mod tokenizer;
 mod trainer;
@@ -45,6 +48,9 @@ pub use policy::TrainPolicy;
 pub use report::{EpochLog, TrainReport};
 pub use run::train;
 pub use schedule::LrSchedule;
+pub use stop_critic::{
+    auc, train_stop_critic, StopCriticEpoch, StopCriticFit, StopCriticOptions, StopSample,
+};
 pub use tokenizer::zero_id_tokenizer;
 pub use trainer::{BatchStats, TrainCtx, Trainer};
 pub use validate::{fixed_subset, hold_out_scans, validate, ValScores};

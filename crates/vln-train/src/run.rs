@@ -68,6 +68,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,
+        stop_head: None,
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
@@ -303,6 +304,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             stop_threshold: None,
             stop_patience: None,
             distance_penalty: None,
+            stop_head: None,
         },
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,

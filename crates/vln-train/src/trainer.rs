@@ -106,6 +106,7 @@ impl Trainer {
 
     pub fn navigator<'a>(&'a self, ctx: &TrainCtx<'a>) -> Navigator<'a> {
         Navigator {
+            stop_head: None,
             model: &self.model,
             scans: ctx.scans,
             observations: ctx.observations,

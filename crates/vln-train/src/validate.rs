@@ -70,6 +70,7 @@ pub fn validate(
 ) -> Result<ValScores> {
     let t0 = Instant::now();
     let nav = Navigator {
+        stop_head: None,
         model,
         scans,
         observations: obs,

@@ -130,6 +130,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             stop_threshold: None,
             stop_patience: None,
             distance_penalty: None,
+            stop_head: None,
         },
         hyper: Hyper {
             task_is_reverie: false,
@@ -208,6 +209,7 @@ fn checkpoint_resume_round_trip() {
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,
+        stop_head: None,
     };
     let st = TrainState {
         epoch: 2,

@@ -145,6 +145,7 @@ fn episodes(ctx: &Ctx, a: &BenchEpisodesArgs) -> anyhow::Result<()> {
     let mut rows: Vec<Timed> = Vec::new();
     for &v in &a.variants {
         let nav = vln_nav::Navigator {
+            stop_head: None,
             model: &model,
             scans: &scans,
             observations: &obs,

@@ -60,7 +60,7 @@ pub fn run(ctx: &Ctx, a: EvalArgs) -> anyhow::Result<()> {
             if *path == a.out {
                 anyhow::bail!("--trace {}: the same file as --out", path.display());
             }
-            let traced = session.run_traced(&nav, &texts, &label, ctx.quiet)?;
+            let traced = session.run_traced(&nav, &texts, &label, ctx.quiet, false)?;
             let mut lines = Vec::new();
             for (r, steps) in &traced {
                 serde_json::to_writer(

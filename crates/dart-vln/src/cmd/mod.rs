@@ -16,3 +16,4 @@ pub mod setup;
 pub mod show;
 pub mod sweep;
 pub mod train;
+pub mod train_stop_head;

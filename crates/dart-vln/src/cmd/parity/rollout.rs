@@ -211,6 +211,7 @@ pub fn check(
         dart_cfg.revisit_thresh = meta.anti_loop.revisit_thresh;
         dart_cfg.min_step = meta.anti_loop.min_step;
         let nav = Navigator {
+            stop_head: None,
             model: &model,
             scans: &scans,
             observations: &observations,
@@ -225,6 +226,7 @@ pub fn check(
                 stop_threshold: None,
                 stop_patience: None,
                 distance_penalty: None,
+                stop_head: None,
             },
         };
         let mut row = Row {

@@ -1,0 +1,96 @@
+//! `train-stop-head` fits a STOP critic to the shipped R2R model's own train decisions and
+//! writes a package with it; `eval --stop-head` uses it, and refuses a model without one.
+
+use crate::common::{dart_vln, tmp};
+
+fn eval(model: Option<&str>, flags: &[&str], out: &std::path::Path) -> (bool, String, String) {
+    let mut args = vec![
+        "eval",
+        "--task",
+        "r2r",
+        "--split",
+        "val_unseen",
+        "--limit",
+        "12",
+    ];
+    if let Some(m) = model {
+        args.extend(["--model", m]);
+    }
+    args.extend(flags);
+    args.extend(["--out", out.to_str().unwrap()]);
+    dart_vln(&args)
+}
+
+fn trajectories(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn a_fitted_critic_is_packaged_and_used_by_eval() {
+    let d = tmp("stop-head");
+    let pkg = d.join("pkg");
+    let pkg_s = pkg.to_str().unwrap();
+    let (ok, _, err) = dart_vln(&[
+        "train-stop-head",
+        "--task",
+        "r2r",
+        "--limit",
+        "8",
+        "--epochs",
+        "3",
+        "--hidden",
+        "8",
+        "--holdout",
+        "0.3",
+        "--threshold",
+        "0.7",
+        "--out",
+        pkg_s,
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("held-out ROC AUC"), "{err}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pkg.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["stop_head"].as_f64().unwrap() as f32, 0.7);
+    let log: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pkg.join("stop-head-log.json")).unwrap())
+            .unwrap();
+    assert_eq!(log["episodes"], 8);
+    let decisions = log["decisions"].as_u64().unwrap();
+    assert!(decisions >= 8, "{log}");
+    assert_eq!(
+        log["train_decisions"].as_u64().unwrap() + log["holdout_decisions"].as_u64().unwrap(),
+        decisions
+    );
+    assert_eq!(log["epochs"].as_array().unwrap().len(), 3);
+    let auc = log["holdout_auc"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&auc), "{log}");
+
+    // The package's rule is named; with the rule off it is the shipped model, trajectory for
+    // trajectory.
+    let (ok, _, err) = eval(Some(pkg_s), &[], &d.join("critic.json"));
+    assert!(ok, "{err}");
+    assert!(
+        err.contains("STOP critic gives success at least 0.7"),
+        "{err}"
+    );
+    let (ok, _, err) = eval(Some(pkg_s), &["--stop-head", "off"], &d.join("off.json"));
+    assert!(ok && !err.contains("STOP critic"), "{err}");
+    let (ok, _, err) = eval(None, &[], &d.join("shipped.json"));
+    assert!(ok, "{err}");
+    assert_eq!(
+        trajectories(&d.join("off.json")),
+        trajectories(&d.join("shipped.json"))
+    );
+
+    // A model without a critic, a bad probability, the model's own folder as --out.
+    let (ok, _, err) = eval(None, &["--stop-head", "0.5"], &d.join("none.json"));
+    assert!(!ok && err.contains("stop-head.safetensors"), "{err}");
+    let (ok, _, err) = eval(Some(pkg_s), &["--stop-head", "1.5"], &d.join("bad.json"));
+    assert!(
+        !ok && err.contains("expected a probability in (0, 1]"),
+        "{err}"
+    );
+    let (ok, _, err) = dart_vln(&["train-stop-head", "--model", pkg_s, "--out", pkg_s]);
+    assert!(!ok && err.contains("the model's own folder"), "{err}");
+}
