@@ -5,7 +5,8 @@
 
 RESULTS_DIR is a `dart-vln compare` folder: its `<VARIANT>.jsonl` journal (default baseline)
 gives each episode's `stop_reason`, its per_episode.csv the scores. Prints, per ending (stop,
-max_steps = never chose STOP and ran to the decision limit, no_node_left), the episode count
+critic = stopped by the STOP critic's rule, max_steps = never chose STOP and ran to
+the decision limit, no_node_left, patience), the episode count
 and their mean SR, OSR, SPL, RGS, TL, backtracks and share of path hops onto visited nodes.
 """
 import csv
@@ -33,7 +34,8 @@ def mean(xs):
 
 print(f"{folder} {variant}: {len(journal)} episodes")
 print("ending        n      %     SR    OSR    SPL    RGS     TL  backtracks  revisited hops (%)")
-for ending in ("stop", "max_steps", "no_node_left", "patience"):
+known = ["stop", "critic", "max_steps", "no_node_left", "patience"]
+for ending in known + sorted({d["stop_reason"] for d in journal.values()} - set(known)):
     ids = [i for i, d in journal.items() if d["stop_reason"] == ending]
     if not ids:
         continue

@@ -123,7 +123,10 @@ fn stop_threshold_flag_overrides_the_package() {
     let eval = |flag: &str, name: &str| eval_12(&dir, "--stop-threshold", flag, name);
     let ((ok, _, err), _) = eval("off", "off.json");
     assert!(ok, "{err}");
-    assert!(!err.contains("decoding: STOP"), "{err}");
+    assert!(
+        !err.contains("STOP wherever its probability reaches"),
+        "{err}"
+    );
     let ((ok, _, err), out) = eval("0.000001", "all.json");
     assert!(ok, "{err}");
     assert!(

@@ -1,5 +1,6 @@
 //! `train-stop-head` fits a STOP critic to the shipped R2R model's own train decisions and
-//! writes a package with it; `eval --stop-head` uses it, and refuses a model without one.
+//! writes a package with it; `eval --stop-head` uses it, and refuses a package whose critic
+//! file is missing.
 
 use crate::common::{dart_vln, tmp};
 
@@ -66,8 +67,8 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
     let auc = log["holdout_auc"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&auc), "{log}");
 
-    // The package's rule is named; with the rule off it is the shipped model, trajectory for
-    // trajectory.
+    // The package's rule is named; with the rule off it is the shipped model's weights without
+    // the rule, trajectory for trajectory.
     let (ok, _, err) = eval(Some(pkg_s), &[], &d.join("critic.json"));
     assert!(ok, "{err}");
     assert!(
@@ -76,15 +77,16 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
     );
     let (ok, _, err) = eval(Some(pkg_s), &["--stop-head", "off"], &d.join("off.json"));
     assert!(ok && !err.contains("STOP critic"), "{err}");
-    let (ok, _, err) = eval(None, &[], &d.join("shipped.json"));
+    let (ok, _, err) = eval(None, &["--stop-head", "off"], &d.join("shipped-off.json"));
     assert!(ok, "{err}");
     assert_eq!(
         trajectories(&d.join("off.json")),
-        trajectories(&d.join("shipped.json"))
+        trajectories(&d.join("shipped-off.json"))
     );
 
-    // A model without a critic, a bad probability, the model's own folder as --out.
-    let (ok, _, err) = eval(None, &["--stop-head", "0.5"], &d.join("none.json"));
+    // A package whose critic file is missing, a bad probability, the model's own folder as --out.
+    std::fs::remove_file(pkg.join("stop-head.safetensors")).unwrap();
+    let (ok, _, err) = eval(Some(pkg_s), &[], &d.join("none.json"));
     assert!(!ok && err.contains("stop-head.safetensors"), "{err}");
     let (ok, _, err) = eval(Some(pkg_s), &["--stop-head", "1.5"], &d.join("bad.json"));
     assert!(

@@ -41,6 +41,9 @@ pub struct Endings {
     /// Ended by `stop_patience` (absent in folders written before it existed).
     #[serde(default)]
     pub patience: usize,
+    /// Ended by the STOP critic's `stop_head` rule (absent in folders written before it).
+    #[serde(default)]
+    pub critic: usize,
 }
 
 impl Endings {
@@ -52,6 +55,7 @@ impl Endings {
                 vln_nav::StopReason::MaxSteps => e.max_steps += 1,
                 vln_nav::StopReason::NoNodeLeft => e.no_node_left += 1,
                 vln_nav::StopReason::Patience => e.patience += 1,
+                vln_nav::StopReason::Critic => e.critic += 1,
             }
         }
         e
@@ -59,7 +63,7 @@ impl Endings {
 
     /// Share (%) of episodes that ended at the decision limit.
     pub fn at_limit_pct(&self) -> f64 {
-        let n = self.stop + self.max_steps + self.no_node_left + self.patience;
+        let n = self.stop + self.max_steps + self.no_node_left + self.patience + self.critic;
         if n == 0 {
             0.0
         } else {

@@ -124,6 +124,14 @@ impl GraphMap {
         self.best_decision.1
     }
 
+    /// The object grounded at decision node `n` (REVERIE), as last recorded there.
+    pub fn grounded_at(&self, n: Node) -> Option<String> {
+        self.stop_scores
+            .iter()
+            .find(|e| e.0 == n)
+            .and_then(|e| e.2.clone())
+    }
+
     /// The decision node with the highest recorded stop probability (first on ties).
     pub fn best_stop(&self) -> Option<(Node, Option<String>)> {
         let mut best: Option<&(Node, f32, Option<String>)> = None;

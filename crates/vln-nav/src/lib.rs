@@ -121,10 +121,10 @@ pub struct NavConfig {
     /// on val seen; never during training's own action choice.
     pub distance_penalty: Option<f32>,
     /// Decoding: STOP wherever the STOP critic ([`StopHead`], [`Navigator::stop_head`]) gives
-    /// stopping here at least this probability of success (the end-of-episode relocation still
-    /// ranks nodes by the navigator's STOP probability: ranking by the critic walked further
-    /// and lost SPL on val seen). `None` = the navigator's own STOP score only. Chosen on val
-    /// seen; never during training.
+    /// stopping here at least this probability of success, and end the episode here
+    /// ([`StopReason::Critic`]: no relocation to the best-STOP node, which walked away from the
+    /// critic's place and lost SPL on val seen). `None` = the navigator's own STOP score only.
+    /// Chosen on val seen; never during training.
     pub stop_head: Option<f32>,
 }
 
@@ -189,6 +189,9 @@ pub enum StopReason {
     MaxSteps,
     /// `stop_patience` decisions passed without a new best STOP probability.
     Patience,
+    /// The STOP critic (`stop_head` rule) stopped where the navigator would have walked on;
+    /// the episode ends where it stands (no relocation: the critic chose this place).
+    Critic,
 }
 
 /// One navigated episode.
@@ -549,10 +552,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     }
 
     /// Ends the episode: go to the visited node with the best stop probability (upstream's
-    /// STOP relocation) and report. One decision per entry of `step_seconds`.
+    /// STOP relocation; not after the critic's stop) and report. One decision per entry of `step_seconds`.
     fn finish(mut self, reason: StopReason, step_seconds: Vec<f64>, seconds: f64) -> EpisodeResult {
         let mut pred = None;
-        if let Some((best, og)) = self.gmap.best_stop() {
+        if reason == StopReason::Critic {
+            pred = self.gmap.grounded_at(self.cur);
+        } else if let Some((best, og)) = self.gmap.best_stop() {
             pred = og;
             if best != self.cur {
                 self.move_to(best);

@@ -346,6 +346,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         };
         self.gmap.record_stop(cur, t, probs[0], og);
         let decoding = self.policy.is_none();
+        let mut by_critic = false;
 
         let a = match self.policy.as_deref_mut() {
             Some(policy) => {
@@ -406,7 +407,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     _ => chosen,
                 };
                 let action = match (nav.cfg.stop_head, critic) {
-                    (Some(tau), Some(p)) if p >= tau => 0,
+                    (Some(tau), Some(p)) if action != 0 && p >= tau => {
+                        by_critic = true;
+                        0
+                    }
                     _ => action,
                 };
                 if let Some(trace) = self.trace.as_mut() {
@@ -431,7 +435,9 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 action
             }
         };
-        Ok(if a == 0 {
+        Ok(if a == 0 && by_critic {
+            Step::End(StopReason::Critic)
+        } else if a == 0 {
             Step::End(StopReason::Stop)
         } else if no_vp_left {
             Step::End(StopReason::NoNodeLeft)

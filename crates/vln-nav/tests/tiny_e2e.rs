@@ -677,14 +677,27 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
         },
     );
     let by_head = with(&threshold_like, Some(0.5), NavConfig::default());
-    for ((a, _), (b, _)) in by_threshold.iter().zip(&by_head) {
-        assert_eq!(
-            (&a.path, a.decisions),
-            (&b.path, b.decisions),
-            "{}",
-            a.instr_id
-        );
+    for ((a, ta), (b, tb)) in by_threshold.iter().zip(&by_head) {
+        let decided = |t: &[vln_nav::StepTrace]| -> Vec<(String, usize)> {
+            t.iter().map(|x| (x.viewpoint.clone(), x.action)).collect()
+        };
+        assert_eq!(decided(ta), decided(tb), "{}", a.instr_id);
+        // The critic's stop stays where it stands; the threshold's may relocate.
+        match b.stop_reason {
+            vln_nav::StopReason::Critic => {
+                assert_eq!(a.stop_reason, vln_nav::StopReason::Stop);
+                assert_eq!(b.path.last(), Some(&tb.last().unwrap().viewpoint));
+                assert!(a.path.starts_with(&b.path), "{}", a.instr_id);
+            }
+            _ => assert_eq!(a.path, b.path, "{}", a.instr_id),
+        }
     }
+    assert!(
+        by_head
+            .iter()
+            .any(|(r, _)| r.stop_reason == vln_nav::StopReason::Critic),
+        "the critic must stop some episode"
+    );
 
     // A critic on the token states (seeded weights).
     let mut rng = vln_rng::Rng::derive(7, 0, 0);
@@ -726,6 +739,9 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
             Some(k) => {
                 assert_eq!(b.decisions, k + 1, "{}", a.instr_id);
                 assert_eq!(tb[k].action, 0);
+                if b.stop_reason == vln_nav::StopReason::Critic {
+                    assert_eq!(b.path.last(), Some(&tb[k].viewpoint), "{}", a.instr_id);
+                }
                 earlier += usize::from(b.decisions < a.decisions);
             }
             None => assert_eq!(a.decisions, b.decisions),

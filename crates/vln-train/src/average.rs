@@ -94,6 +94,11 @@ pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     write_atomic_with(&ModelPackage::weights_path(out), |tmp| {
         candle_core::safetensors::save(&mean, tmp).map_err(TrainError::from)
     })?;
+    // A STOP critic was fitted to one set of weights, not to their mean: the average has none.
+    let package = ModelPackage {
+        stop_head: None,
+        ..package
+    };
     package.write_config(out)?;
     Ok(package)
 }
@@ -172,6 +177,23 @@ mod tests {
         assert_eq!(w["b"].to_vec1::<f32>().unwrap(), vec![2.0]);
         let cfg = ModelPackage::open(&d.join("avg")).unwrap();
         assert_eq!(cfg.features.as_deref(), Some("semantic"));
+    }
+
+    /// Decoding rules carry over, but not a STOP critic: it belongs to one set of weights.
+    #[test]
+    fn the_average_keeps_the_stop_threshold_and_drops_the_critic() {
+        let d = tmp("critic");
+        for (name, w) in [("a", 1.0), ("b", 3.0)] {
+            package(&d.join(name), "semantic", &[("w", vec![w])]);
+            let mut p = ModelPackage::open(&d.join(name)).unwrap();
+            p.stop_threshold = Some(0.35);
+            p.stop_head = Some(0.85);
+            p.write_config(&d.join(name)).unwrap();
+        }
+        let avg = average_packages(&[d.join("a"), d.join("b")], &d.join("avg")).unwrap();
+        let cfg = ModelPackage::open(&d.join("avg")).unwrap();
+        assert_eq!((cfg.stop_threshold, cfg.stop_head), (Some(0.35), None));
+        assert_eq!(avg.stop_head, None);
     }
 
     #[test]

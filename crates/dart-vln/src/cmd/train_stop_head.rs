@@ -26,8 +26,9 @@ pub struct TrainStopHeadArgs {
     pub variant: Variant,
     #[command(flatten)]
     pub m: ModelArgs,
-    /// Folder of the new package: the model's config.json (with `stop_head` set to
-    /// `--threshold`), weights and card, plus stop-head.safetensors and stop-head-log.json.
+    /// Folder of the new package: the model's weights and card, its config.json with the
+    /// decoding the rollouts ran with (decoding flags included) and `stop_head` set to
+    /// `--threshold`, plus stop-head.safetensors and stop-head-log.json.
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// The decoding rule's success probability written into the new config.json (choose it on
@@ -124,8 +125,11 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("copying {}", from.display()))?;
         }
     }
-    let mut package = ModelPackage::open(&model_dir)?;
-    package.stop_head = Some(a.threshold);
+    // The decoding the rollouts ran with (the model's, or the flags'), plus the critic's rule.
+    let package = ModelPackage {
+        stop_head: Some(a.threshold),
+        ..session.package.clone()
+    };
     package.write_config(&a.out)?;
     fit.head.save(&a.out.join(STOP_HEAD_FILE))?;
     let log = serde_json::json!({
