@@ -84,6 +84,37 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
         trajectories(&d.join("shipped-off.json"))
     );
 
+    // A critic on the scalars alone (7 inputs) is packaged and used the same way.
+    let pkg2 = d.join("scalars");
+    let pkg2_s = pkg2.to_str().unwrap();
+    let (ok, _, err) = dart_vln(&[
+        "train-stop-head",
+        "--task",
+        "r2r",
+        "--limit",
+        "8",
+        "--epochs",
+        "2",
+        "--hidden",
+        "4",
+        "--holdout",
+        "0.3",
+        "--inputs",
+        "scalars",
+        "--out",
+        pkg2_s,
+    ]);
+    assert!(ok, "{err}");
+    let log2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pkg2.join("stop-head-log.json")).unwrap())
+            .unwrap();
+    assert_eq!(log2["inputs"], "scalars");
+    let (ok, _, err) = eval(Some(pkg2_s), &[], &d.join("scalars.json"));
+    assert!(
+        ok && err.contains("STOP critic gives success at least 0.5"),
+        "{err}"
+    );
+
     // A package whose critic file is missing, a bad probability, the model's own folder as --out.
     std::fs::remove_file(pkg.join("stop-head.safetensors")).unwrap();
     let (ok, _, err) = eval(Some(pkg_s), &[], &d.join("none.json"));

@@ -10,7 +10,8 @@
 //!
 //! Input ([`stop_features`]): the [STOP] token of the graph map and the current viewpoint's
 //! [CLS] token after the fusion encoder, the navigator's STOP probability (now and its best so
-//! far), and progress cues ([`StopContext`]). Standardised, then `Linear → ReLU → Linear → sigmoid`. One file owns the weights
+//! far), and progress cues ([`StopContext`]); or the scalars alone ([`StopHead::reads_tokens`]),
+//! which do not depend on the houses the navigator has seen. Standardised, then `Linear → ReLU → Linear → sigmoid`. One file owns the weights
 //! ([`STOP_HEAD_FILE`], read and written only here); the math is small enough that plain loops
 //! are faster than tensor calls at batch 1.
 
@@ -103,6 +104,12 @@ impl StopHead {
 
     pub fn hidden(&self) -> usize {
         self.b1.len()
+    }
+
+    /// Whether it reads the token states too, or only [`StopContext::scalars`] (a critic with
+    /// exactly [`SCALAR_FEATURES`] inputs).
+    pub fn reads_tokens(&self) -> bool {
+        self.inputs() != SCALAR_FEATURES
     }
 
     /// The standardised input (what the first layer sees); also the training side's input.

@@ -677,6 +677,26 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
         },
     );
     let by_head = with(&threshold_like, Some(0.5), NavConfig::default());
+    // The same critic on the scalars alone (its first input is STOP's probability).
+    let k = vln_nav::stop_head::SCALAR_FEATURES;
+    let scalars_only = StopHead {
+        mean: vec![0.0; k],
+        std: vec![1.0; k],
+        w1: threshold_like.w1[2 * hidden..].to_vec(),
+        ..threshold_like.clone()
+    };
+    assert!(threshold_like.reads_tokens() && !scalars_only.reads_tokens());
+    let by_scalars = with(&scalars_only, Some(0.5), NavConfig::default());
+    for ((a, ta), (b, tb)) in by_head.iter().zip(&by_scalars) {
+        assert_eq!(
+            (&a.path, a.stop_reason),
+            (&b.path, b.stop_reason),
+            "{}",
+            a.instr_id
+        );
+        let q = |t: &[vln_nav::StepTrace]| t.iter().map(|x| x.stop_head).collect::<Vec<_>>();
+        assert_eq!(q(ta), q(tb));
+    }
     for ((a, ta), (b, tb)) in by_threshold.iter().zip(&by_head) {
         let decided = |t: &[vln_nav::StepTrace]| -> Vec<(String, usize)> {
             t.iter().map(|x| (x.viewpoint.clone(), x.action)).collect()

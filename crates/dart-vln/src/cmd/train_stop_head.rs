@@ -35,6 +35,11 @@ pub struct TrainStopHeadArgs {
     /// val seen with `eval --stop-head P`).
     #[arg(long, default_value_t = 0.5)]
     pub threshold: f32,
+    /// What the critic reads: `all` (the navigator's [STOP] and current-viewpoint token states
+    /// and the scalars) or `scalars` (STOP probability now and best so far, decision index,
+    /// metres walked, metres from the start, nodes visited, instruction words).
+    #[arg(long, default_value = "all", value_parser = ["all", "scalars"])]
+    pub inputs: String,
     /// Hidden units of the critic.
     #[arg(long, default_value_t = 64)]
     pub hidden: usize,
@@ -84,10 +89,14 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
         let (reference, goals) = (idx(&ep.path)?, idx(&ep.goals)?);
         for s in steps {
             let vp = scan.index_of(&s.viewpoint)?;
-            let features = s
+            let all = s
                 .stop_features
-                .clone()
+                .as_deref()
                 .context("a collecting rollout kept no critic input")?;
+            let features = match a.inputs.as_str() {
+                "scalars" => all[all.len() - vln_nav::stop_head::SCALAR_FEATURES..].to_vec(),
+                _ => all.to_vec(),
+            };
             samples.push(StopSample {
                 features,
                 success: vln_metrics::success_at(a.task, &scan, vp, &reference, &goals),
@@ -101,7 +110,11 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
         lr: a.lr,
         holdout: a.holdout,
         seed: a.seed,
-        reference_feature: Some(2 * session.model.config().hidden_size),
+        // The navigator's STOP probability, the first scalar.
+        reference_feature: Some(match a.inputs.as_str() {
+            "scalars" => 0,
+            _ => 2 * session.model.config().hidden_size,
+        }),
         ..StopCriticOptions::default()
     };
     let t1 = std::time::Instant::now();
@@ -142,6 +155,7 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
         "success_share": fit.positive_share,
         "train_decisions": fit.train_samples,
         "holdout_decisions": fit.holdout_samples,
+        "inputs": a.inputs,
         "hidden": a.hidden,
         "lr": a.lr,
         "seed": a.seed,
