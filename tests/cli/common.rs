@@ -83,3 +83,23 @@ pub fn has_temp_file(dir: &Path) -> bool {
         .unwrap()
         .any(|e| e.unwrap().file_name().to_string_lossy().ends_with(".tmp"))
 }
+
+/// `eval` of the R2R model `model` (the shipped one if `None`) on the first 12 val unseen
+/// episodes with `flags`, into `out`: (exit ok, stdout, stderr).
+pub fn eval_r2r_12(model: Option<&str>, flags: &[&str], out: &Path) -> (bool, String, String) {
+    let mut args = vec![
+        "eval",
+        "--task",
+        "r2r",
+        "--split",
+        "val_unseen",
+        "--limit",
+        "12",
+    ];
+    if let Some(m) = model {
+        args.extend(["--model", m]);
+    }
+    args.extend(flags);
+    args.extend(["--out", out.to_str().unwrap()]);
+    dart_vln(&args)
+}

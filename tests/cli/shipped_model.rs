@@ -2,7 +2,7 @@
 //! 5 points of the figures their model cards give for that slice (`models/*/card.json`): SR and
 //! SPL for R2R, SR and RGS for REVERIE.
 
-use crate::common::{dart_vln, tmp};
+use crate::common::{dart_vln, eval_r2r_12, tmp};
 
 /// Evaluates the shipped model of `task` on its card's slice (the command, without
 /// --model: eval finds the shipped model itself) and returns (card, scores). Its log must name
@@ -90,20 +90,7 @@ fn eval_12(
     name: &str,
 ) -> ((bool, String, String), std::path::PathBuf) {
     let out = dir.join(name);
-    let r = dart_vln(&[
-        "eval",
-        "--task",
-        "r2r",
-        "--split",
-        "val_unseen",
-        "--limit",
-        "12",
-        flag,
-        value,
-        "--out",
-        out.to_str().unwrap(),
-    ]);
-    (r, out)
+    (eval_r2r_12(None, &[flag, value], &out), out)
 }
 
 /// The number of viewpoints of each trajectory of a leaderboard file.

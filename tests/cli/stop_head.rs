@@ -2,27 +2,26 @@
 //! writes a package with it; `eval --stop-head` uses it, and refuses a package whose critic
 //! file is missing.
 
-use crate::common::{dart_vln, tmp};
+use crate::common::{dart_vln, eval_r2r_12 as eval, tmp};
+use std::path::Path;
 
-fn eval(model: Option<&str>, flags: &[&str], out: &std::path::Path) -> (bool, String, String) {
+/// `train-stop-head` of the shipped R2R model on the first 8 train episodes, with `flags`.
+fn fit(out: &Path, flags: &[&str]) -> (bool, String, String) {
     let mut args = vec![
-        "eval",
+        "train-stop-head",
         "--task",
         "r2r",
-        "--split",
-        "val_unseen",
         "--limit",
-        "12",
+        "8",
+        "--holdout",
+        "0.3",
     ];
-    if let Some(m) = model {
-        args.extend(["--model", m]);
-    }
     args.extend(flags);
     args.extend(["--out", out.to_str().unwrap()]);
     dart_vln(&args)
 }
 
-fn trajectories(path: &std::path::Path) -> serde_json::Value {
+fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -31,31 +30,15 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
     let d = tmp("stop-head");
     let pkg = d.join("pkg");
     let pkg_s = pkg.to_str().unwrap();
-    let (ok, _, err) = dart_vln(&[
-        "train-stop-head",
-        "--task",
-        "r2r",
-        "--limit",
-        "8",
-        "--epochs",
-        "3",
-        "--hidden",
-        "8",
-        "--holdout",
-        "0.3",
-        "--threshold",
-        "0.7",
-        "--out",
-        pkg_s,
-    ]);
+    let (ok, _, err) = fit(
+        &pkg,
+        &["--epochs", "3", "--hidden", "8", "--threshold", "0.7"],
+    );
     assert!(ok, "{err}");
     assert!(err.contains("held-out ROC AUC"), "{err}");
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(pkg.join("config.json")).unwrap()).unwrap();
+    let cfg = read_json(&pkg.join("config.json"));
     assert_eq!(cfg["stop_head"].as_f64().unwrap() as f32, 0.7);
-    let log: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(pkg.join("stop-head-log.json")).unwrap())
-            .unwrap();
+    let log = read_json(&pkg.join("stop-head-log.json"));
     assert_eq!(log["episodes"], 8);
     let decisions = log["decisions"].as_u64().unwrap();
     assert!(decisions >= 8, "{log}");
@@ -80,34 +63,19 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
     let (ok, _, err) = eval(None, &["--stop-head", "off"], &d.join("shipped-off.json"));
     assert!(ok, "{err}");
     assert_eq!(
-        trajectories(&d.join("off.json")),
-        trajectories(&d.join("shipped-off.json"))
+        read_json(&d.join("off.json")),
+        read_json(&d.join("shipped-off.json"))
     );
 
     // A critic on the scalars alone (7 inputs) is packaged and used the same way.
     let pkg2 = d.join("scalars");
     let pkg2_s = pkg2.to_str().unwrap();
-    let (ok, _, err) = dart_vln(&[
-        "train-stop-head",
-        "--task",
-        "r2r",
-        "--limit",
-        "8",
-        "--epochs",
-        "2",
-        "--hidden",
-        "4",
-        "--holdout",
-        "0.3",
-        "--inputs",
-        "scalars",
-        "--out",
-        pkg2_s,
-    ]);
+    let (ok, _, err) = fit(
+        &pkg2,
+        &["--epochs", "2", "--hidden", "4", "--inputs", "scalars"],
+    );
     assert!(ok, "{err}");
-    let log2: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(pkg2.join("stop-head-log.json")).unwrap())
-            .unwrap();
+    let log2 = read_json(&pkg2.join("stop-head-log.json"));
     assert_eq!(log2["inputs"], "scalars");
     let (ok, _, err) = eval(Some(pkg2_s), &[], &d.join("scalars.json"));
     assert!(
