@@ -284,8 +284,9 @@ fn lockstep_batches_write_the_trajectories_of_batch_one() {
 
 /// `--trace` writes one line per episode with every decision, and the same trajectories as a
 /// batched run: a decision's probabilities sum to 1 over STOP and its nodes, the first decision
-/// stands where the trajectory starts, every later one where the previous action led, and a
-/// STOP ends the trajectory where it was taken.
+/// stands where the trajectory starts, every later one where the previous action led, a STOP
+/// ends the trajectory where it was taken, and the shipped STOP critic's probability is there,
+/// with a STOP wherever it reaches the package's 0.85.
 #[test]
 fn trace_writes_every_decision_of_the_same_trajectories() {
     let d = tmp("trace");
@@ -355,6 +356,13 @@ fn trace_writes_every_decision_of_the_same_trajectories() {
                 .collect();
             assert_eq!(probs.len(), s["nodes"].as_array().unwrap().len() + 1);
             assert!((probs.iter().sum::<f64>() - 1.0).abs() < 1e-4, "{s}");
+            // The shipped package's STOP critic (rule 0.85): a probability at every decision,
+            // and where it reaches 0.85 the episode STOPs there.
+            let c = s["stop_head"].as_f64().expect("the critic's probability");
+            assert!((0.0..=1.0).contains(&c), "{s}");
+            if c >= 0.85 {
+                assert_eq!(s["action"], 0, "{id}");
+            }
         }
         // A STOP ends where it was taken (the limit moves to the best-STOP node instead).
         let last = steps.last().unwrap();

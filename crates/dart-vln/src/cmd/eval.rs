@@ -35,8 +35,9 @@ pub struct EvalArgs {
     pub dart: DartArgs,
     /// Also write every decision as JSON lines, one episode per line: where the agent stood,
     /// the graph nodes, fused scores (null where a node cannot be chosen), probabilities,
-    /// anti-loop penalties and the action taken (0 = STOP, k = node k). Runs the episodes one
-    /// at a time (same results as batches) and without a journal.
+    /// anti-loop penalties, the STOP critic's probability where its rule is on (`stop_head`)
+    /// and the action taken (0 = STOP, k = node k). Runs the episodes one at a time (same
+    /// results as batches) and without a journal.
     #[arg(long, value_name = "FILE")]
     pub trace: Option<PathBuf>,
 }
