@@ -348,3 +348,50 @@ fn quiet_silences_status_lines_but_not_results() {
     assert!(ok && out.contains("R2R val_unseen"), "{out}");
     assert!(err.trim().is_empty(), "--quiet left {err:?}");
 }
+
+/// `--against`: the paired Δ of this file against another of the same episodes. Staying at the
+/// start against the oracle loses exactly 100 SR and SPL on every resample; a file against
+/// itself is 0 everywhere; files of different episodes are refused, naming both.
+#[test]
+fn against_prints_the_paired_deltas() {
+    let d = tmp("against");
+    let oracle_v = oracle();
+    let oracle_p = write(&d, "oracle.json", &Value::Array(oracle_v.clone()));
+    let stay: Vec<Value> = oracle_v
+        .iter()
+        .map(|t| json!({"instr_id": t["instr_id"], "trajectory": [t["trajectory"][0]]}))
+        .collect();
+    let stay_p = write(&d, "stay.json", &Value::Array(stay));
+    let against = |traj: &Path, other: &Path, extra: &[&str]| {
+        let mut args = vec!["--task", "r2r", "--split", "val_unseen", "--against"];
+        args.push(other.to_str().unwrap());
+        args.extend(extra);
+        score(&args, traj)
+    };
+    let (ok, out, err) = against(&stay_p, &oracle_p, &["--json"]);
+    assert!(ok, "{err}");
+    let v: Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["SR"], 0.0);
+    let paired = v["paired"].as_array().unwrap();
+    for m in ["SR", "SPL"] {
+        let x = paired.iter().find(|x| x["metric"] == m).unwrap();
+        assert_eq!(
+            (&x["delta"], &x["ci_low"], &x["ci_high"], &x["significant"]),
+            (&json!(-100.0), &json!(-100.0), &json!(-100.0), &json!(true)),
+            "{x}"
+        );
+    }
+    let (ok, out, err) = against(&oracle_p, &oracle_p, &[]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("SR              +0.00 [+0.00, +0.00]\n"),
+        "{out}"
+    );
+    assert!(!out.lines().any(|l| l.ends_with('*')), "{out}");
+    let half = write(&d, "half.json", &Value::Array(oracle_v[..1000].to_vec()));
+    let (ok, _, err) = against(&half, &oracle_p, &["--allow-partial"]);
+    assert!(
+        !ok && err.contains("half.json") && err.contains("oracle.json"),
+        "{err}"
+    );
+}

@@ -26,7 +26,16 @@ pub struct ScoreArgs {
     /// Score the episodes present instead of failing on missing ones.
     #[arg(long)]
     allow_partial: bool,
+    /// Another trajectory file of the same episodes (e.g. another model or decoding rule):
+    /// also print this file's paired Δ against it (SR, SPL, TL, NE, backtrack rate; RGSPL on
+    /// REVERIE) with 95 % paired-bootstrap intervals, as `compare` does between variants.
+    #[arg(long, value_name = "FILE")]
+    against: Option<PathBuf>,
 }
+
+/// Bootstrap resamples and seed of `--against` (those of `compare`).
+const RESAMPLES: usize = 10_000;
+const SEED: u64 = 0;
 
 pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
     let data = ctx.data_dir()?;
@@ -51,7 +60,56 @@ pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
     if let Some(p) = &a.per_episode {
         write_per_episode(p, &ev.per_episode)?;
     }
-    print_summary(&ev.summary, a.json, &a.split);
+    let deltas = match &a.against {
+        None => None,
+        Some(other) => {
+            let base = vln_metrics::score(
+                a.task,
+                &episodes,
+                &vln_metrics::read_trajectories(other)?,
+                &scans,
+                &other.display().to_string(),
+                &ScoreOptions {
+                    allow_partial: a.allow_partial,
+                },
+            )?;
+            let stats = vln_metrics::bootstrap::standard_stats(a.task);
+            let d = vln_metrics::bootstrap::paired_bootstrap(
+                &base.per_episode,
+                &ev.per_episode,
+                &stats,
+                RESAMPLES,
+                SEED,
+            )
+            .map_err(|e| anyhow::anyhow!("{file} against {}: {e}", other.display()))?;
+            Some((other, d))
+        }
+    };
+    match (&deltas, a.json) {
+        (None, _) => print_summary(&ev.summary, a.json, &a.split),
+        (Some((_, d)), true) => {
+            let mut v = ev.summary.to_json();
+            v["paired"] = serde_json::to_value(d)?;
+            println!("{v}");
+        }
+        (Some((other, d)), false) => {
+            print_summary(&ev.summary, false, &a.split);
+            println!(
+                "Δ vs {} (95 % paired-bootstrap CI, {RESAMPLES} resamples, seed {SEED}; * = excludes 0):",
+                other.display()
+            );
+            for x in d {
+                println!(
+                    "  {:<15} {:+.2} [{:+.2}, {:+.2}]{}",
+                    x.metric,
+                    x.delta,
+                    x.ci_low,
+                    x.ci_high,
+                    if x.significant { "*" } else { "" }
+                );
+            }
+        }
+    }
     tracing::info!(
         "scored {} episodes of {} {} in {:.1} ms (loading {:.1} ms)",
         ev.summary.episodes,
