@@ -456,8 +456,11 @@ struct Rollout<'n, 'a, 'p> {
     trace: Option<Vec<StepTrace>>,
     /// Whether traced decisions keep the STOP critic's input.
     collect_states: bool,
-    /// The navigator's best STOP probability at the decisions so far (a critic input).
+    /// The navigator's best STOP probability at the decisions so far, the metres walked along
+    /// `path` and the instruction's words (critic inputs, kept as the episode goes).
     best_stop_prob: f32,
+    walked: f64,
+    instr_words: usize,
 }
 
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
@@ -507,6 +510,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             trace: None,
             collect_states: false,
             best_stop_prob: 0.0,
+            walked: 0.0,
+            instr_words: ep.instruction.split_whitespace().count(),
         })
     }
 
@@ -604,6 +609,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 .unwrap_or((self.heading, self.elevation));
             self.heading = hd;
             self.elevation = el;
+            self.walked += self.scan.distance(prev, h);
             self.path.push(h);
             self.headings.push((hd, el));
             prev = h;

@@ -316,14 +316,10 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 best_stop_prob_before: self.best_stop_prob,
                 t,
                 max_len: nav.cfg.max_action_len,
-                walked: self
-                    .path
-                    .windows(2)
-                    .map(|w| self.scan.distance(w[0], w[1]))
-                    .sum(),
+                walked: self.walked,
                 from_start: self.scan.euclidean(self.path[0], cur),
                 visited: visited.len(),
-                instr_words: self.ep.instruction.split_whitespace().count(),
+                instr_words: self.instr_words,
             };
             stop_head::stop_features(&s.stop_token, &s.cur_token, &ctx)
         });
