@@ -232,12 +232,20 @@ fn parse_off_or<T: std::str::FromStr>(
     }
 }
 
+fn is_probability(p: &f32) -> bool {
+    *p > 0.0 && *p <= 1.0
+}
+
 fn parse_stop_threshold(s: &str) -> Result<OffOr<f32>, String> {
-    parse_off_or(
-        s,
-        |p: &f32| *p > 0.0 && *p <= 1.0,
-        "a probability in (0, 1]",
-    )
+    parse_off_or(s, is_probability, "a probability in (0, 1]")
+}
+
+/// A probability in (0, 1] (no `off`), e.g. the threshold `train-stop-head` writes.
+pub(crate) fn parse_probability(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(p) if is_probability(&p) => Ok(p),
+        _ => Err(format!("{s:?}: expected a probability in (0, 1]")),
+    }
 }
 
 fn parse_stop_patience(s: &str) -> Result<OffOr<usize>, String> {

@@ -326,11 +326,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         self.best_stop_prob = self.best_stop_prob.max(probs[0]);
         let critic = match (nav.cfg.stop_head, nav.stop_head, &features) {
             (Some(_), Some(head), Some(x)) => {
-                // A critic on the scalars alone reads the tail of the input.
-                let x = match head.reads_tokens() {
-                    true => &x[..],
-                    false => &x[x.len().saturating_sub(stop_head::SCALAR_FEATURES)..],
-                };
+                let x = head.input_of(x);
                 if x.len() != head.inputs() {
                     return Err(NavError::Input {
                         instr_id: self.ep.instr_id.clone(),

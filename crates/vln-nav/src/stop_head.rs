@@ -84,6 +84,11 @@ pub fn stop_features(stop_token: &[f32], cur_token: &[f32], ctx: &StopContext) -
     x
 }
 
+/// The scalars at the end of a [`stop_features`] input (what a scalars-only critic reads).
+pub fn scalar_tail(x: &[f32]) -> &[f32] {
+    &x[x.len().saturating_sub(SCALAR_FEATURES)..]
+}
+
 /// `sigmoid(w2 · relu(W1 · (x − mean) / std + b1) + b2)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StopHead {
@@ -118,6 +123,14 @@ impl StopHead {
             .zip(self.mean.iter().zip(&self.std))
             .map(|(v, (m, s))| (v - m) / s)
             .collect()
+    }
+
+    /// What this critic reads of a [`stop_features`] input: all of it, or [`scalar_tail`].
+    pub fn input_of<'x>(&self, features: &'x [f32]) -> &'x [f32] {
+        match self.reads_tokens() {
+            true => features,
+            false => scalar_tail(features),
+        }
     }
 
     /// The probability that stopping here succeeds. `x` must have [`Self::inputs`] entries.

@@ -33,7 +33,7 @@ pub struct TrainStopHeadArgs {
     pub out: PathBuf,
     /// The decoding rule's success probability written into the new config.json (choose it on
     /// val seen with `eval --stop-head P`).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value = "0.5", value_parser = crate::args::parse_probability)]
     pub threshold: f32,
     /// What the critic reads: `all` (the navigator's [STOP] and current-viewpoint token states
     /// and the scalars) or `scalars` (STOP probability now and best so far, decision index,
@@ -55,12 +55,6 @@ pub struct TrainStopHeadArgs {
 }
 
 pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
-    if !(a.threshold > 0.0 && a.threshold <= 1.0) {
-        anyhow::bail!(
-            "--threshold {}: expected a probability in (0, 1]",
-            a.threshold
-        );
-    }
     if !(a.holdout > 0.0 && a.holdout < 1.0) {
         anyhow::bail!("--holdout {}: expected a share in (0, 1)", a.holdout);
     }
@@ -94,7 +88,7 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
                 .as_deref()
                 .context("a collecting rollout kept no critic input")?;
             let features = match a.inputs.as_str() {
-                "scalars" => all[all.len() - vln_nav::stop_head::SCALAR_FEATURES..].to_vec(),
+                "scalars" => vln_nav::stop_head::scalar_tail(all).to_vec(),
                 _ => all.to_vec(),
             };
             samples.push(StopSample {
