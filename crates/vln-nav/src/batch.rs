@@ -9,7 +9,7 @@
 //! the logits of batch 1 up to float summation order, and the same actions.
 
 use super::*;
-use step::{Pending, Prepared};
+use step::{Pending, Prepared, Scores};
 
 /// Groups the items of `lens` (each episode's encoded instruction length) into lockstep
 /// batches of at most `batch` items of one length, in order of first appearance; each group
@@ -220,9 +220,19 @@ impl<'a> Navigator<'a> {
                     .map(|o| row(o, m))
                     .transpose()
                     .map_err(tensor_err)?;
+                let gmap = out
+                    .gmap_embeds
+                    .narrow(0, k, 1)
+                    .and_then(|x| x.narrow(1, 0, n))
+                    .map_err(tensor_err)?;
                 let r = lanes[i].rollout.as_mut().expect("active lane");
                 let states = r.stop_states(&out, k)?;
-                match r.decide(t, pend, &fused, obj.as_ref(), states)? {
+                let scores = Scores {
+                    fused_logits: &fused,
+                    obj_logits: obj.as_ref(),
+                    gmap_embeds: &gmap,
+                };
+                match r.decide(t, pend, scores, states)? {
                     Step::Move(target) => r.move_to(target),
                     Step::End(reason) => ended.push((i, reason)),
                 }

@@ -262,6 +262,9 @@ pub struct StepView<'s> {
     pub obj_token_start: usize,
     pub obj_ids: &'s [String],
     pub graph: &'s GraphMap,
+    /// `(1, 1 + nodes, hidden)` graph tokens after the fusion encoder, in score order
+    /// (differentiable in training): what an auxiliary head on the nodes reads.
+    pub gmap_embeds: &'s Tensor,
 }
 
 /// Chooses actions instead of DART's argmax (e.g. an expert or a sampler during training).

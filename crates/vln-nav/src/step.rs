@@ -35,6 +35,16 @@ pub(crate) struct StopStates {
     cur_token: Vec<f32>,
 }
 
+/// One batch row of the navigation call's outputs, cut to this step's lengths.
+pub(crate) struct Scores<'o> {
+    /// `(1, 1 + nodes)`.
+    pub(crate) fused_logits: &'o Tensor,
+    /// REVERIE `(1, local tokens)`.
+    pub(crate) obj_logits: Option<&'o Tensor>,
+    /// `(1, 1 + nodes, hidden)`.
+    pub(crate) gmap_embeds: &'o Tensor,
+}
+
 /// A step up to the navigation call.
 pub(crate) struct Pending {
     local: Local,
@@ -64,7 +74,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             .forward_navigation(&self.text.ctx, &pend.inputs)
             .map_err(|e| self.m_err(e))?;
         let states = self.stop_states(&out, 0)?;
-        self.decide(t, pend, &out.fused_logits, out.obj_logits.as_ref(), states)
+        let scores = Scores {
+            fused_logits: &out.fused_logits,
+            obj_logits: out.obj_logits.as_ref(),
+            gmap_embeds: &out.gmap_embeds,
+        };
+        self.decide(t, pend, scores, states)
     }
 
     /// Batch row `k`'s [STOP] and current-viewpoint tokens, when the STOP critic is used or
@@ -268,16 +283,19 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         })
     }
 
-    /// DART and the action of step `t`, given this step's `fused_logits` `(1, 1 + nodes)` and
-    /// REVERIE `obj_logits` `(1, local tokens)`.
+    /// DART and the action of step `t`, given this step's scores.
     pub(crate) fn decide(
         &mut self,
         t: usize,
         pend: Pending,
-        fused_logits: &Tensor,
-        obj_logits: Option<&Tensor>,
+        scores: Scores<'_>,
         states: Option<StopStates>,
     ) -> Result<Step, NavError> {
+        let Scores {
+            fused_logits,
+            obj_logits,
+            gmap_embeds,
+        } = scores;
         let nav = self.nav;
         let cur = self.cur;
         let Pending {
@@ -359,6 +377,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     obj_token_start: 1 + local.view_len,
                     obj_ids: &local.obj_ids,
                     graph: &self.gmap,
+                    gmap_embeds,
                 };
                 let a = policy.choose(&view)?;
                 if a >= probs.len() || (a > 0 && !selectable[a]) {

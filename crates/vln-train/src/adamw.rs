@@ -35,6 +35,16 @@ impl AdamW {
         })
     }
 
+    /// Adds parameters (zero moments) before the first step, keeping the name order.
+    pub fn add(&mut self, named: Vec<(String, Var)>) -> Result<()> {
+        for (n, v) in named {
+            let z = v.as_tensor().zeros_like()?;
+            self.vars.push((n, v, z.clone(), z));
+        }
+        self.vars.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(())
+    }
+
     pub fn vars(&self) -> impl Iterator<Item = (&str, &Var)> {
         self.vars.iter().map(|(n, v, _, _)| (n.as_str(), v))
     }

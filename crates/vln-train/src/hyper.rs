@@ -15,6 +15,9 @@ pub struct Hyper {
     /// most of its SPL.
     #[serde(default = "one")]
     pub stop_weight: f64,
+    /// Weight of the goal auxiliary's BCE per step (0 = off; see `goal_head`).
+    #[serde(default)]
+    pub goal_weight: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
     /// Rate of the per-episode feature-column dropout of views and grid slots (0 = off; see

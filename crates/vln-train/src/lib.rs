@@ -9,6 +9,8 @@
 //! * [`Trainer`]: the model in a `VarMap`, a saveable [`adamw::AdamW`], mini-batch steps with
 //!   episodes in parallel (each thread backpropagates its episode; gradients are summed per
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
+//! * [`GoalHead`]: the goal auxiliary (`--goal-weight`), a training-only head on the graph
+//!   tokens that learns where stopping would succeed;
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
 //! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
 //!   navigator's own decisions;
@@ -25,6 +27,7 @@ pub mod expert;
 mod average;
 mod error;
 mod feature_dropout;
+mod goal_head;
 mod hyper;
 mod options;
 mod package;
@@ -41,6 +44,7 @@ mod validate;
 
 pub use average::average_packages;
 pub use error::{Result, TrainError};
+pub use goal_head::GoalHead;
 pub use hyper::Hyper;
 pub use options::{small_config, Features, TrainOptions};
 pub use package::TrainState;

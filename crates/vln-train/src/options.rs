@@ -162,6 +162,10 @@ pub struct TrainOptions {
     pub grounding_weight: f64,
     /// See [`crate::Hyper::stop_weight`].
     pub stop_weight: f64,
+    /// See [`crate::Hyper::goal_weight`]. Left out of the recorded options when 0, so runs
+    /// from before the flag still resume.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub goal_weight: f64,
     pub clip_norm: f64,
     /// EnvDrop-style feature dropout: per episode, this share of view and grid-slot feature
     /// columns is zeroed (0 = off).
@@ -192,6 +196,10 @@ pub struct TrainOptions {
     pub init: Option<PathBuf>,
 }
 
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
 impl TrainOptions {
     pub fn new(task: Task, out_dir: PathBuf, features: Features) -> Self {
         TrainOptions {
@@ -217,6 +225,7 @@ impl TrainOptions {
             threads: 2,
             grounding_weight: 1.0,
             stop_weight: 1.0,
+            goal_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             holdout_scans: 0,

@@ -22,6 +22,11 @@ impl Trainer {
         write_atomic_with(&ModelPackage::weights_path(dir), |tmp| {
             self.varmap.save(tmp).map_err(TrainError::from)
         })?;
+        if let Some(head) = &self.goal {
+            write_atomic_with(&dir.join(crate::goal_head::FILE), |tmp| {
+                head.varmap.save(tmp).map_err(TrainError::from)
+            })?;
+        }
         write_atomic_with(&dir.join("optimizer.safetensors"), |tmp| {
             self.opt.save(tmp).map_err(TrainError::from)
         })?;
@@ -44,6 +49,12 @@ impl Trainer {
         let sp = dir.join("train_state.json");
         let state: TrainState = read_json(&sp)?;
         self.load_weights(&ModelPackage::weights_path(dir))?;
+        if let Some(head) = &mut self.goal {
+            let p = dir.join(crate::goal_head::FILE);
+            head.varmap
+                .load(&p)
+                .map_err(|e| io_err(&p, format!("loading the goal head: {e}")))?;
+        }
         self.opt.load(&dir.join("optimizer.safetensors"))?;
         self.opt.step_t = state.optimizer_steps;
         Ok(state)

@@ -1,6 +1,6 @@
 //! The training policy: imitation loss at every step, then teacher forcing or sampling.
 
-use crate::expert;
+use crate::{expert, GoalHead};
 use candle_core::{IndexOp, Tensor};
 use vln_nav::{NavError, Policy, StepView};
 use vln_rng::Rng;
@@ -15,6 +15,10 @@ pub struct TrainPolicy<'g> {
     pub stop_weight: f64,
     pub nav_losses: Vec<Tensor>,
     pub ground_losses: Vec<Tensor>,
+    /// The goal auxiliary: its head, weight, and whether stopping at each viewpoint of the
+    /// scan succeeds (`vln_metrics::success_at`, by viewpoint index).
+    pub goal: Option<(&'g GoalHead, f64, Vec<bool>)>,
+    pub goal_losses: Vec<Tensor>,
     /// Steps where the expert agreed with the model's argmax.
     pub agree: usize,
 }
@@ -56,6 +60,17 @@ impl Policy for TrainPolicy<'_> {
             };
             self.nav_losses.push(ce);
             self.agree += (e == argmax) as usize;
+        }
+        if let Some((head, w, success)) = &self.goal {
+            let at = |v: usize| success.get(v).copied().unwrap_or(false) as u8 as f32;
+            let targets: Vec<f32> = std::iter::once(at(s.cur))
+                .chain(s.nodes.iter().map(|&v| at(v)))
+                .collect();
+            let l = head
+                .loss(s.gmap_embeds, &targets)
+                .and_then(|x| x * *w)
+                .map_err(terr)?;
+            self.goal_losses.push(l);
         }
         // REVERIE grounding: at a goal viewpoint where the target object is a candidate.
         if let (Some(ol), Some(obj)) = (s.obj_logits, self.obj_id) {

@@ -32,8 +32,12 @@ pub(crate) fn batch_line(
     last: &BatchStats,
     secs: f64,
 ) -> String {
+    let goal = match agg.goal_steps {
+        0 => String::new(),
+        n => format!(" goal {:.4}", agg.goal_loss_sum / n as f64),
+    };
     format!(
-        "epoch {epoch} {done}/{epoch_size} loss {:.4} agree {:.3} gnorm {:.2} {:.1} ms/step {:.2} eps/s (fwd {:.0} / bwd {:.0} thread-ms/step)",
+        "epoch {epoch} {done}/{epoch_size} loss {:.4}{goal} agree {:.3} gnorm {:.2} {:.1} ms/step {:.2} eps/s (fwd {:.0} / bwd {:.0} thread-ms/step)",
         agg.nav_loss_sum / agg.steps.max(1) as f64,
         agg.agree as f64 / agg.steps.max(1) as f64,
         last.grad_norm,

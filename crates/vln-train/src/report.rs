@@ -14,6 +14,9 @@ pub struct EpochLog {
     /// Mean navigation CE per supervised step.
     pub loss: f64,
     pub ground_loss: f64,
+    /// Mean weighted BCE of the goal auxiliary per step (`--goal-weight`; absent when off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub goal_loss: Option<f64>,
     /// Share of supervised steps where the model's argmax equals the expert.
     pub expert_agreement: f64,
     pub val: Option<ValScores>,
@@ -41,6 +44,7 @@ impl EpochLog {
             optimizer_steps,
             loss: agg.nav_loss_sum / agg.steps.max(1) as f64,
             ground_loss: agg.ground_loss_sum / agg.ground_steps.max(1) as f64,
+            goal_loss: (agg.goal_steps > 0).then(|| agg.goal_loss_sum / agg.goal_steps as f64),
             expert_agreement: agg.agree as f64 / agg.steps.max(1) as f64,
             val,
             lr,

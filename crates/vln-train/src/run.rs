@@ -229,6 +229,9 @@ fn start_or_resume(
     log: Log<'_>,
 ) -> Result<(Trainer, TrainState)> {
     let mut trainer = Trainer::new(cfg, opts.seed, opts.lr, opts.weight_decay)?;
+    if opts.goal_weight > 0.0 {
+        trainer.add_goal_head()?;
+    }
     let mut state = TrainState {
         epoch: 0,
         seed: opts.seed,
@@ -311,6 +314,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             teacher_ratio: opts.teacher_ratio,
             grounding_weight: opts.grounding_weight,
             stop_weight: opts.stop_weight,
+            goal_weight: opts.goal_weight,
             clip_norm: opts.clip_norm,
             feature_dropout: opts.feature_dropout,
             seed: opts.seed,

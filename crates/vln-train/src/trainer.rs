@@ -2,7 +2,7 @@
 //! checkpoint format, in `package.rs`).
 
 use crate::feature_dropout::episode_dropout;
-use crate::{adamw, expert, Hyper, Result, TrainPolicy};
+use crate::{adamw, expert, GoalHead, Hyper, Result, TrainPolicy};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gridmm::{GridMM, GridMMConfig};
@@ -36,6 +36,9 @@ pub struct BatchStats {
     pub nav_loss_sum: f64,
     pub ground_loss_sum: f64,
     pub ground_steps: usize,
+    /// Sum of the goal auxiliary's weighted BCE over its steps (every supervised step).
+    pub goal_loss_sum: f64,
+    pub goal_steps: usize,
     pub agree: usize,
     pub grad_norm: f64,
     /// Thread-seconds in rollouts (forward) and in backward.
@@ -51,6 +54,8 @@ impl BatchStats {
         self.nav_loss_sum += o.nav_loss_sum;
         self.ground_loss_sum += o.ground_loss_sum;
         self.ground_steps += o.ground_steps;
+        self.goal_loss_sum += o.goal_loss_sum;
+        self.goal_steps += o.goal_steps;
         self.agree += o.agree;
         self.fwd_secs += o.fwd_secs;
         self.bwd_secs += o.bwd_secs;
@@ -63,6 +68,8 @@ pub struct Trainer {
     pub varmap: VarMap,
     pub model: GridMM,
     pub opt: adamw::AdamW,
+    /// The goal auxiliary, when the run trains one ([`Self::add_goal_head`]).
+    pub goal: Option<GoalHead>,
 }
 
 impl Trainer {
@@ -97,7 +104,25 @@ impl Trainer {
             varmap,
             model,
             opt,
+            goal: None,
         })
+    }
+
+    /// Adds the goal auxiliary's head (zero-initialised) to the model and optimizer; call
+    /// before the first step and before [`Self::load`] of a run that trained one.
+    pub fn add_goal_head(&mut self) -> Result<()> {
+        let head = GoalHead::new(self.cfg.hidden_size)?;
+        let named = head
+            .varmap
+            .data()
+            .lock()
+            .expect("varmap lock")
+            .iter()
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        self.opt.add(named)?;
+        self.goal = Some(head);
+        Ok(())
     }
 
     pub fn num_params(&self) -> usize {
@@ -148,6 +173,25 @@ impl Trainer {
             stop_weight: ctx.hyper.stop_weight,
             nav_losses: Vec::new(),
             ground_losses: Vec::new(),
+            goal: match &self.goal {
+                Some(head) if ctx.hyper.goal_weight > 0.0 => {
+                    let task = match ctx.hyper.task_is_reverie {
+                        true => vln_data::Task::Reverie,
+                        false => vln_data::Task::R2r,
+                    };
+                    let reference: Vec<usize> = ep
+                        .path
+                        .iter()
+                        .filter_map(|v| scan.index_of(v).ok())
+                        .collect();
+                    let success = (0..scan.len())
+                        .map(|v| vln_metrics::success_at(task, &scan, v, &reference, &goals))
+                        .collect();
+                    Some((head, ctx.hyper.goal_weight, success))
+                }
+                _ => None,
+            },
+            goal_losses: Vec::new(),
             agree: 0,
         };
         let t0 = Instant::now();
@@ -158,6 +202,7 @@ impl Trainer {
             episodes: 1,
             steps: pol.nav_losses.len(),
             ground_steps: pol.ground_losses.len(),
+            goal_steps: pol.goal_losses.len(),
             agree: pol.agree,
             fwd_secs,
             ..Default::default()
@@ -166,6 +211,7 @@ impl Trainer {
             .nav_losses
             .iter()
             .chain(pol.ground_losses.iter())
+            .chain(pol.goal_losses.iter())
             .cloned()
             .collect();
         if all.is_empty() {
@@ -173,6 +219,11 @@ impl Trainer {
         }
         if !pol.nav_losses.is_empty() {
             st.nav_loss_sum = Tensor::stack(&pol.nav_losses, 0)?
+                .sum_all()?
+                .to_scalar::<f32>()? as f64;
+        }
+        if !pol.goal_losses.is_empty() {
+            st.goal_loss_sum = Tensor::stack(&pol.goal_losses, 0)?
                 .sum_all()?
                 .to_scalar::<f32>()? as f64;
         }

@@ -137,6 +137,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             teacher_ratio,
             grounding_weight: 1.0,
             stop_weight: 1.0,
+            goal_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             seed: 5,
@@ -287,4 +288,106 @@ fn feature_dropout_changes_the_step_reproducibly() {
         (la - l0).abs() > 1e-4,
         "dropout must change the loss: {l0} vs {la}"
     );
+}
+
+/// Trainer with the goal head, `steps` teacher-forced batch steps at goal weight `w`: the
+/// per-step (navigation CE sum, goal BCE sum, goal steps, supervised steps).
+fn goal_steps(e: &Env, w: f64, steps: usize) -> (Trainer, Vec<(f64, f64, usize, usize)>) {
+    let text = FakeText;
+    let mut c = ctx(e, &text, 1.0);
+    c.hyper.goal_weight = w;
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    t.add_goal_head().unwrap();
+    let b = batch(e);
+    let out = (0..steps)
+        .map(|_| {
+            let s = t.batch_step(&c, &b).unwrap();
+            (s.nav_loss_sum, s.goal_loss_sum, s.goal_steps, s.steps)
+        })
+        .collect();
+    (t, out)
+}
+
+#[test]
+fn the_goal_auxiliary_adds_a_weighted_bce_at_every_step_and_learns() {
+    let e = env();
+    // A zero-initialised head: BCE ln 2 at every supervised step, scaled by the weight, and
+    // the navigation CE of the first step untouched (the head adds no gradient before it).
+    let (_, one) = goal_steps(&e, 1.0, 1);
+    let (_, two) = goal_steps(&e, 2.0, 1);
+    let (nav, goal, n_goal, n) = one[0];
+    assert_eq!(n_goal, n, "one goal term per supervised step");
+    assert!(
+        (goal / n as f64 - std::f64::consts::LN_2).abs() < 1e-5,
+        "{goal}"
+    );
+    assert!((two[0].1 - 2.0 * goal).abs() < 1e-4, "linear in the weight");
+    assert_eq!(nav, first_step_loss(&e, |_| {}).0, "same navigation CE");
+    // Off (weight 0) the head is not used at all.
+    let (_, off) = goal_steps(&e, 0.0, 1);
+    assert_eq!((off[0].1, off[0].2), (0.0, 0));
+    // It learns: the mean BCE falls over a few steps on these episodes.
+    let (_, run) = goal_steps(&e, 1.0, 12);
+    let mean = |x: &(f64, f64, usize, usize)| x.1 / x.2 as f64;
+    assert!(
+        mean(&run[11]) < 0.8 * mean(&run[0]),
+        "{:?}",
+        run.iter().map(mean).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn the_goal_head_is_checkpointed_beside_the_model_and_resumed() {
+    let e = env();
+    let text = FakeText;
+    let mut c = ctx(&e, &text, 1.0);
+    c.hyper.goal_weight = 1.0;
+    let b = batch(&e);
+    let (_, reference) = goal_steps(&e, 1.0, 3);
+    let (t, _) = goal_steps(&e, 1.0, 2);
+    let dir = std::env::temp_dir().join(format!("vln-train-goal-{}", std::process::id()));
+    let meta = ModelPackage {
+        model: tiny(),
+        max_action_len: 8,
+        max_instr_len: 40,
+        features: Some("synthetic:1".into()),
+        stop_pos: Default::default(),
+        view_text_match: Vec::new(),
+        stop_threshold: None,
+        stop_patience: None,
+        distance_penalty: None,
+        stop_head: None,
+    };
+    let st = TrainState {
+        epoch: 2,
+        seed: 11,
+        optimizer_steps: t.opt.step_t,
+        stream_pos: 8,
+        train_secs: 0.0,
+        options: serde_json::Value::Null,
+    };
+    t.save(&dir, &meta, &st).unwrap();
+    assert!(dir.join("goal-head.safetensors").is_file());
+    let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
+    r.add_goal_head().unwrap();
+    r.load(&dir).unwrap();
+    let s = r.batch_step(&c, &b).unwrap();
+    assert!(
+        (s.goal_loss_sum - reference[2].1).abs() < 1e-5,
+        "resumed {} vs uninterrupted {}",
+        s.goal_loss_sum,
+        reference[2].1
+    );
+    // The package keeps GridMM's keys only: the model loads, strictly, without the head.
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
+    gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    // A run that trained the head cannot resume without its file.
+    std::fs::remove_file(dir.join("goal-head.safetensors")).unwrap();
+    let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
+    r.add_goal_head().unwrap();
+    let err = r.load(&dir).unwrap_err().to_string();
+    assert!(err.contains("goal-head.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

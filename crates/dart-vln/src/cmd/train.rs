@@ -40,6 +40,12 @@ pub struct TrainArgs {
     /// Weight of the navigation CE where the expert says STOP (1 = plain CE).
     #[arg(long, default_value_t = 1.0)]
     pub stop_weight: f64,
+    /// Weight of the goal auxiliary (0 = off): a training-only linear head on every graph
+    /// token learns whether stopping at that node would succeed (BCE at every step), a dense
+    /// signal beside the imitation loss. Saved as goal-head.safetensors in the run folder,
+    /// never in the model package.
+    #[arg(long, default_value_t = 0.0)]
+    pub goal_weight: f64,
     /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
@@ -116,6 +122,12 @@ pub enum Schedule {
 }
 
 pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
+    if !(a.goal_weight >= 0.0 && a.goal_weight.is_finite()) {
+        anyhow::bail!(
+            "--goal-weight {}: a weight must be finite and ≥ 0",
+            a.goal_weight
+        );
+    }
     let semantic = match a.features {
         Some(f) => f,
         None => {
@@ -157,6 +169,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.clip_norm = a.clip_norm;
     o.grounding_weight = a.grounding_weight;
     o.stop_weight = a.stop_weight;
+    o.goal_weight = a.goal_weight;
     let mut cfg = vln_train::small_config(a.task, &features);
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
