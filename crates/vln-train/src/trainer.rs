@@ -72,6 +72,19 @@ pub struct Trainer {
     pub goal: Option<GoalHead>,
 }
 
+/// The variables of `varmap` with their names, in name order (the optimizer's order).
+fn named_vars(varmap: &VarMap) -> Vec<(String, Var)> {
+    let mut named: Vec<(String, Var)> = varmap
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    named
+}
+
 impl Trainer {
     /// A freshly initialised model: BERT-style init (N(0, 0.02) weights, zero biases, unit
     /// LayerNorm), drawn from [`Rng`] with `seed` so that it is reproducible.
@@ -79,14 +92,7 @@ impl Trainer {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         let model = GridMM::new(cfg, vb)?;
-        let mut named: Vec<(String, Var)> = varmap
-            .data()
-            .lock()
-            .expect("varmap lock")
-            .iter()
-            .map(|(n, v)| (n.clone(), v.clone()))
-            .collect();
-        named.sort_by(|a, b| a.0.cmp(&b.0));
+        let named = named_vars(&varmap);
         let mut rng = Rng::new(seed);
         for (_, v) in &named {
             let flat: Vec<f32> = v.as_tensor().flatten_all()?.to_vec1()?;
@@ -112,15 +118,7 @@ impl Trainer {
     /// before the first step and before [`Self::load`] of a run that trained one.
     pub fn add_goal_head(&mut self) -> Result<()> {
         let head = GoalHead::new(self.cfg.hidden_size)?;
-        let named = head
-            .varmap
-            .data()
-            .lock()
-            .expect("varmap lock")
-            .iter()
-            .map(|(n, v)| (n.clone(), v.clone()))
-            .collect();
-        self.opt.add(named)?;
+        self.opt.add(named_vars(&head.varmap))?;
         self.goal = Some(head);
         Ok(())
     }

@@ -186,20 +186,8 @@ fn same_seed_same_losses() {
     assert_eq!(a, b);
 }
 
-#[test]
-fn checkpoint_resume_round_trip() {
-    let e = env();
-    let text = FakeText;
-    let c = ctx(&e, &text, 0.5);
-    let batch = batch(&e);
-    // Reference: 3 uninterrupted steps.
-    let (_, reference) = losses(&e, 3, 0.5);
-    // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
-    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    for _ in 0..2 {
-        t.batch_step(&c, &batch).unwrap();
-    }
-    let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
+/// Saves `t` (after 2 steps of the 4-episode batch) as a checkpoint of epoch 2 into `dir`.
+fn save_after_two_steps(t: &Trainer, dir: &std::path::Path) {
     let meta = ModelPackage {
         model: tiny(),
         max_action_len: 8,
@@ -220,7 +208,32 @@ fn checkpoint_resume_round_trip() {
         train_secs: 0.0,
         options: serde_json::Value::Null,
     };
-    t.save(&dir, &meta, &st).unwrap();
+    t.save(dir, &meta, &st).unwrap();
+}
+
+/// The checkpoint in `dir` holds a model package that loads (strictly: GridMM's keys only).
+fn assert_loadable_package(dir: &std::path::Path) {
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
+    gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
+}
+
+#[test]
+fn checkpoint_resume_round_trip() {
+    let e = env();
+    let text = FakeText;
+    let c = ctx(&e, &text, 0.5);
+    let batch = batch(&e);
+    // Reference: 3 uninterrupted steps.
+    let (_, reference) = losses(&e, 3, 0.5);
+    // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    for _ in 0..2 {
+        t.batch_step(&c, &batch).unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
+    save_after_two_steps(&t, &dir);
     let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
     let back = r.load(&dir).unwrap();
     assert_eq!(
@@ -234,11 +247,7 @@ fn checkpoint_resume_round_trip() {
         "resumed {third} vs uninterrupted {}",
         reference[2]
     );
-    // The checkpoint is a loadable model package.
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
-    gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    assert_loadable_package(&dir);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -346,27 +355,7 @@ fn the_goal_head_is_checkpointed_beside_the_model_and_resumed() {
     let (_, reference) = goal_steps(&e, 1.0, 3);
     let (t, _) = goal_steps(&e, 1.0, 2);
     let dir = std::env::temp_dir().join(format!("vln-train-goal-{}", std::process::id()));
-    let meta = ModelPackage {
-        model: tiny(),
-        max_action_len: 8,
-        max_instr_len: 40,
-        features: Some("synthetic:1".into()),
-        stop_pos: Default::default(),
-        view_text_match: Vec::new(),
-        stop_threshold: None,
-        stop_patience: None,
-        distance_penalty: None,
-        stop_head: None,
-    };
-    let st = TrainState {
-        epoch: 2,
-        seed: 11,
-        optimizer_steps: t.opt.step_t,
-        stream_pos: 8,
-        train_secs: 0.0,
-        options: serde_json::Value::Null,
-    };
-    t.save(&dir, &meta, &st).unwrap();
+    save_after_two_steps(&t, &dir);
     assert!(dir.join("goal-head.safetensors").is_file());
     let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
     r.add_goal_head().unwrap();
@@ -379,10 +368,7 @@ fn the_goal_head_is_checkpointed_beside_the_model_and_resumed() {
         reference[2].1
     );
     // The package keeps GridMM's keys only: the model loads, strictly, without the head.
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
-    let mc = GridMMConfig::from_json_value(&cfg["model"]).unwrap();
-    gridmm::GridMM::load(&mc, &dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    assert_loadable_package(&dir);
     // A run that trained the head cannot resume without its file.
     std::fs::remove_file(dir.join("goal-head.safetensors")).unwrap();
     let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
