@@ -27,8 +27,9 @@ pub struct GoalHead {
 }
 
 impl GoalHead {
-    /// A head for `hidden`-wide tokens, zero-initialised: its first logits are 0 (p = 0.5) and
-    /// its first gradient into the model is the same for every run.
+    /// A head for `hidden`-wide tokens, zero-initialised: its first logits are 0 (p = 0.5), and
+    /// it sends no gradient into the model until its own weights have moved, so the first
+    /// steps of a fine-tune see the imitation loss alone.
     pub fn new(hidden: usize) -> candle_core::Result<Self> {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu).pp(PREFIX);
