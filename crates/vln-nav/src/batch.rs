@@ -220,17 +220,12 @@ impl<'a> Navigator<'a> {
                     .map(|o| row(o, m))
                     .transpose()
                     .map_err(tensor_err)?;
-                let gmap = out
-                    .gmap_embeds
-                    .narrow(0, k, 1)
-                    .and_then(|x| x.narrow(1, 0, n))
-                    .map_err(tensor_err)?;
                 let r = lanes[i].rollout.as_mut().expect("active lane");
                 let states = r.stop_states(&out, k)?;
                 let scores = Scores {
                     fused_logits: &fused,
                     obj_logits: obj.as_ref(),
-                    gmap_embeds: &gmap,
+                    gmap_embeds: None,
                 };
                 match r.decide(t, pend, scores, states)? {
                     Step::Move(target) => r.move_to(target),

@@ -41,8 +41,9 @@ pub(crate) struct Scores<'o> {
     pub(crate) fused_logits: &'o Tensor,
     /// REVERIE `(1, local tokens)`.
     pub(crate) obj_logits: Option<&'o Tensor>,
-    /// `(1, 1 + nodes, hidden)`.
-    pub(crate) gmap_embeds: &'o Tensor,
+    /// `(1, 1 + nodes, hidden)`, for a policy to read: batch-1 steps only (lockstep batches
+    /// decode without a policy and leave it out rather than cut it per row).
+    pub(crate) gmap_embeds: Option<&'o Tensor>,
 }
 
 /// A step up to the navigation call.
@@ -77,7 +78,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let scores = Scores {
             fused_logits: &out.fused_logits,
             obj_logits: out.obj_logits.as_ref(),
-            gmap_embeds: &out.gmap_embeds,
+            gmap_embeds: Some(&out.gmap_embeds),
         };
         self.decide(t, pend, scores, states)
     }
@@ -365,6 +366,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
 
         let a = match self.policy.as_deref_mut() {
             Some(policy) => {
+                let Some(gmap_embeds) = gmap_embeds else {
+                    return Err(NavError::Input {
+                        instr_id: self.ep.instr_id.clone(),
+                        msg: "a policy runs at batch 1 (its step keeps the graph tokens)".into(),
+                    });
+                };
                 let view = StepView {
                     t,
                     cur,

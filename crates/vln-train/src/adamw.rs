@@ -18,21 +18,17 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(named: Vec<(String, Var)>, lr: f64, weight_decay: f64) -> Result<Self> {
-        let mut vars = Vec::new();
-        for (n, v) in named {
-            let z = v.as_tensor().zeros_like()?;
-            vars.push((n, v, z.clone(), z));
-        }
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(AdamW {
-            vars,
+        let mut opt = AdamW {
+            vars: Vec::new(),
             step_t: 0,
             lr,
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
             weight_decay,
-        })
+        };
+        opt.add(named)?;
+        Ok(opt)
     }
 
     /// Adds parameters (zero moments) before the first step, keeping the name order.

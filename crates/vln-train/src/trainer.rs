@@ -123,8 +123,12 @@ impl Trainer {
         Ok(())
     }
 
+    /// The model's parameters (not the training-only goal head's).
     pub fn num_params(&self) -> usize {
-        self.opt.vars().map(|(_, v)| v.elem_count()).sum()
+        named_vars(&self.varmap)
+            .iter()
+            .map(|(_, v)| v.elem_count())
+            .sum()
     }
 
     pub fn navigator<'a>(&'a self, ctx: &TrainCtx<'a>) -> Navigator<'a> {
