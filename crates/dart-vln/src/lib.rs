@@ -179,15 +179,28 @@ pub fn error_text(e: &anyhow::Error) -> String {
 }
 
 /// With `GRIDMM_PROFILE=1`, where the model calls spent their time (wall ms summed over
-/// threads, per span), so a developer can see what a command's time went to.
+/// threads, per span) and the matrix-product FLOP they made, so a developer can see what a
+/// command's time went to and how near the CPU's peak it ran (GFLOP/s per thread-second).
 fn print_model_profile() {
     let spans = gridmm::bench::profile_report();
     if spans.is_empty() {
         return;
     }
-    eprintln!("{:<28} {:>12} {:>10}", "model span", "total ms", "calls");
-    for (name, ms, n) in spans {
-        eprintln!("{name:<28} {ms:>12.1} {n:>10}");
+    eprintln!(
+        "{:<28} {:>12} {:>10} {:>10} {:>9}",
+        "model span", "total ms", "calls", "GFLOP", "GFLOP/s"
+    );
+    for (name, t) in spans {
+        let gflop = t.flop as f64 / 1e9;
+        let rate = if t.ms > 0.0 {
+            gflop / (t.ms / 1e3)
+        } else {
+            0.0
+        };
+        eprintln!(
+            "{name:<28} {:>12.1} {:>10} {gflop:>10.2} {rate:>9.1}",
+            t.ms, t.count
+        );
     }
 }
 

@@ -32,10 +32,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         println!("run {r}: {ms:.1} ms wall, {cpu:.1} ms cpu");
     }
-    for (name, ms, n) in gridmm::bench::profile_report() {
+    for (name, t) in gridmm::bench::profile_report() {
         println!(
-            "  {name:<28} {:>8.2} ms/call ({n} spans)",
-            ms / (runs - 1).max(1) as f64
+            "  {name:<28} {:>8.2} ms/call ({} spans)",
+            t.ms / (runs - 1).max(1) as f64,
+            t.count
         );
     }
     println!(

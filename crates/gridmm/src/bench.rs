@@ -21,11 +21,16 @@ use crate::error::Result;
 use crate::model::{GridFeatures, GridItem, NavigationInputs, PanoramaInputs};
 use crate::{GridMM, GridMMConfig, GridPatches};
 
-/// The profiler's totals `(span name, ms, count)` since the last [`reset_profile`] (spans are
-/// recorded when `GRIDMM_PROFILE` is set).
+/// The profiler's totals (wall ms, spans, FLOP) per span name since the last [`reset_profile`]
+/// (spans are recorded when `GRIDMM_PROFILE` is set).
 pub use crate::prof::report as profile_report;
 /// Clears the profiler's totals.
 pub use crate::prof::reset as reset_profile;
+/// One span name's totals in [`profile_report`].
+pub use crate::prof::Totals as ProfileTotals;
+
+/// The host's measured f32 FMA peak in GFLOP/s for a number of threads (see [`crate::peak`]).
+pub use crate::peak::fma_peak_gflops;
 
 /// FLOP of the model's matrix products made by this thread so far (linear layers,
 /// attention, grid relevance; 2 per multiply-add).
@@ -73,6 +78,8 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub parameters: usize,
     pub threads: usize,
+    /// The host's f32 FMA peak on `threads` threads, measured before the calls (GFLOP/s).
+    pub peak_gflops: f64,
     pub rows: Vec<BenchRow>,
 }
 
@@ -81,26 +88,32 @@ impl BenchReport {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "GridMM latency ({:.1} M parameters, {} threads, f32 CPU)",
+            "GridMM latency ({:.1} M parameters, {} threads, f32 CPU; this host's f32 FMA peak on \
+             {} threads, measured: {:.1} GFLOP/s)",
             self.parameters as f64 / 1e6,
-            self.threads
+            self.threads,
+            self.threads,
+            self.peak_gflops
         );
         let _ = writeln!(
             s,
-            "{:<34} {:>5} {:>11} {:>9} {:>8} {:>8}",
-            "call", "batch", "median ms", "min ms", "GFLOP", "GFLOP/s"
+            "{:<34} {:>5} {:>11} {:>9} {:>8} {:>8} {:>6} {:>11}",
+            "call", "batch", "median ms", "min ms", "GFLOP", "GFLOP/s", "% peak", "ms at peak"
         );
         for r in &self.rows {
             let gflop = r.flop as f64 / 1e9;
+            let rate = gflop / (r.median_ms / 1e3);
             let _ = writeln!(
                 s,
-                "{:<34} {:>5} {:>11.1} {:>9.1} {:>8.2} {:>8.1}",
+                "{:<34} {:>5} {:>11.1} {:>9.1} {:>8.2} {:>8.1} {:>6.0} {:>11.1}",
                 r.call,
                 r.batch,
                 r.median_ms,
                 r.min_ms,
                 gflop,
-                gflop / (r.median_ms / 1e3)
+                rate,
+                100.0 * rate / self.peak_gflops,
+                gflop / self.peak_gflops * 1e3
             );
         }
         s
@@ -215,6 +228,8 @@ pub fn seeded_model(cfg: &GridMMConfig, dev: &Device, seed: u64) -> Result<GridM
 pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     let dev = Device::Cpu;
     let cfg = &opts.config;
+    let threads = candle_core::utils::get_num_threads();
+    let peak_gflops = fma_peak_gflops(threads, 0.3, 3);
     let (model, parameters) = random_model(cfg, &dev)?;
     let mut rows = Vec::new();
     for &b in &opts.batches {
@@ -299,7 +314,8 @@ pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {
     }
     Ok(BenchReport {
         parameters,
-        threads: candle_core::utils::get_num_threads(),
+        threads,
+        peak_gflops,
         rows,
     })
 }

@@ -32,6 +32,7 @@ pub mod grid;
 pub mod model;
 pub mod nn;
 pub mod parity;
+mod peak;
 mod prof;
 pub mod weights;
 
