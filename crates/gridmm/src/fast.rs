@@ -163,6 +163,53 @@ multiversion! {
     }
 }
 
+/// Rows normalised together by [`layer_norm_rows`]: independent running sums, so the adds of
+/// different rows overlap instead of waiting on one another.
+const LN_ROWS: usize = 8;
+
+multiversion! {
+    /// LayerNorm of the `h`-wide rows of `src` into `dst` (`h = w.len()`). Each row's mean and
+    /// variance are sequential sums in index order, exactly as `iter().sum()` adds them (from
+    /// −0.0), so the result is bit-identical to a row-by-row loop; [`LN_ROWS`] rows at a time
+    /// only interleave the sums of different rows.
+    fn layer_norm_rows(dst: &mut [f32], src: &[f32], w: &[f32], b: &[f32], eps: f64) {
+        let h = w.len();
+        let finish = |d: &mut [f32], s: &[f32], mean: f32, var: f32| {
+            let inv = 1.0 / ((var as f64 + eps).sqrt() as f32);
+            for (((d, s), w), b) in d.iter_mut().zip(s).zip(w).zip(b) {
+                *d = (s - mean) * inv * w + b;
+            }
+        };
+        let mut blocks_d = dst.chunks_exact_mut(LN_ROWS * h);
+        let mut blocks_s = src.chunks_exact(LN_ROWS * h);
+        for (d, s) in (&mut blocks_d).zip(&mut blocks_s) {
+            let mut sum = [-0.0f32; LN_ROWS];
+            for j in 0..h {
+                for (r, acc) in sum.iter_mut().enumerate() {
+                    *acc += s[r * h + j];
+                }
+            }
+            let mean = sum.map(|v| v / h as f32);
+            let mut sq = [-0.0f32; LN_ROWS];
+            for j in 0..h {
+                for (r, acc) in sq.iter_mut().enumerate() {
+                    let c = s[r * h + j] - mean[r];
+                    *acc += c * c;
+                }
+            }
+            for (r, (d, s)) in d.chunks_exact_mut(h).zip(s.chunks_exact(h)).enumerate() {
+                finish(d, s, mean[r], sq[r] / h as f32);
+            }
+        }
+        let rest = blocks_d.into_remainder().chunks_exact_mut(h).zip(blocks_s.remainder().chunks_exact(h));
+        for (d, s) in rest {
+            let mean = s.iter().sum::<f32>() / h as f32;
+            let var = s.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
+            finish(d, s, mean, var);
+        }
+    }
+}
+
 multiversion! {
     /// In-place softmax of one row: `e^(x − max) / Σ`.
     pub fn softmax_row(xs: &mut [f32]) {
@@ -391,17 +438,7 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Option
                 let rows_per_job = (16384 / h).max(1);
                 dst.par_chunks_mut(rows_per_job * h)
                     .zip(xs.par_chunks(rows_per_job * h))
-                    .for_each(|(d, s)| {
-                        for (d, s) in d.chunks_exact_mut(h).zip(s.chunks_exact(h)) {
-                            let mean = s.iter().sum::<f32>() / h as f32;
-                            let var =
-                                s.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
-                            let inv = 1.0 / ((var as f64 + eps).sqrt() as f32);
-                            for (((d, s), w), b) in d.iter_mut().zip(s).zip(ws).zip(bs) {
-                                *d = (s - mean) * inv * w + b;
-                            }
-                        }
-                    });
+                    .for_each(|(d, s)| layer_norm_rows(d, s, ws, bs, eps));
                 Ok(())
             })
         })
@@ -573,6 +610,31 @@ mod tests {
         assert!(worst_erf < 1e-6, "erf abs error {worst_erf}");
         assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
         assert_eq!(exp_f32(-1e4), 0.0);
+    }
+
+    #[test]
+    fn layer_norm_rows_are_bit_identical_to_a_row_by_row_loop() {
+        let h = 37;
+        let rows = 2 * LN_ROWS + 5;
+        let src: Vec<f32> = (0..rows * h)
+            .map(|i| ((i as f32 * 0.37).sin() * 40.0).powi(3) * 1e-3 + (i % 7) as f32)
+            .collect();
+        let w: Vec<f32> = (0..h).map(|k| 0.5 + k as f32 * 0.01).collect();
+        let b: Vec<f32> = (0..h).map(|k| k as f32 * -0.02).collect();
+        let eps = 1e-12;
+        let mut want = vec![0f32; src.len()];
+        for (d, s) in want.chunks_exact_mut(h).zip(src.chunks_exact(h)) {
+            let mean = s.iter().sum::<f32>() / h as f32;
+            let var = s.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
+            let inv = 1.0 / ((var as f64 + eps).sqrt() as f32);
+            for k in 0..h {
+                d[k] = (s[k] - mean) * inv * w[k] + b[k];
+            }
+        }
+        let mut got = vec![0f32; src.len()];
+        layer_norm_rows(&mut got, &src, &w, &b, eps);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want));
     }
 
     #[test]
