@@ -46,7 +46,7 @@ pub use average::average_packages;
 pub use error::{Result, TrainError};
 pub use goal_head::GoalHead;
 pub use hyper::Hyper;
-pub use options::{small_config, Features, TrainOptions};
+pub use options::{small_config, ExtraTrain, Features, TrainOptions};
 pub use package::TrainState;
 pub use policy::TrainPolicy;
 pub use report::{EpochLog, TrainReport};

@@ -194,6 +194,21 @@ pub struct TrainOptions {
     /// options when unset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<PathBuf>,
+    /// Episodes of another task's train split (same training scans, so nothing of a val split)
+    /// mixed into the stream as episodes of this task: instruction and reference path, success
+    /// and the expert at the path's end, no target object. A seeded subset sized so they make
+    /// up `share` of the stream. Left out of the recorded options when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub extra_train: Option<ExtraTrain>,
+}
+
+/// Another task's training episodes mixed into a run's stream ([`TrainOptions::extra_train`]).
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct ExtraTrain {
+    #[serde(serialize_with = "ser_task")]
+    pub task: Task,
+    /// Share of the training stream they make up, in (0, 1).
+    pub share: f64,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -236,6 +251,7 @@ impl TrainOptions {
             log_every: 50,
             keep_checkpoints: false,
             init: None,
+            extra_train: None,
         }
     }
 }

@@ -135,6 +135,20 @@ impl Inputs {
         if let Some(n) = opts.limit {
             train_eps.truncate(n);
         }
+        if let Some(extra) = &opts.extra_train {
+            let held: Vec<&str> = match opts.holdout_scans {
+                0 => Vec::new(),
+                _ => val_all.iter().map(|e| e.scan.as_str()).collect(),
+            };
+            let more = extra_episodes(&data, opts.task, extra, train_eps.len(), &held, opts.seed)?;
+            tracing::info!(
+                "{} {} train episodes mixed in ({:.0} % of the stream)",
+                more.len(),
+                extra.task.name(),
+                100.0 * more.len() as f64 / (more.len() + train_eps.len()).max(1) as f64
+            );
+            train_eps.extend(more);
+        }
         let val_eps = fixed_subset(&val_all, opts.val_episodes);
         let scans = ScanSet::new(data.connectivity_dir());
         let obs = opts.features.open()?;
@@ -157,6 +171,51 @@ impl Inputs {
             max_len,
         })
     }
+}
+
+/// The episodes `--extra-train` adds to `n_own` of the run's task: a seeded subset of the other
+/// task's train split (none in `held_scans`), sized to make up `extra.share` of the stream, as
+/// episodes of `task` (ids prefixed with the other task's name, so they never collide).
+fn extra_episodes(
+    data: &DataDir,
+    task: Task,
+    extra: &crate::ExtraTrain,
+    n_own: usize,
+    held_scans: &[&str],
+    seed: u64,
+) -> Result<Vec<Episode>> {
+    if !(extra.share > 0.0 && extra.share < 1.0) {
+        return Err(crate::TrainError::Other(format!(
+            "--extra-train {}:{}: the share must lie in (0, 1)",
+            extra.task.name(),
+            extra.share
+        )));
+    }
+    if extra.task == task || task != Task::R2r {
+        return Err(crate::TrainError::Other(format!(
+            "--extra-train {}: only REVERIE episodes can be mixed into an R2R run (a REVERIE run \
+             needs a target object in every episode)",
+            extra.task.name()
+        )));
+    }
+    let mut eps: Vec<Episode> = vln_tasks::load_split(data, extra.task, "train")?
+        .into_iter()
+        .filter(|e| e.has_reference() && !held_scans.contains(&e.scan.as_str()))
+        .collect();
+    vln_rng::Rng::derive(seed, 0x45_58_54_52, 1).shuffle(&mut eps);
+    let want = (extra.share / (1.0 - extra.share) * n_own as f64).round() as usize;
+    eps.truncate(want);
+    let prefix = extra.task.name();
+    Ok(eps
+        .into_iter()
+        .map(|e| Episode {
+            instr_id: format!("{prefix}:{}", e.instr_id),
+            path_id: format!("{prefix}:{}", e.path_id),
+            obj_id: None,
+            goals: vec![e.path.last().cloned().unwrap_or_default()],
+            ..e
+        })
+        .collect())
 }
 
 /// Instruction features: once, frozen, cached. The disk cache (if any) is loaded for all
@@ -403,5 +462,63 @@ impl Run<'_> {
             inputs.text.save_disk(p, inputs.max_len)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ExtraTrain;
+
+    fn reverie(share: f64) -> ExtraTrain {
+        ExtraTrain {
+            task: Task::Reverie,
+            share,
+        }
+    }
+
+    #[test]
+    fn extra_episodes_are_a_seeded_share_of_reverie_as_r2r_episodes() {
+        let data = DataDir::locate(None).expect("data folder");
+        let all = vln_tasks::load_split(&data, Task::Reverie, "train").unwrap();
+        let got = extra_episodes(&data, Task::R2r, &reverie(0.25), 300, &[], 1).unwrap();
+        assert_eq!(got.len(), 100, "a quarter of 300 + 100");
+        for e in &got {
+            let id = e.instr_id.strip_prefix("reverie:").expect("prefixed id");
+            let orig = all
+                .iter()
+                .find(|o| o.instr_id == id)
+                .expect("from REVERIE train");
+            assert_eq!(e.path, orig.path);
+            assert_eq!(e.instruction, orig.instruction);
+            assert_eq!(e.goals, vec![orig.path.last().unwrap().clone()]);
+            assert!(e.obj_id.is_none() && e.path_id.starts_with("reverie:"));
+        }
+        let again = extra_episodes(&data, Task::R2r, &reverie(0.25), 300, &[], 1).unwrap();
+        let ids = |v: &[Episode]| v.iter().map(|e| e.instr_id.clone()).collect::<Vec<_>>();
+        assert_eq!(ids(&got), ids(&again), "same seed, same subset");
+        let other = extra_episodes(&data, Task::R2r, &reverie(0.25), 300, &[], 2).unwrap();
+        assert_ne!(ids(&got), ids(&other), "another seed, another subset");
+        // Held-out scans stay out; a share beyond what the split has gives all of it.
+        let held = got[0].scan.clone();
+        let kept = extra_episodes(&data, Task::R2r, &reverie(0.5), 300, &[&held], 1).unwrap();
+        assert!(kept.iter().all(|e| e.scan != held));
+        let big = extra_episodes(&data, Task::R2r, &reverie(0.9), 1_000_000, &[], 1).unwrap();
+        assert_eq!(big.len(), all.iter().filter(|e| e.has_reference()).count());
+    }
+
+    #[test]
+    fn extra_episodes_refuse_what_they_cannot_mix() {
+        let data = DataDir::locate(None).expect("data folder");
+        for (task, extra) in [
+            (Task::Reverie, reverie(0.25)),
+            (Task::R2r, reverie(0.0)),
+            (Task::R2r, reverie(1.0)),
+        ] {
+            let err = extra_episodes(&data, task, &extra, 10, &[], 0)
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains("--extra-train reverie"), "{err}");
+        }
     }
 }

@@ -111,8 +111,29 @@ pub struct TrainArgs {
     /// Only the first N training episodes.
     #[arg(long)]
     pub limit: Option<usize>,
+    /// Mix another task's training episodes into the stream as episodes of this task
+    /// (instruction and path; success and the expert at the path's end): `reverie:0.25` makes
+    /// a seeded subset of REVERIE train a quarter of an R2R run's stream. Train scans only.
+    #[arg(long, value_name = "TASK:SHARE", value_parser = parse_extra_train)]
+    pub extra_train: Option<vln_train::ExtraTrain>,
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+}
+
+fn parse_extra_train(s: &str) -> Result<vln_train::ExtraTrain, String> {
+    let (task, share) = s
+        .split_once(':')
+        .ok_or_else(|| format!("{s:?}: expected TASK:SHARE, e.g. reverie:0.25"))?;
+    let share: f64 = share
+        .parse()
+        .map_err(|_| format!("{s:?}: the share {share:?} is not a number"))?;
+    if !(share > 0.0 && share < 1.0) {
+        return Err(format!("{s:?}: the share must lie in (0, 1)"));
+    }
+    Ok(vln_train::ExtraTrain {
+        task: task.parse()?,
+        share,
+    })
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -201,6 +222,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.resume = a.resume;
     o.init = a.init;
     o.keep_checkpoints = a.keep_checkpoints;
+    o.extra_train = a.extra_train;
     o.limit = a.limit;
     o.threads = a.threads;
     o.progress_bar = !ctx.quiet;
@@ -215,4 +237,22 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
         r.out_dir.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn extra_train_reads_task_and_share_and_names_what_is_wrong() {
+        let x = super::parse_extra_train("reverie:0.25").unwrap();
+        assert_eq!((x.task, x.share), (vln_data::Task::Reverie, 0.25));
+        for (bad, says) in [
+            ("reverie", "expected TASK:SHARE"),
+            ("reverie:a", "is not a number"),
+            ("reverie:1", "(0, 1)"),
+            ("rxr:0.2", "unknown task"),
+        ] {
+            let err = super::parse_extra_train(bad).unwrap_err();
+            assert!(err.contains(says), "{bad}: {err}");
+        }
+    }
 }
