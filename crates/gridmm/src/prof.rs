@@ -1,6 +1,9 @@
 //! Opt-in wall-clock spans for finding where a call spends its time: set `GRIDMM_PROFILE=1`,
 //! run, then print [`report`]. Each span also records the matrix-product FLOP its thread made
 //! inside it ([`crate::flops`]), so a report shows how close a call runs to the CPU's peak.
+//! Under nested parallelism (episodes on the worker pool, each call splitting its work) a thread
+//! that waits for a stolen chunk may run other work meanwhile, whose time and FLOP then count in
+//! the waiting span: compare shares with a sampling profiler, not with span wall times.
 //! Disabled (the default) a span costs one relaxed atomic load.
 
 use std::collections::BTreeMap;
