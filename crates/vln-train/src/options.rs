@@ -211,6 +211,40 @@ pub struct ExtraTrain {
     pub share: f64,
 }
 
+impl ExtraTrain {
+    /// The share must lie in (0, 1); checked here for callers that build the struct directly.
+    pub(crate) fn check(&self) -> std::result::Result<(), String> {
+        if self.share > 0.0 && self.share < 1.0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "--extra-train {}:{}: the share must lie in (0, 1)",
+                self.task.name(),
+                self.share
+            ))
+        }
+    }
+}
+
+/// `TASK:SHARE`, e.g. `reverie:0.25` (the `train --extra-train` syntax).
+impl std::str::FromStr for ExtraTrain {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (task, share) = s
+            .split_once(':')
+            .ok_or_else(|| format!("{s:?}: expected TASK:SHARE, e.g. reverie:0.25"))?;
+        let share: f64 = share
+            .parse()
+            .map_err(|_| format!("{s:?}: the share {share:?} is not a number"))?;
+        let extra = ExtraTrain {
+            task: task.parse()?,
+            share,
+        };
+        extra.check()?;
+        Ok(extra)
+    }
+}
+
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }

@@ -119,7 +119,7 @@ impl Inputs {
     fn load(opts: &TrainOptions) -> Result<Self> {
         let data = DataDir::locate(None)?;
         let mut train_eps = vln_tasks::load_split(&data, opts.task, "train")?;
-        let val_all = if opts.holdout_scans > 0 {
+        let (val_all, held) = if opts.holdout_scans > 0 {
             let (kept, out, held) = hold_out_scans(train_eps, opts.holdout_scans)?;
             tracing::info!(
                 "held out of training, validated on: {} scans, {} episodes ({})",
@@ -128,18 +128,16 @@ impl Inputs {
                 held.join(" ")
             );
             train_eps = kept;
-            out
+            (out, held)
         } else {
-            vln_tasks::load_split(&data, opts.task, &opts.val_split)?
+            let val = vln_tasks::load_split(&data, opts.task, &opts.val_split)?;
+            (val, Vec::new())
         };
         if let Some(n) = opts.limit {
             train_eps.truncate(n);
         }
         if let Some(extra) = &opts.extra_train {
-            let held: Vec<&str> = match opts.holdout_scans {
-                0 => Vec::new(),
-                _ => val_all.iter().map(|e| e.scan.as_str()).collect(),
-            };
+            let held: Vec<&str> = held.iter().map(String::as_str).collect();
             let more = extra_episodes(&data, opts.task, extra, train_eps.len(), &held, opts.seed)?;
             tracing::info!(
                 "{} {} train episodes mixed in ({:.0} % of the stream)",
@@ -184,13 +182,7 @@ fn extra_episodes(
     held_scans: &[&str],
     seed: u64,
 ) -> Result<Vec<Episode>> {
-    if !(extra.share > 0.0 && extra.share < 1.0) {
-        return Err(crate::TrainError::Other(format!(
-            "--extra-train {}:{}: the share must lie in (0, 1)",
-            extra.task.name(),
-            extra.share
-        )));
-    }
+    extra.check().map_err(crate::TrainError::Other)?;
     if extra.task == task || task != Task::R2r {
         return Err(crate::TrainError::Other(format!(
             "--extra-train {}: only REVERIE episodes can be mixed into an R2R run (a REVERIE run \

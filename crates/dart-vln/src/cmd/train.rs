@@ -114,26 +114,10 @@ pub struct TrainArgs {
     /// Mix another task's training episodes into the stream as episodes of this task
     /// (instruction and path; success and the expert at the path's end): `reverie:0.25` makes
     /// a seeded subset of REVERIE train a quarter of an R2R run's stream. Train scans only.
-    #[arg(long, value_name = "TASK:SHARE", value_parser = parse_extra_train)]
+    #[arg(long, value_name = "TASK:SHARE")]
     pub extra_train: Option<vln_train::ExtraTrain>,
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-}
-
-fn parse_extra_train(s: &str) -> Result<vln_train::ExtraTrain, String> {
-    let (task, share) = s
-        .split_once(':')
-        .ok_or_else(|| format!("{s:?}: expected TASK:SHARE, e.g. reverie:0.25"))?;
-    let share: f64 = share
-        .parse()
-        .map_err(|_| format!("{s:?}: the share {share:?} is not a number"))?;
-    if !(share > 0.0 && share < 1.0) {
-        return Err(format!("{s:?}: the share must lie in (0, 1)"));
-    }
-    Ok(vln_train::ExtraTrain {
-        task: task.parse()?,
-        share,
-    })
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -243,7 +227,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
 mod tests {
     #[test]
     fn extra_train_reads_task_and_share_and_names_what_is_wrong() {
-        let x = super::parse_extra_train("reverie:0.25").unwrap();
+        let x: vln_train::ExtraTrain = "reverie:0.25".parse().unwrap();
         assert_eq!((x.task, x.share), (vln_data::Task::Reverie, 0.25));
         for (bad, says) in [
             ("reverie", "expected TASK:SHARE"),
@@ -251,7 +235,7 @@ mod tests {
             ("reverie:1", "(0, 1)"),
             ("rxr:0.2", "unknown task"),
         ] {
-            let err = super::parse_extra_train(bad).unwrap_err();
+            let err = bad.parse::<vln_train::ExtraTrain>().unwrap_err();
             assert!(err.contains(says), "{bad}: {err}");
         }
     }
