@@ -72,6 +72,7 @@ pub fn tiny_model_on(
         stop_patience: None,
         distance_penalty: None,
         stop_head: None,
+        ensemble: Vec::new(),
     }
     .write_config(dir)
     .unwrap();

@@ -133,6 +133,8 @@ pub struct Session {
     pub episodes: Vec<Episode>,
     pub scans: Arc<ScanSet>,
     pub model: GridMM,
+    /// The package's ensemble members ([`Navigator::members`]; empty for one model).
+    pub members: Vec<GridMM>,
     pub package: ModelPackage,
     pub observations: Box<dyn ObservationSource>,
     pub tokenizer: InstructionTokenizer,
@@ -141,7 +143,8 @@ pub struct Session {
     /// Disk cache of this split's instruction features, named by task, split and encoder
     /// weights (`<cache>/text-<task>-<split>-<sha256 prefix>.safetensors`).
     text_cache: Option<PathBuf>,
-    /// SHA-256 of `model.safetensors`, read once (part of every variant's run id).
+    /// SHA-256 of `model.safetensors`, then of each ensemble member's file, read once (part of
+    /// every variant's run id).
     weights_sha256: String,
     /// Episodes per lockstep batch in [`Self::run`] (1 = one episode per model call).
     pub batch: usize,
@@ -177,6 +180,7 @@ impl Session {
         let scans = Arc::new(ScanSet::new(data.connectivity_dir()));
         let package = ModelPackage::open(model_dir)?;
         let model = package.load_model(model_dir, &Device::Cpu)?;
+        let members = package.load_members(model_dir, &Device::Cpu)?;
         let setting = features
             .map(String::from)
             .or_else(|| package.features.clone())
@@ -197,13 +201,18 @@ impl Session {
         } else {
             (None, None)
         };
-        let weights_sha256 = vln_data::io::sha256_file(&ModelPackage::weights_path(model_dir))?;
+        let mut weights_sha256 = vln_data::io::sha256_file(&ModelPackage::weights_path(model_dir))?;
+        for path in package.member_paths(model_dir)? {
+            weights_sha256.push('+');
+            weights_sha256.push_str(&vln_data::io::sha256_file(&path)?);
+        }
         Ok(Session {
             text_features,
             text_cache,
             episodes,
             scans,
             model,
+            members,
             package,
             observations,
             tokenizer,
@@ -229,6 +238,7 @@ impl Session {
     pub fn navigator(&self, dart: dart::DartConfig) -> Navigator<'_> {
         Navigator {
             model: &self.model,
+            members: &self.members,
             scans: &self.scans,
             observations: self.observations.as_ref(),
             tokenizer: &self.tokenizer,
@@ -273,9 +283,16 @@ impl Session {
                 "STOP wherever the STOP critic gives success at least {p}"
             ));
         }
+        let mut name = model_dir.display().to_string();
+        if !self.members.is_empty() {
+            name.push_str(&format!(
+                " (an ensemble of {} weights, mean of their scores)",
+                1 + self.members.len()
+            ));
+        }
         match rules.is_empty() {
-            true => model_dir.display().to_string(),
-            false => format!("{} (decoding: {})", model_dir.display(), rules.join("; ")),
+            true => name,
+            false => format!("{name} (decoding: {})", rules.join("; ")),
         }
     }
 

@@ -137,6 +137,7 @@ impl<'a> Navigator<'a> {
     /// `texts`, which must all have one length (see [`lockstep_groups`]). Results are in input
     /// order and equal [`Self::run`]'s, except the timings: each step's wall time is shared
     /// equally by the episodes in it. An error of any episode ends the batch with that error.
+    /// An ensemble ([`Self::members`]) runs the episodes one by one.
     pub fn run_batch(
         &self,
         eps: &[&Episode],
@@ -151,6 +152,14 @@ impl<'a> Navigator<'a> {
         };
         if texts.len() != eps.len() {
             return Err(batch_err(format!("{} encoded instructions", texts.len())));
+        }
+        if !self.members.is_empty() {
+            // An ensemble's members each make their own calls: one episode at a time.
+            return eps
+                .iter()
+                .zip(texts)
+                .map(|(ep, text)| self.run(ep, text))
+                .collect();
         }
         let model_err = NavError::model(&first.instr_id);
         let tensor_err = NavError::tensor(&first.instr_id);
@@ -195,7 +204,7 @@ impl<'a> Navigator<'a> {
                     .and_then(|x| x.narrow(1, 0, rows))
                     .map_err(tensor_err)?;
                 let r = lanes[i].rollout.as_mut().expect("active lane");
-                pends.push(r.after_panorama(prep, &mine)?);
+                pends.push(r.after_panorama(prep, &mine, &[])?);
             }
             let nav_in =
                 collate_navigation(&pends.iter().collect::<Vec<_>>()).map_err(batch_err)?;

@@ -1,5 +1,6 @@
 //! The agent's explored graph (DUET/GridMM `GraphMap`): visited viewpoints, the candidates
-//! observed from them, node embeddings and per-node step ids and stop scores.
+//! observed from them and per-node step ids and stop scores; and the node embeddings a model
+//! keeps of them ([`NodeEmbeds`]), apart, because each model of an ensemble keeps its own.
 
 use candle_core::Tensor;
 use dart::FloydGraph;
@@ -8,13 +9,45 @@ use std::collections::HashMap;
 /// Node ids are viewpoint indices of the episode's scan.
 pub type Node = usize;
 
+/// One model's embeddings of the graph's nodes (upstream `GraphMap.node_embeds`): its
+/// panorama outputs, so an ensemble keeps one of these per model over one shared graph.
+#[derive(Default)]
+pub struct NodeEmbeds {
+    /// Sum of embeddings and count (visited nodes: rewritten each visit).
+    embeds: HashMap<Node, (Tensor, usize)>,
+}
+
+impl NodeEmbeds {
+    /// Upstream `update_node_embed`: `rewrite` replaces, otherwise a running mean.
+    pub fn update_node_embed(
+        &mut self,
+        n: Node,
+        embed: Tensor,
+        rewrite: bool,
+    ) -> candle_core::Result<()> {
+        match self.embeds.get_mut(&n) {
+            Some(e) if !rewrite => {
+                e.0 = (&e.0 + &embed)?;
+                e.1 += 1;
+            }
+            _ => {
+                self.embeds.insert(n, (embed, 1));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn node_embed(&self, n: Node) -> candle_core::Result<Tensor> {
+        let (sum, c) = &self.embeds[&n];
+        sum.affine(1.0 / *c as f64, 0.0)
+    }
+}
+
 pub struct GraphMap {
     /// Insertion order of `node_positions` (upstream dict order decides node order).
     order: Vec<Node>,
     positions: HashMap<Node, [f64; 3]>,
     pub graph: FloydGraph<Node>,
-    /// Sum of embeddings and count (visited nodes: rewritten each visit).
-    embeds: HashMap<Node, (Tensor, usize)>,
     pub step_ids: HashMap<Node, usize>,
     /// Stop probability (and REVERIE grounded object) recorded at each decision node, in
     /// first-visit order so ties go to the earliest node as upstream.
@@ -31,7 +64,6 @@ impl GraphMap {
             order: Vec::new(),
             positions: HashMap::new(),
             graph: FloydGraph::new(),
-            embeds: HashMap::new(),
             step_ids: HashMap::new(),
             stop_scores: Vec::new(),
             best_decision: (f32::NEG_INFINITY, 0),
@@ -61,30 +93,6 @@ impl GraphMap {
             self.graph.add_edge(&cur, &c, d);
         }
         self.graph.update(&cur);
-    }
-
-    /// Upstream `update_node_embed`: `rewrite` replaces, otherwise a running mean.
-    pub fn update_node_embed(
-        &mut self,
-        n: Node,
-        embed: Tensor,
-        rewrite: bool,
-    ) -> candle_core::Result<()> {
-        match self.embeds.get_mut(&n) {
-            Some(e) if !rewrite => {
-                e.0 = (&e.0 + &embed)?;
-                e.1 += 1;
-            }
-            _ => {
-                self.embeds.insert(n, (embed, 1));
-            }
-        }
-        Ok(())
-    }
-
-    pub fn node_embed(&self, n: Node) -> candle_core::Result<Tensor> {
-        let (sum, c) = &self.embeds[&n];
-        sum.affine(1.0 / *c as f64, 0.0)
     }
 
     pub fn visited(&self, n: Node) -> bool {

@@ -23,7 +23,7 @@ pub mod text_match;
 
 pub use batch::lockstep_groups;
 
-pub use graph_map::GraphMap;
+pub use graph_map::{GraphMap, NodeEmbeds};
 pub use package::{ModelPackage, PackageError};
 pub use stop_head::StopHead;
 
@@ -216,6 +216,8 @@ pub struct EpisodeResult {
 /// Encoded instruction of one episode (shared by every variant).
 pub struct EncodedText {
     pub ctx: TextContext,
+    /// The same instruction encoded by each of [`Navigator::members`], in their order.
+    pub members: Vec<TextContext>,
     /// Sentence embeddings of the instruction and its steps, when the model matches views
     /// against them ([`NavConfig::view_text_match`]).
     pub sub: Option<vln_text::SubInstructionEmbeddings>,
@@ -273,9 +275,15 @@ pub trait Policy {
     fn choose(&mut self, step: &StepView<'_>) -> Result<usize, NavError>;
 }
 
-/// Runs episodes with one model, observation source and configuration.
+/// Runs episodes with one model (or an ensemble), observation source and configuration.
 pub struct Navigator<'a> {
     pub model: &'a GridMM,
+    /// Further models of one architecture, run beside `model` on the same observations: each
+    /// keeps its own node embeddings and text encoding, and the decision reads the mean of
+    /// all their fused scores (an ensemble of training seeds; a mean of logits is the
+    /// normalised geometric mean of the probabilities). `model` alone gives the STOP critic
+    /// its token states and a policy its graph tokens. Empty: one model.
+    pub members: &'a [GridMM],
     pub scans: &'a ScanSet,
     pub observations: &'a dyn ObservationSource,
     pub tokenizer: &'a InstructionTokenizer,
@@ -313,14 +321,16 @@ impl<'a> Navigator<'a> {
                 })?;
             let l = feats.dim(1).map_err(t)?;
             let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;
-            let embeds = self
-                .model
-                .forward_text_features(&feats, &masks)
-                .map_err(e)?;
-            let mut ctx = self.model.text_context(&embeds, &masks).map_err(e)?;
-            if self.model.config().og_text_match {
-                ctx = ctx.with_text_features(&feats, &masks).map_err(e)?;
-            }
+            let encode = |model: &GridMM| -> Result<TextContext, NavError> {
+                let embeds = model.forward_text_features(&feats, &masks).map_err(e)?;
+                let mut ctx = model.text_context(&embeds, &masks).map_err(e)?;
+                if model.config().og_text_match {
+                    ctx = ctx.with_text_features(&feats, &masks).map_err(e)?;
+                }
+                Ok(ctx)
+            };
+            let ctx = encode(self.model)?;
+            let members = self.members.iter().map(encode).collect::<Result<_, _>>()?;
             let sub = if self.cfg.view_text_match.is_empty() {
                 None
             } else {
@@ -333,7 +343,7 @@ impl<'a> Navigator<'a> {
                         })?,
                 )
             };
-            return Ok(EncodedText { ctx, sub });
+            return Ok(EncodedText { ctx, members, sub });
         }
         let ids = self
             .tokenizer
@@ -389,12 +399,17 @@ impl<'a> Navigator<'a> {
             self.device(),
         )
         .map_err(t)?;
-        let embeds = self
-            .model
-            .forward_language(&txt_ids, &txt_masks)
-            .map_err(e)?;
-        let ctx = self.model.text_context(&embeds, &txt_masks).map_err(e)?;
-        Ok(EncodedText { ctx, sub: None })
+        let encode = |model: &GridMM| -> Result<TextContext, NavError> {
+            let embeds = model.forward_language(&txt_ids, &txt_masks).map_err(e)?;
+            model.text_context(&embeds, &txt_masks).map_err(e)
+        };
+        let ctx = encode(self.model)?;
+        let members = self.members.iter().map(encode).collect::<Result<_, _>>()?;
+        Ok(EncodedText {
+            ctx,
+            members,
+            sub: None,
+        })
     }
 
     /// As [`Self::run`], with actions chosen by `policy` when given (DART's anti-loop is then
@@ -444,6 +459,8 @@ struct Rollout<'n, 'a, 'p> {
     scan: &'n Scan,
     text: &'n EncodedText,
     gmap: GraphMap,
+    /// Node embeddings of `model`, then of each of [`Navigator::members`].
+    embeds: Vec<NodeEmbeds>,
     memory: SlotMemory,
     patches: Option<GridPatches>,
     extent: Extent,
@@ -473,6 +490,16 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         scan: &'n Scan,
         text: &'n EncodedText,
     ) -> Result<Self, NavError> {
+        if text.members.len() != nav.members.len() {
+            return Err(NavError::Input {
+                instr_id: ep.instr_id.clone(),
+                msg: format!(
+                    "the instruction was encoded for {} ensemble members, the navigator has {}",
+                    text.members.len(),
+                    nav.members.len()
+                ),
+            });
+        }
         if nav.cfg.stop_head.is_some() && nav.stop_head.is_none() {
             return Err(NavError::Input {
                 instr_id: ep.instr_id.clone(),
@@ -499,6 +526,9 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             scan,
             text,
             gmap: GraphMap::new(start),
+            embeds: (0..=nav.members.len())
+                .map(|_| NodeEmbeds::default())
+                .collect(),
             memory,
             patches: None,
             extent: Extent::default(),

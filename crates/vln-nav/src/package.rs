@@ -23,6 +23,8 @@ pub enum PackageError {
         path: PathBuf,
         source: gridmm::GridMMError,
     },
+    #[error("{config}: ensemble member {name:?} is not a file name inside the package folder")]
+    MemberName { config: PathBuf, name: String },
 }
 
 /// `config.json` of a navigator package.
@@ -62,6 +64,11 @@ pub struct ModelPackage {
     /// [`crate::stop_head::STOP_HEAD_FILE`] in the package folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop_head: Option<f32>,
+    /// Further weights files in the package folder, each a model of `model`'s config (another
+    /// training seed): the navigator averages their fused scores with `model.safetensors`'
+    /// ([`crate::Navigator::members`]). Empty: one model.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ensemble: Vec<String>,
 }
 
 fn legacy_stop_pos() -> crate::env::StopPosFeature {
@@ -98,6 +105,35 @@ impl ModelPackage {
         let path = Self::weights_path(dir);
         GridMM::load(&self.model, &path, device)
             .map_err(|source| PackageError::Weights { path, source })
+    }
+
+    /// The weights files of the ensemble members of the package in `dir`, in order; each must
+    /// be a plain file name (no folders), so a package folder holds all that it runs.
+    pub fn member_paths(&self, dir: &Path) -> Result<Vec<PathBuf>, PackageError> {
+        self.ensemble
+            .iter()
+            .map(|name| {
+                let mut parts = Path::new(name).components();
+                match (parts.next(), parts.next()) {
+                    (Some(std::path::Component::Normal(_)), None) => Ok(dir.join(name)),
+                    _ => Err(PackageError::MemberName {
+                        config: dir.join(CONFIG_FILE),
+                        name: name.clone(),
+                    }),
+                }
+            })
+            .collect()
+    }
+
+    /// Loads the ensemble members of the package in `dir` (none for a one-model package).
+    pub fn load_members(&self, dir: &Path, device: &Device) -> Result<Vec<GridMM>, PackageError> {
+        self.member_paths(dir)?
+            .into_iter()
+            .map(|path| {
+                GridMM::load(&self.model, &path, device)
+                    .map_err(|source| PackageError::Weights { path, source })
+            })
+            .collect()
     }
 
     /// The STOP critic of the package in `dir`, when its decoding rule is set.
@@ -145,6 +181,7 @@ mod tests {
             stop_patience: Some(3),
             distance_penalty: Some(0.02),
             stop_head: Some(0.6),
+            ensemble: vec!["member-1.safetensors".into()],
         };
         p.write_config(&dir).unwrap();
         let back = ModelPackage::open(&dir).unwrap();
@@ -201,5 +238,40 @@ mod tests {
             "{e}"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn ensemble_members_stay_inside_the_package_folder() {
+        let dir = Path::new("pkg");
+        let mut p: ModelPackage = serde_json::from_value(
+            serde_json::json!({"model": serde_json::to_value(GridMMConfig::tiny()).unwrap()}),
+        )
+        .unwrap();
+        assert!(p.member_paths(dir).unwrap().is_empty());
+        p.ensemble = vec!["seed-5.safetensors".into()];
+        assert_eq!(
+            p.member_paths(dir).unwrap(),
+            vec![dir.join("seed-5.safetensors")]
+        );
+        for bad in [
+            "../seed-5.safetensors",
+            "sub/seed-5.safetensors",
+            "/tmp/x",
+            "",
+        ] {
+            p.ensemble = vec!["ok.safetensors".into(), bad.into()];
+            let e = p.member_paths(dir).unwrap_err().to_string();
+            assert!(
+                e.contains("config.json") && e.contains(&format!("{bad:?}")),
+                "{e}"
+            );
+        }
+        // A missing member file is an error naming it.
+        p.ensemble = vec!["absent.safetensors".into()];
+        let e = p
+            .load_members(&std::env::temp_dir(), &Device::Cpu)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("absent.safetensors"), "{e}");
     }
 }

@@ -53,6 +53,9 @@ pub(crate) struct Pending {
     visited: Vec<usize>,
     no_vp_left: bool,
     pub(crate) inputs: NavigationInputs,
+    /// The navigation inputs of each ensemble member ([`Navigator::members`]): `inputs` with
+    /// that member's own node, panorama and object-match tokens.
+    member_inputs: Vec<NavigationInputs>,
 }
 
 impl Pending {
@@ -66,21 +69,66 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     /// One decision step at batch 1.
     pub(crate) fn step(&mut self, t: usize) -> Result<Step, NavError> {
         let model = self.nav.model;
+        let members = self.nav.members;
         let prep = self.prepare(t)?;
         let (pano, _masks) = model
             .forward_panorama(&prep.pano)
             .map_err(|e| self.m_err(e))?;
-        let pend = self.after_panorama(prep, &pano)?;
+        let member_panos = members
+            .iter()
+            .map(|m| m.forward_panorama(&prep.pano).map(|(p, _)| p))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| self.m_err(e))?;
+        let pend = self.after_panorama(prep, &pano, &member_panos)?;
         let out = model
             .forward_navigation(&self.text.ctx, &pend.inputs)
             .map_err(|e| self.m_err(e))?;
         let states = self.stop_states(&out, 0)?;
+        let (fused_logits, obj_logits) = if members.is_empty() {
+            (out.fused_logits.clone(), out.obj_logits.clone())
+        } else {
+            self.ensemble_scores(&out, &pend)?
+        };
         let scores = Scores {
-            fused_logits: &out.fused_logits,
-            obj_logits: out.obj_logits.as_ref(),
+            fused_logits: &fused_logits,
+            obj_logits: obj_logits.as_ref(),
             gmap_embeds: Some(&out.gmap_embeds),
         };
         self.decide(t, pend, scores, states)
+    }
+
+    /// The mean of the fused (and REVERIE object) scores of `model`'s output `out` and of each
+    /// ensemble member's, run here on its own inputs. Every member masks the same entries
+    /// (−inf), so the mean keeps them masked.
+    fn ensemble_scores(
+        &self,
+        out: &gridmm::NavigationOutputs,
+        pend: &Pending,
+    ) -> Result<(Tensor, Option<Tensor>), NavError> {
+        let mut fused = out.fused_logits.clone();
+        let mut obj = out.obj_logits.clone();
+        for ((m, ctx), inputs) in self
+            .nav
+            .members
+            .iter()
+            .zip(&self.text.members)
+            .zip(&pend.member_inputs)
+        {
+            let o = m
+                .forward_navigation(ctx, inputs)
+                .map_err(|e| self.m_err(e))?;
+            fused = (&fused + &o.fused_logits).map_err(|e| self.t_err(e))?;
+            obj = match (obj, o.obj_logits) {
+                (Some(a), Some(b)) => Some((&a + &b).map_err(|e| self.t_err(e))?),
+                _ => None,
+            };
+        }
+        let k = 1.0 / (1 + self.nav.members.len()) as f64;
+        let mean = |x: Tensor| x.affine(k, 0.0);
+        Ok((
+            mean(fused).map_err(|e| self.t_err(e))?,
+            obj.map(mean).transpose().map_err(|e| self.t_err(e))?,
+        ))
     }
 
     /// Batch row `k`'s [STOP] and current-viewpoint tokens, when the STOP critic is used or
@@ -131,36 +179,22 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         Ok(Prepared { obs, local, pano })
     }
 
-    /// Given this step's panorama output `pano_embeds` `(1, tokens, H)`: node embeddings, grid
-    /// memory and the navigation inputs.
+    /// Given this step's panorama output `pano_embeds` `(1, tokens, H)` (and each ensemble
+    /// member's, `member_panos`): node embeddings, grid memory and the navigation inputs.
     pub(crate) fn after_panorama(
         &mut self,
         prep: Prepared,
         pano_embeds: &Tensor,
+        member_panos: &[Tensor],
     ) -> Result<Pending, NavError> {
         let nav = self.nav;
         let cfg = nav.model.config();
         let dev = nav.device().clone();
-        let cur = self.cur;
         let Prepared {
             obs,
             local,
             pano: pano_inputs,
         } = prep;
-        let pano = pano_embeds.i(0).map_err(|e| self.t_err(e))?;
-        let avg = pano.mean(0).map_err(|e| self.t_err(e))?;
-        self.gmap
-            .update_node_embed(cur, avg, true)
-            .map_err(|e| self.t_err(e))?;
-        for (j, c) in local.cands.iter().enumerate() {
-            if !self.gmap.visited(c.viewpoint) {
-                let e = pano.i(j).map_err(|e| self.t_err(e))?;
-                self.gmap
-                    .update_node_embed(c.viewpoint, e, false)
-                    .map_err(|e| self.t_err(e))?;
-            }
-        }
-
         // Grid memory: write the observation, then read it out egocentrically.
         let grid = self.grid_item(&obs)?;
         let half = self.extent.half_len(self.grid_centre(&obs));
@@ -173,14 +207,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let no_vp_left = unvisited.is_empty();
         let nodes: Vec<usize> = visited.iter().chain(unvisited.iter()).copied().collect();
         let n = nodes.len() + 1;
-        let h = cfg.hidden_size;
-        let mut embeds = vec![Tensor::zeros(h, DType::F32, &dev).map_err(|e| self.t_err(e))?];
-        for &v in &nodes {
-            embeds.push(self.gmap.node_embed(v).map_err(|e| self.t_err(e))?);
-        }
-        let gmap_img_embeds = Tensor::stack(&embeds, 0)
-            .and_then(|x| x.unsqueeze(0))
-            .map_err(|e| self.t_err(e))?;
+        let gmap_img_embeds = self.node_tokens(0, &local, &nodes, pano_embeds)?;
         let max_step = cfg.max_action_steps as i64 - 1;
         let step_ids: Vec<i64> = std::iter::once(0)
             .chain(
@@ -205,8 +232,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
 
         // Local (viewpoint) tokens: [STOP] + panorama tokens.
         let m = 1 + pano_inputs.nav_types.dim(1).map_err(|e| self.t_err(e))?;
-        let zeros = Tensor::zeros((1, 1, h), DType::F32, &dev).map_err(|e| self.t_err(e))?;
-        let vp_img_embeds = Tensor::cat(&[&zeros, pano_embeds], 1).map_err(|e| self.t_err(e))?;
+        let vp_img_embeds = self.local_tokens(pano_embeds)?;
         let start_ft = self.node_pos_feature(self.gmap.start);
         let mut vp_pos = vec![0f32; m * 14];
         for r in 0..m {
@@ -228,18 +254,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             .chain(nav_types.iter().map(|&k| (k == 2) as u8))
             .collect();
         // The name-match term of `og_text_match` models: 0 at [STOP] and the views.
-        let vp_obj_text_match = match (&pano_inputs.obj_img_fts, cfg.og_text_match) {
-            (Some(objs), true) => {
-                let matched = nav
-                    .model
-                    .object_text_match(&self.text.ctx, objs)
-                    .map_err(|e| self.m_err(e))?;
-                let pad = Tensor::zeros((1, 1 + local.view_len), DType::F32, &dev)
-                    .map_err(|e| self.t_err(e))?;
-                Some(Tensor::cat(&[&pad, &matched], 1).map_err(|e| self.t_err(e))?)
-            }
-            _ => None,
-        };
+        let vp_obj_text_match =
+            self.object_match(nav.model, &self.text.ctx, &pano_inputs, &local)?;
         let mut vp_cand_vpids: Vec<Option<String>> = vec![None; m];
         for (j, c) in local.cands.iter().enumerate() {
             vp_cand_vpids[j + 1] = vp_str(&c.viewpoint);
@@ -275,13 +291,90 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             })
         })()
         .map_err(|e| self.t_err(e))?;
+        let mut member_inputs = Vec::with_capacity(member_panos.len());
+        for (k, (pano_k, model)) in member_panos.iter().zip(nav.members).enumerate() {
+            let mut mine = inputs.clone();
+            mine.gmap_img_embeds = self.node_tokens(k + 1, &local, &nodes, pano_k)?;
+            mine.vp_img_embeds = self.local_tokens(pano_k)?;
+            mine.vp_obj_text_match =
+                self.object_match(model, &self.text.members[k], &pano_inputs, &local)?;
+            member_inputs.push(mine);
+        }
         Ok(Pending {
             local,
             nodes,
             visited,
             no_vp_left,
             inputs,
+            member_inputs,
         })
+    }
+
+    /// Model `k`'s (0: `model`, then the ensemble members) node embeddings updated with its
+    /// panorama output `pano_embeds` `(1, tokens, H)` (upstream: the current node gets the
+    /// views' mean, rewritten; unvisited candidates a running mean of their views), then its
+    /// graph tokens `(1, 1 + nodes, H)`: zeros for [STOP], then `nodes`.
+    fn node_tokens(
+        &mut self,
+        k: usize,
+        local: &Local,
+        nodes: &[usize],
+        pano_embeds: &Tensor,
+    ) -> Result<Tensor, NavError> {
+        let te = |e| NavError::Tensor {
+            instr_id: self.ep.instr_id.clone(),
+            source: e,
+        };
+        let pano = pano_embeds.i(0).map_err(te)?;
+        let avg = pano.mean(0).map_err(te)?;
+        let store = &mut self.embeds[k];
+        store.update_node_embed(self.cur, avg, true).map_err(te)?;
+        for (j, c) in local.cands.iter().enumerate() {
+            if !self.gmap.visited(c.viewpoint) {
+                let e = pano.i(j).map_err(te)?;
+                store.update_node_embed(c.viewpoint, e, false).map_err(te)?;
+            }
+        }
+        let h = pano.dim(1).map_err(te)?;
+        let mut rows = vec![Tensor::zeros(h, DType::F32, pano.device()).map_err(te)?];
+        for &v in nodes {
+            rows.push(store.node_embed(v).map_err(te)?);
+        }
+        Tensor::stack(&rows, 0)
+            .and_then(|x| x.unsqueeze(0))
+            .map_err(te)
+    }
+
+    /// The local tokens' embeddings `(1, 1 + tokens, H)`: zeros for [STOP], then the panorama.
+    fn local_tokens(&self, pano_embeds: &Tensor) -> Result<Tensor, NavError> {
+        let (_, _, h) = pano_embeds.dims3().map_err(|e| self.t_err(e))?;
+        let zeros = Tensor::zeros((1, 1, h), DType::F32, pano_embeds.device())
+            .map_err(|e| self.t_err(e))?;
+        Tensor::cat(&[&zeros, pano_embeds], 1).map_err(|e| self.t_err(e))
+    }
+
+    /// The name-match term of `og_text_match` models for `model` with its text `ctx`: 0 at
+    /// [STOP] and the views; `None` for other models or without objects.
+    fn object_match(
+        &self,
+        model: &GridMM,
+        ctx: &TextContext,
+        pano_inputs: &PanoramaInputs,
+        local: &Local,
+    ) -> Result<Option<Tensor>, NavError> {
+        match (&pano_inputs.obj_img_fts, model.config().og_text_match) {
+            (Some(objs), true) => {
+                let matched = model
+                    .object_text_match(ctx, objs)
+                    .map_err(|e| self.m_err(e))?;
+                let pad = Tensor::zeros((1, 1 + local.view_len), DType::F32, objs.device())
+                    .map_err(|e| self.t_err(e))?;
+                Ok(Some(
+                    Tensor::cat(&[&pad, &matched], 1).map_err(|e| self.t_err(e))?,
+                ))
+            }
+            _ => Ok(None),
+        }
     }
 
     /// DART and the action of step `t`, given this step's scores.

@@ -72,6 +72,7 @@ fn navigator(s: &Setup, cfg: NavConfig) -> Navigator<'_> {
     Navigator {
         stop_head: None,
         model: &s.model,
+        members: &[],
         scans: &s.scans,
         observations: &s.obs,
         tokenizer: &s.tok,
@@ -94,6 +95,7 @@ fn run_task(task: Task, n: usize) {
         let nav = Navigator {
             stop_head: None,
             model: &model,
+            members: &[],
             scans: &scans,
             observations: &obs,
             tokenizer: &tok,
@@ -147,6 +149,7 @@ fn run_task(task: Task, n: usize) {
     let nav = Navigator {
         stop_head: None,
         model: &model,
+        members: &[],
         scans: &scans,
         observations: &obs,
         tokenizer: &tok,
@@ -213,6 +216,7 @@ fn grid_is_centred_on_the_observation_origin() {
         let nav = Navigator {
             stop_head: None,
             model: &model,
+            members: &[],
             scans: &scans,
             observations: &obs,
             tokenizer: &tok,
@@ -254,6 +258,7 @@ fn prune_removes_floored_slots_from_the_readout_only() {
         let nav = Navigator {
             stop_head: None,
             model: &model,
+            members: &[],
             scans: &scans,
             observations: &obs,
             tokenizer: &tok,
@@ -293,6 +298,7 @@ fn prune_removes_floored_slots_from_the_readout_only() {
     let nav = Navigator {
         stop_head: None,
         model: &model,
+        members: &[],
         scans: &scans,
         observations: &empty,
         tokenizer: &tok,
@@ -788,4 +794,91 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
         err.contains(&e.instr_id) && err.contains("STOP critic"),
         "{err}"
     );
+}
+
+/// An ensemble's decisions read the mean of its models' fused scores; a model paired with
+/// itself navigates as it does alone; ensembles run through `run_batch` one by one.
+#[test]
+fn ensemble_decides_on_the_mean_of_its_models_scores() {
+    for task in [Task::R2r, Task::Reverie] {
+        let s = setup(task, 131, 4);
+        let other =
+            gridmm::bench::seeded_model(&tiny_config(task == Task::Reverie), &Device::Cpu, 9)
+                .unwrap();
+        let alone = |model: &gridmm::GridMM| {
+            let nav = Navigator {
+                model,
+                ..navigator(&s, NavConfig::default())
+            };
+            s.episodes
+                .iter()
+                .map(|e| nav.run_traced(e, &nav.encode_text(e).unwrap()).unwrap())
+                .collect::<Vec<_>>()
+        };
+        let members = [other.clone(), s.model.clone()];
+        let ensemble = |members: &[gridmm::GridMM]| {
+            let nav = Navigator {
+                members,
+                ..navigator(&s, NavConfig::default())
+            };
+            s.episodes
+                .iter()
+                .map(|e| nav.run_traced(e, &nav.encode_text(e).unwrap()).unwrap())
+                .collect::<Vec<_>>()
+        };
+        let (a, b) = (alone(&s.model), alone(&other));
+        // Paired with itself: the same walks and scores.
+        for (x, y) in a.iter().zip(ensemble(&members[1..])) {
+            assert_eq!(x.0.path, y.0.path);
+            assert_eq!(x.1[0].fused_logits, y.1[0].fused_logits);
+        }
+        // With another model: the first decision (same observation, nothing moved yet)
+        // scores the mean of the two, and some walk differs from the first model's.
+        let both = ensemble(&members[..1]);
+        let mut differs = false;
+        for ((x, y), z) in a.iter().zip(&b).zip(&both) {
+            let (fx, fy, fz) = (
+                &x.1[0].fused_logits,
+                &y.1[0].fused_logits,
+                &z.1[0].fused_logits,
+            );
+            assert_eq!(fx.len(), fz.len());
+            for ((p, q), r) in fx.iter().zip(fy).zip(fz) {
+                if p.is_finite() {
+                    assert!((0.5 * (p + q) - r).abs() < 1e-5, "{p} {q} {r}");
+                } else {
+                    assert!(r.is_infinite() && *r < 0.0);
+                }
+            }
+            differs |= x.0.path != z.0.path || fx != fz;
+        }
+        assert!(differs, "the second model changed nothing");
+        // A lockstep batch of an ensemble gives its batch-1 results.
+        let nav = Navigator {
+            members: &members[..1],
+            ..navigator(&s, NavConfig::default())
+        };
+        let texts: Vec<_> = s
+            .episodes
+            .iter()
+            .map(|e| nav.encode_text(e).unwrap())
+            .collect();
+        let eps: Vec<_> = s.episodes.iter().collect();
+        let batch = nav
+            .run_batch(&eps, &texts.iter().collect::<Vec<_>>())
+            .unwrap();
+        for (x, y) in batch.iter().zip(&both) {
+            assert_eq!(x.path, y.0.path);
+        }
+        // Text encoded for another navigator is refused, naming the episode.
+        let single = navigator(&s, NavConfig::default());
+        let e = single
+            .run(&s.episodes[0], &texts[0])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&s.episodes[0].instr_id) && e.contains("ensemble"),
+            "{e}"
+        );
+    }
 }

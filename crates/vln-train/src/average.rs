@@ -94,9 +94,11 @@ pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     write_atomic_with(&ModelPackage::weights_path(out), |tmp| {
         candle_core::safetensors::save(&mean, tmp).map_err(TrainError::from)
     })?;
-    // A STOP critic was fitted to one set of weights, not to their mean: the average has none.
+    // A STOP critic was fitted to one set of weights, not to their mean: the average has none;
+    // nor does it carry an input's ensemble members (their files stay where they were).
     let package = ModelPackage {
         stop_head: None,
+        ensemble: Vec::new(),
         ..package
     };
     package.write_config(out)?;

@@ -69,6 +69,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         stop_patience: None,
         distance_penalty: None,
         stop_head: None,
+        ensemble: Vec::new(),
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();

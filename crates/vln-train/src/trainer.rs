@@ -135,6 +135,7 @@ impl Trainer {
         Navigator {
             stop_head: None,
             model: &self.model,
+            members: &[],
             scans: ctx.scans,
             observations: ctx.observations,
             tokenizer: ctx.tokenizer,

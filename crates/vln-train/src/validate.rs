@@ -72,6 +72,7 @@ pub fn validate(
     let nav = Navigator {
         stop_head: None,
         model,
+        members: &[],
         scans,
         observations: obs,
         tokenizer: tok,

@@ -199,6 +199,7 @@ fn save_after_two_steps(t: &Trainer, dir: &std::path::Path) {
         stop_patience: None,
         distance_penalty: None,
         stop_head: None,
+        ensemble: Vec::new(),
     };
     let st = TrainState {
         epoch: 2,

@@ -147,6 +147,7 @@ fn episodes(ctx: &Ctx, a: &BenchEpisodesArgs) -> anyhow::Result<()> {
         let nav = vln_nav::Navigator {
             stop_head: None,
             model: &model,
+            members: &[],
             scans: &scans,
             observations: &obs,
             tokenizer: &tok,

@@ -125,7 +125,11 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
     }
 
     std::fs::create_dir_all(&a.out).with_context(|| a.out.display().to_string())?;
-    for file in [vln_nav::package::WEIGHTS_FILE, "README.md", "card.json"] {
+    let members = session.package.ensemble.iter().map(String::as_str);
+    for file in [vln_nav::package::WEIGHTS_FILE, "README.md", "card.json"]
+        .into_iter()
+        .chain(members)
+    {
         let from = model_dir.join(file);
         if from.exists() {
             std::fs::copy(&from, a.out.join(file))

@@ -213,6 +213,7 @@ pub fn check(
         let nav = Navigator {
             stop_head: None,
             model: &model,
+            members: &[],
             scans: &scans,
             observations: &observations,
             tokenizer: &tokenizer,
