@@ -146,19 +146,26 @@ fn eval_with_cache(cache: &Path, out: &Path, args: &[&str]) -> (Vec<u8>, String)
 #[test]
 fn a_second_eval_encodes_no_instruction() {
     let d = tmp("text-cache");
+    let args = ["--variant", "baseline", "--limit", "12"];
+    // The caption cache these episodes read, from the shared cache folder (built there once,
+    // under its build lock, when no other test has yet): only the text cache starts empty.
+    let mut warm = vec!["-q", "eval", "--task", "r2r", "--split", "val_unseen"];
+    let warm_out = d.join("warm.json");
+    warm.extend(args);
+    warm.extend(["--out", warm_out.to_str().unwrap()]);
+    let (ok, _, err) = dart_vln(&warm);
+    assert!(ok, "{err}");
     let cache = isolated_cache(&d);
-    let run = |out: &str| {
-        eval_with_cache(
-            &cache,
-            &d.join(out),
-            &["--variant", "baseline", "--limit", "12"],
-        )
-    };
+    let captions = vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE);
+    std::os::unix::fs::symlink(&captions, cache.join(vln_semantic::CAPTION_CACHE_FILE)).unwrap();
+    let run = |out: &str| eval_with_cache(&cache, &d.join(out), &args);
     let (first, err) = run("a.json");
     assert!(
         err.contains("0 of 12 instructions found") && err.contains("encoded and saved"),
         "{err}"
     );
+    assert!(!err.contains("building caption features"), "{err}");
+    assert_eq!(first, std::fs::read(&warm_out).unwrap());
     let files: Vec<String> = std::fs::read_dir(&cache)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())

@@ -805,19 +805,9 @@ fn ensemble_decides_on_the_mean_of_its_models_scores() {
         let other =
             gridmm::bench::seeded_model(&tiny_config(task == Task::Reverie), &Device::Cpu, 9)
                 .unwrap();
-        let alone = |model: &gridmm::GridMM| {
+        let traced = |model: &gridmm::GridMM, members: &[gridmm::GridMM]| {
             let nav = Navigator {
                 model,
-                ..navigator(&s, NavConfig::default())
-            };
-            s.episodes
-                .iter()
-                .map(|e| nav.run_traced(e, &nav.encode_text(e).unwrap()).unwrap())
-                .collect::<Vec<_>>()
-        };
-        let members = [other.clone(), s.model.clone()];
-        let ensemble = |members: &[gridmm::GridMM]| {
-            let nav = Navigator {
                 members,
                 ..navigator(&s, NavConfig::default())
             };
@@ -826,6 +816,9 @@ fn ensemble_decides_on_the_mean_of_its_models_scores() {
                 .map(|e| nav.run_traced(e, &nav.encode_text(e).unwrap()).unwrap())
                 .collect::<Vec<_>>()
         };
+        let members = [other.clone(), s.model.clone()];
+        let alone = |model| traced(model, &[]);
+        let ensemble = |members| traced(&s.model, members);
         let (a, b) = (alone(&s.model), alone(&other));
         // Paired with itself: the same walks and scores.
         for (x, y) in a.iter().zip(ensemble(&members[1..])) {

@@ -137,9 +137,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
         Some(f) => f,
         None => {
             let p = feature_cache::default_path();
-            if !p.exists() {
-                feature_cache::build(ctx, &p, None, None)?;
-            }
+            feature_cache::ensure(ctx, &p)?;
             p
         }
     };
@@ -149,10 +147,9 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             let captions = match a.caption_features {
                 Some(f) => f,
                 None => {
+                    // Every scan: an earlier `eval` may have built it for its split only.
                     let p = feature_cache::default_caption_path();
-                    if !p.exists() {
-                        feature_cache::build_captions(ctx, &p, None, None)?;
-                    }
+                    feature_cache::ensure_captions(ctx, &p, None)?;
                     p
                 }
             };
