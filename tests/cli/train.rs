@@ -218,18 +218,25 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         "mean of equal weights"
     );
     eval_captions(&caps, &env, &avg, &d.join("traj-avg.json"));
-    let [a, b] = pkgs("run");
-    let (ok, _, err) = dart_vln(&[
-        "average",
-        "--out",
-        d.join("run-avg-bad").to_str().unwrap(),
-        &a,
-        &b,
-    ]);
-    assert!(
-        !ok && err.contains("different models or settings") && err.contains("image_feat_size"),
-        "{err}"
+    // An ensemble of the same two packages: every decision reads the mean of two equal scores,
+    // so it walks as the averaged package does.
+    let ens = d.join("run-ens");
+    let (ok, _, err) = dart_vln(&["ensemble", "--out", ens.to_str().unwrap(), &a, &b]);
+    assert!(ok, "{err}");
+    eval_captions(&caps, &env, &ens, &d.join("traj-ens.json"));
+    assert_eq!(
+        std::fs::read(d.join("traj-ens.json")).unwrap(),
+        std::fs::read(d.join("traj-avg.json")).unwrap()
     );
+    let [a, b] = pkgs("run");
+    for cmd in ["average", "ensemble"] {
+        let out = d.join(format!("run-{cmd}-bad"));
+        let (ok, _, err) = dart_vln(&[cmd, "--out", out.to_str().unwrap(), &a, &b]);
+        assert!(
+            !ok && err.contains("different models or settings") && err.contains("image_feat_size"),
+            "{cmd}: {err}"
+        );
+    }
     let (ok, err) = train_captions(
         &caps,
         &env,

@@ -26,8 +26,8 @@ mod summary;
 mod svg;
 
 use cmd::{
-    average, bench, compare, convert, data, eval, export, features, merge, parity, score, setup,
-    show, sweep, train, train_stop_head,
+    average, bench, compare, convert, data, ensemble, eval, export, features, merge, parity, score,
+    setup, show, sweep, train, train_stop_head,
 };
 
 use clap::{Parser, Subcommand};
@@ -84,6 +84,8 @@ enum Command {
     TrainStopHead(train_stop_head::TrainStopHeadArgs),
     /// Average the weights of packages of one model (e.g. a run's last epochs) into a new package.
     Average(average::AverageArgs),
+    /// Gather packages of one model (other training seeds) into an ensemble package.
+    Ensemble(ensemble::EnsembleArgs),
     /// Run one DART variant of a navigator over a split; write leaderboard trajectories.
     Eval(eval::EvalArgs),
     /// Benchmark data: verify a folder against the checksum manifest.
@@ -143,6 +145,7 @@ pub fn run_cli<I: IntoIterator<Item = T>, T: Into<OsString> + Clone>(args: I) ->
         Command::Setup(a) => setup::run(a),
         Command::Merge(a) => merge::run(&ctx, a),
         Command::Average(a) => average::run(a),
+        Command::Ensemble(a) => ensemble::run(a),
         Command::TrainStopHead(a) => train_stop_head::run(&ctx, a),
         Command::Export(a) => export::run(a),
         Command::Features(c) => features::run(&ctx, c),

@@ -1,7 +1,8 @@
-//! Checkpoint weight averaging (SWA, Izmailov et al. 2018): the element-wise mean of the weights
-//! of several packages of one model, written as a new package. Averaging the epochs of a run's
-//! low-learning-rate tail gives one model, as cheap to run as any checkpoint, that generalises
-//! better than each of them (docs/results.md has the measured case).
+//! Packages of one model combined into one: checkpoint weight averaging (SWA, Izmailov et al.
+//! 2018), the element-wise mean of their weights ([`average_packages`]; averaging the epochs of
+//! a run's low-learning-rate tail gives one model, as cheap to run as any checkpoint, that
+//! generalises better than each of them — docs/results.md has the measured case), and an
+//! ensemble ([`ensemble_packages`]; every model runs and the decisions read their mean score).
 
 use crate::error::io_err;
 use crate::package::differing_fields;
@@ -18,70 +19,17 @@ use vln_nav::ModelPackage;
 /// and decoding settings; a difference is refused naming its fields) and the same tensors with
 /// the same shapes. Returns the written package.
 pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
-    let [first, rest @ ..] = dirs else {
-        return Err(TrainError::Other("no packages to average".into()));
-    };
-    if rest.is_empty() {
-        return Err(TrainError::Other(format!(
-            "one package ({}) given: averaging needs at least two",
-            first.display()
-        )));
-    }
+    let (first, rest) = at_least_two(dirs, "averaging")?;
     let package = ModelPackage::open(first)?;
-    let want = serde_json::to_value(&package).expect("json");
     for dir in rest {
-        let got = serde_json::to_value(ModelPackage::open(dir)?).expect("json");
-        // The model config's own fields, then the package's others.
-        let (a, b) = (first.display(), dir.display());
-        let mut differ = differing_fields(&want["model"], &got["model"], &a, &b);
-        let without_model = |v: &serde_json::Value| {
-            let mut v = v.clone();
-            v.as_object_mut().map(|o| o.remove("model"));
-            v
-        };
-        differ.extend(differing_fields(
-            &without_model(&want),
-            &without_model(&got),
-            &a,
-            &b,
-        ));
-        if !differ.is_empty() {
-            return Err(TrainError::Other(format!(
-                "{} and {} are packages of different models or settings: {}",
-                first.display(),
-                dir.display(),
-                differ.join(", ")
-            )));
-        }
+        refuse_other_models(first, &package, dir, &ModelPackage::open(dir)?, true)?;
     }
     let mut sum = load_weights(first)?;
     for dir in rest {
         let mut other = load_weights(dir)?;
-        let path = ModelPackage::weights_path(dir);
-        if let Some(name) = other.keys().find(|k| !sum.contains_key(*k)) {
-            return Err(io_err(
-                &path,
-                format!("tensor {name} is not in {}", first.display()),
-            ));
-        }
+        refuse_other_tensors(first, &sum, dir, &other)?;
         for (name, acc) in sum.iter_mut() {
-            let t = other.remove(name).ok_or_else(|| {
-                io_err(
-                    &path,
-                    format!("tensor {name} of {} is missing", first.display()),
-                )
-            })?;
-            if t.dims() != acc.dims() {
-                return Err(io_err(
-                    &path,
-                    format!(
-                        "tensor {name} is {:?}, in {} {:?}",
-                        t.dims(),
-                        first.display(),
-                        acc.dims()
-                    ),
-                ));
-            }
+            let t = other.remove(name).expect("checked: the same tensors");
             *acc = (&*acc + t)?;
         }
     }
@@ -99,6 +47,169 @@ pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     let package = ModelPackage {
         stop_head: None,
         ensemble: Vec::new(),
+        ..package
+    };
+    package.write_config(out)?;
+    Ok(package)
+}
+
+/// `dirs` split into the first and the rest, which must not be empty (`what` needs two).
+fn at_least_two<'d>(dirs: &'d [PathBuf], what: &str) -> Result<(&'d PathBuf, &'d [PathBuf])> {
+    match dirs {
+        [] => Err(TrainError::Other(format!(
+            "no packages given: {what} needs at least two"
+        ))),
+        [one] => Err(TrainError::Other(format!(
+            "one package ({}) given: {what} needs at least two",
+            one.display()
+        ))),
+        [first, rest @ ..] => Ok((first, rest)),
+    }
+}
+
+/// Refuses the weights `got` of the package in `dir` unless they have the tensors of `want`
+/// (of `first`), with the same shapes; the error names the file and the tensor.
+fn refuse_other_tensors(
+    first: &Path,
+    want: &HashMap<String, Tensor>,
+    dir: &Path,
+    got: &HashMap<String, Tensor>,
+) -> Result<()> {
+    let path = ModelPackage::weights_path(dir);
+    if let Some(name) = got.keys().find(|k| !want.contains_key(*k)) {
+        return Err(io_err(
+            &path,
+            format!("tensor {name} is not in {}", first.display()),
+        ));
+    }
+    for (name, t) in want {
+        let Some(u) = got.get(name) else {
+            return Err(io_err(
+                &path,
+                format!("tensor {name} of {} is missing", first.display()),
+            ));
+        };
+        if u.dims() != t.dims() {
+            return Err(io_err(
+                &path,
+                format!(
+                    "tensor {name} is {:?}, in {} {:?}",
+                    u.dims(),
+                    first.display(),
+                    t.dims()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses `got` (the package in `dir`) unless it is a package of the model of `want` (in
+/// `first`): the same model config, observation setting and loop settings, and with `all`, the
+/// same decoding settings too. The error names every field that differs.
+fn refuse_other_models(
+    first: &Path,
+    want: &ModelPackage,
+    dir: &Path,
+    got: &ModelPackage,
+    all: bool,
+) -> Result<()> {
+    let json = |p: &ModelPackage| {
+        let mut v = serde_json::to_value(p).expect("json");
+        let o = v.as_object_mut().expect("an object");
+        if !all {
+            // Decoding: the ensemble's is the first package's.
+            o.retain(|k, _| {
+                [
+                    "model",
+                    "features",
+                    "stop_pos",
+                    "view_text_match",
+                    "max_instr_len",
+                ]
+                .contains(&k.as_str())
+            });
+        }
+        v
+    };
+    let (want, got) = (json(want), json(got));
+    // The model config's own fields, then the package's others.
+    let (a, b) = (first.display(), dir.display());
+    let mut differ = differing_fields(&want["model"], &got["model"], &a, &b);
+    let without_model = |v: &serde_json::Value| {
+        let mut v = v.clone();
+        v.as_object_mut().map(|o| o.remove("model"));
+        v
+    };
+    differ.extend(differing_fields(
+        &without_model(&want),
+        &without_model(&got),
+        &a,
+        &b,
+    ));
+    if differ.is_empty() {
+        return Ok(());
+    }
+    Err(TrainError::Other(format!(
+        "{} and {} are packages of different models or settings: {}",
+        first.display(),
+        dir.display(),
+        differ.join(", ")
+    )))
+}
+
+/// Writes into `out` an ensemble package of the packages `dirs`: the first one's config.json
+/// and weights, and each other's weights as `member-K.safetensors` (K = 1, 2, …), listed in
+/// `ensemble` (the navigator averages the models' fused scores, `vln_nav::Navigator::members`).
+/// Every package must be of one model (model config, observation setting and loop settings;
+/// decoding is the first's) with the same tensors and shapes, and none an ensemble itself. A
+/// STOP critic, fitted to one model, is dropped. Returns the written package.
+pub fn ensemble_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
+    let (first, rest) = at_least_two(dirs, "an ensemble")?;
+    let package = ModelPackage::open(first)?;
+    let same_dir = |d: &Path| {
+        let canon = |p: &Path| std::fs::canonicalize(p).ok();
+        canon(d).is_some() && canon(d) == canon(out)
+    };
+    let base = load_weights(first)?;
+    for dir in dirs {
+        let p = ModelPackage::open(dir)?;
+        if !p.ensemble.is_empty() {
+            return Err(TrainError::Other(format!(
+                "{} is an ensemble already: give its models' packages instead",
+                dir.display()
+            )));
+        }
+        if same_dir(dir) {
+            return Err(TrainError::Other(format!(
+                "the output folder {} is one of the packages: write the ensemble elsewhere",
+                out.display()
+            )));
+        }
+        refuse_other_models(first, &package, dir, &p, false)?;
+        refuse_other_tensors(first, &base, dir, &load_weights(dir)?)?;
+    }
+    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let mut members = Vec::with_capacity(rest.len());
+    for (k, dir) in dirs.iter().enumerate() {
+        let to = match k {
+            0 => ModelPackage::weights_path(out),
+            _ => {
+                let name = format!("member-{k}.safetensors");
+                members.push(name.clone());
+                out.join(name)
+            }
+        };
+        let from = ModelPackage::weights_path(dir);
+        write_atomic_with(&to, |tmp| {
+            std::fs::copy(&from, tmp)
+                .map(|_| ())
+                .map_err(|e| io_err(&from, e))
+        })?;
+    }
+    let package = ModelPackage {
+        stop_head: None,
+        ensemble: members,
         ..package
     };
     package.write_config(out)?;
@@ -224,5 +335,62 @@ mod tests {
             .to_string();
         assert!(e.contains("at least two"), "{e}");
         assert!(!d.join("avg").exists(), "nothing is written on a refusal");
+    }
+
+    /// The ensemble holds the first package's weights and config (its decoding), the others'
+    /// weights as listed members byte for byte, and no critic; other models are refused.
+    #[test]
+    fn an_ensemble_lists_the_other_weights_as_members() {
+        let d = tmp("ensemble");
+        for (name, w) in [("a", 1.0), ("b", 3.0), ("c", 5.0)] {
+            package(&d.join(name), "semantic", &[("w", vec![w, w])]);
+        }
+        let mut p = ModelPackage::open(&d.join("a")).unwrap();
+        (p.stop_threshold, p.stop_head) = (Some(0.35), Some(0.85));
+        p.write_config(&d.join("a")).unwrap();
+        let mut p = ModelPackage::open(&d.join("b")).unwrap();
+        p.stop_threshold = Some(0.5);
+        p.write_config(&d.join("b")).unwrap();
+        let dirs = [d.join("a"), d.join("b"), d.join("c")];
+        let out = d.join("ens");
+        let ens = ensemble_packages(&dirs, &out).unwrap();
+        let cfg = ModelPackage::open(&out).unwrap();
+        assert_eq!(
+            cfg.ensemble,
+            vec!["member-1.safetensors", "member-2.safetensors"]
+        );
+        assert_eq!((cfg.stop_threshold, cfg.stop_head), (Some(0.35), None));
+        assert_eq!(ens.ensemble, cfg.ensemble);
+        let read = |p: PathBuf| std::fs::read(p).unwrap();
+        assert_eq!(
+            read(ModelPackage::weights_path(&out)),
+            read(ModelPackage::weights_path(&dirs[0]))
+        );
+        for (k, dir) in dirs[1..].iter().enumerate() {
+            assert_eq!(
+                read(cfg.member_paths(&out).unwrap()[k].clone()),
+                read(ModelPackage::weights_path(dir))
+            );
+        }
+        // Refused: another setting, other tensors, an ensemble as input, the output among the
+        // inputs, one package.
+        package(&d.join("other"), "captions", &[("w", vec![1.0, 2.0])]);
+        package(&d.join("wide"), "semantic", &[("w", vec![1.0, 2.0, 3.0])]);
+        let run =
+            |dirs: &[PathBuf], out: &Path| ensemble_packages(dirs, out).unwrap_err().to_string();
+        let e = run(&[d.join("a"), d.join("other")], &d.join("x"));
+        assert!(
+            e.contains("different models or settings") && e.contains("features"),
+            "{e}"
+        );
+        let e = run(&[d.join("a"), d.join("wide")], &d.join("x"));
+        assert!(e.contains("tensor w is [3]"), "{e}");
+        let e = run(&[d.join("a"), out.clone()], &d.join("x"));
+        assert!(e.contains("an ensemble already"), "{e}");
+        let e = run(&[d.join("a"), d.join("b")], &d.join("b"));
+        assert!(e.contains("is one of the packages"), "{e}");
+        let e = run(&[d.join("a")], &d.join("x"));
+        assert!(e.contains("at least two"), "{e}");
+        assert!(!d.join("x").exists(), "nothing is written on a refusal");
     }
 }

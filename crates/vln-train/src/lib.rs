@@ -15,6 +15,7 @@
 //! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
 //!   navigator's own decisions;
 //! * [`average_packages`]: checkpoint weight averaging (SWA) into a new package;
+//!   [`ensemble_packages`]: packages of one model gathered into an ensemble package;
 //! * [`train`]: the whole run (text features once, epochs, validation, log, checkpoints, resume);
 //!
 //! Resume restores the weights, the AdamW moments and step count, and the epoch counter; the
@@ -42,7 +43,7 @@ mod tokenizer;
 mod trainer;
 mod validate;
 
-pub use average::average_packages;
+pub use average::{average_packages, ensemble_packages};
 pub use error::{Result, TrainError};
 pub use goal_head::GoalHead;
 pub use hyper::Hyper;

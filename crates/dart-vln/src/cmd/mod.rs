@@ -6,6 +6,7 @@ pub mod bench;
 pub mod compare;
 pub mod convert;
 pub mod data;
+pub mod ensemble;
 pub mod eval;
 pub mod export;
 pub mod features;
