@@ -105,8 +105,8 @@ fn refuse_other_tensors(
 }
 
 /// Refuses `got` (the package in `dir`) unless it is a package of the model of `want` (in
-/// `first`): the same model config, observation setting and loop settings, and with `all`, the
-/// same decoding settings too. The error names every field that differs.
+/// `first`): the same model config, observation setting and instruction length, and with
+/// `all`, the same loop and decoding settings too. The error names every field that differs.
 fn refuse_other_models(
     first: &Path,
     want: &ModelPackage,
@@ -118,7 +118,7 @@ fn refuse_other_models(
         let mut v = serde_json::to_value(p).expect("json");
         let o = v.as_object_mut().expect("an object");
         if !all {
-            // Decoding: the ensemble's is the first package's.
+            // Loop and decoding settings: the ensemble's are the first package's.
             o.retain(|k, _| {
                 [
                     "model",
@@ -161,8 +161,8 @@ fn refuse_other_models(
 /// Writes into `out` an ensemble package of the packages `dirs`: the first one's config.json
 /// and weights, and each other's weights as `member-K.safetensors` (K = 1, 2, …), listed in
 /// `ensemble` (the navigator averages the models' fused scores, `vln_nav::Navigator::members`).
-/// Every package must be of one model (model config, observation setting and loop settings;
-/// decoding is the first's) with the same tensors and shapes, and none an ensemble itself. A
+/// Every package must be of one model (model config, observation setting and instruction
+/// length; the loop and decoding settings are the first's) with the same tensors and shapes, and none an ensemble itself. A
 /// STOP critic, fitted to one model, is dropped. Returns the written package.
 pub fn ensemble_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     let (first, rest) = at_least_two(dirs, "an ensemble")?;
@@ -172,8 +172,7 @@ pub fn ensemble_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
         canon(d).is_some() && canon(d) == canon(out)
     };
     let base = load_weights(first)?;
-    for dir in dirs {
-        let p = ModelPackage::open(dir)?;
+    let check = |dir: &Path, p: &ModelPackage| {
         if !p.ensemble.is_empty() {
             return Err(TrainError::Other(format!(
                 "{} is an ensemble already: give its models' packages instead",
@@ -186,6 +185,12 @@ pub fn ensemble_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
                 out.display()
             )));
         }
+        Ok(())
+    };
+    check(first, &package)?;
+    for dir in rest {
+        let p = ModelPackage::open(dir)?;
+        check(dir, &p)?;
         refuse_other_models(first, &package, dir, &p, false)?;
         refuse_other_tensors(first, &base, dir, &load_weights(dir)?)?;
     }

@@ -9,8 +9,8 @@ pub struct EnsembleArgs {
     /// weights as member-K.safetensors).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Packages of one model (model config, observation setting and loop settings alike); the
-    /// first one's decoding rules are the ensemble's, and no STOP critic is kept.
+    /// Packages of one model (model config, observation setting and instruction length alike);
+    /// the first one's loop and decoding settings are the ensemble's, and no STOP critic is kept.
     #[arg(required = true, num_args = 2.., value_name = "PACKAGE")]
     pub packages: Vec<PathBuf>,
 }
