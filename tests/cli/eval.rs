@@ -297,6 +297,12 @@ fn lockstep_batches_write_the_trajectories_of_batch_one() {
 #[test]
 fn trace_writes_every_decision_of_the_same_trajectories() {
     let d = tmp("trace");
+    // The decision limit the shipped package runs with (config.json `max_action_len`).
+    let package: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dart_vln::default_model(vln_data::Task::R2r).join("config.json")).unwrap(),
+    )
+    .unwrap();
+    let limit = package["max_action_len"].as_u64().unwrap() as usize;
     let run = |name: &str, extra: &[&str]| {
         let out = d.join(name);
         let mut args = vec![
@@ -345,7 +351,7 @@ fn trace_writes_every_decision_of_the_same_trajectories() {
             .map(|p| p[0].as_str().unwrap())
             .collect();
         let steps = l["steps"].as_array().unwrap();
-        assert!(!steps.is_empty() && steps.len() <= 15, "{id}");
+        assert!(!steps.is_empty() && steps.len() <= limit, "{id}");
         assert_eq!(steps[0]["viewpoint"], path[0]);
         let target = |s: &serde_json::Value| -> Option<String> {
             let a = s["action"].as_u64().unwrap() as usize;

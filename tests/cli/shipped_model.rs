@@ -47,6 +47,12 @@ fn slice_scores(task: &str) -> (serde_json::Value, serde_json::Value) {
         config["stop_threshold"].is_number(),
         "eval's log and the package's stop_threshold disagree: {err}"
     );
+    let limit = config["max_action_len"].as_u64().unwrap_or(15);
+    assert_eq!(
+        err.contains(&format!("at most {limit} decisions, upstream 15")),
+        limit != 15,
+        "eval's log and the package's max_action_len disagree: {err}"
+    );
     let (ok, js, err) = dart_vln(&[
         "score",
         "--task",
@@ -161,6 +167,35 @@ fn stop_patience_flag_shortens_episodes_and_is_named() {
         let ((ok, _, err), _) = eval(bad, "bad.json");
         assert!(
             !ok && err.contains("expected a number of decisions"),
+            "{bad}: {err}"
+        );
+    }
+}
+
+/// `--max-action-len N` overrides the package's decision limit and the log names a limit other
+/// than upstream's 15: the limit's decision ends the episode on its best-STOP node, so with a
+/// limit of 1 every episode ends where it starts (upstream's limit moves some); bad values are
+/// refused.
+#[test]
+fn max_action_len_flag_overrides_the_package() {
+    let dir = tmp("max-action-len");
+    let eval = |flag: &str, name: &str| eval_12(&dir, "--max-action-len", flag, name);
+    let ((ok, _, err), upstream) = eval("15", "upstream.json");
+    assert!(ok, "{err}");
+    assert!(!err.contains("decisions, upstream 15"), "{err}");
+    assert!(
+        hops(&upstream).iter().any(|&h| h > 1),
+        "{:?}",
+        hops(&upstream)
+    );
+    let ((ok, _, err), one) = eval("1", "one.json");
+    assert!(ok, "{err}");
+    assert!(err.contains("at most 1 decisions, upstream 15"), "{err}");
+    assert_eq!(hops(&one), vec![1; 12]);
+    for bad in ["0", "1.5", "often"] {
+        let ((ok, _, err), _) = eval(bad, "bad.json");
+        assert!(
+            !ok && err.contains("expected a number of decisions (at least 1)"),
             "{bad}: {err}"
         );
     }

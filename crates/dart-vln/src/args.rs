@@ -201,6 +201,9 @@ pub struct ModelArgs {
     /// STOP wherever STOP's probability reaches P, even where a node scores higher (default: the model's config.json `stop_threshold`; `off` = upstream's plain argmax).
     #[arg(long, value_name = "P|off", value_parser = parse_stop_threshold)]
     pub stop_threshold: Option<OffOr<f32>>,
+    /// Decisions before an episode ends on its best-STOP node (default: the model's config.json `max_action_len`; upstream's is 15).
+    #[arg(long, value_name = "N", value_parser = parse_max_action_len)]
+    pub max_action_len: Option<usize>,
     /// End an episode (on its best-STOP node, as at the decision limit) after K decisions without a new best STOP probability (default: the model's config.json `stop_patience`; `off` = upstream: STOP or the limit only).
     #[arg(long, value_name = "K|off", value_parser = parse_stop_patience)]
     pub stop_patience: Option<OffOr<usize>>,
@@ -252,6 +255,15 @@ fn parse_stop_patience(s: &str) -> Result<OffOr<usize>, String> {
     parse_off_or(s, |k: &usize| *k >= 1, "a number of decisions (at least 1)")
 }
 
+fn parse_max_action_len(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!(
+            "{s:?}: expected a number of decisions (at least 1)"
+        )),
+    }
+}
+
 fn parse_distance_penalty(s: &str) -> Result<OffOr<f32>, String> {
     parse_off_or(
         s,
@@ -297,6 +309,9 @@ impl ModelArgs {
         s.batch = self.batch;
         if let Some(OffOr(p)) = self.stop_threshold {
             s.package.stop_threshold = p;
+        }
+        if let Some(n) = self.max_action_len {
+            s.package.max_action_len = n;
         }
         if let Some(OffOr(k)) = self.stop_patience {
             s.package.stop_patience = k;

@@ -283,6 +283,13 @@ impl Session {
                 "STOP wherever the STOP critic gives success at least {p}"
             ));
         }
+        let upstream_limit = vln_nav::NavConfig::default().max_action_len;
+        if self.package.max_action_len != upstream_limit {
+            rules.push(format!(
+                "at most {} decisions, upstream {upstream_limit}",
+                self.package.max_action_len
+            ));
+        }
         let mut name = model_dir.display().to_string();
         if !self.members.is_empty() {
             name.push_str(&format!(
