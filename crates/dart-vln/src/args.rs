@@ -229,9 +229,18 @@ fn parse_off_or<T: std::str::FromStr>(
     if s == "off" {
         return Ok(OffOr(None));
     }
+    parse_valid(s, valid, &format!("{expected} or `off`")).map(|v| OffOr(Some(v)))
+}
+
+/// Parses a `T` that passes `valid` (`expected` names the valid values).
+fn parse_valid<T: std::str::FromStr>(
+    s: &str,
+    valid: impl Fn(&T) -> bool,
+    expected: &str,
+) -> Result<T, String> {
     match s.parse::<T>() {
-        Ok(v) if valid(&v) => Ok(OffOr(Some(v))),
-        _ => Err(format!("{s:?}: expected {expected} or `off`")),
+        Ok(v) if valid(&v) => Ok(v),
+        _ => Err(format!("{s:?}: expected {expected}")),
     }
 }
 
@@ -245,23 +254,18 @@ fn parse_stop_threshold(s: &str) -> Result<OffOr<f32>, String> {
 
 /// A probability in (0, 1] (no `off`), e.g. the threshold `train-stop-head` writes.
 pub(crate) fn parse_probability(s: &str) -> Result<f32, String> {
-    match s.parse::<f32>() {
-        Ok(p) if is_probability(&p) => Ok(p),
-        _ => Err(format!("{s:?}: expected a probability in (0, 1]")),
-    }
+    parse_valid(s, is_probability, "a probability in (0, 1]")
 }
 
+/// A number of decisions: at least one.
+const DECISIONS: &str = "a number of decisions (at least 1)";
+
 fn parse_stop_patience(s: &str) -> Result<OffOr<usize>, String> {
-    parse_off_or(s, |k: &usize| *k >= 1, "a number of decisions (at least 1)")
+    parse_off_or(s, |k: &usize| *k >= 1, DECISIONS)
 }
 
 fn parse_max_action_len(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>() {
-        Ok(n) if n >= 1 => Ok(n),
-        _ => Err(format!(
-            "{s:?}: expected a number of decisions (at least 1)"
-        )),
-    }
+    parse_valid(s, |n: &usize| *n >= 1, DECISIONS)
 }
 
 fn parse_distance_penalty(s: &str) -> Result<OffOr<f32>, String> {
