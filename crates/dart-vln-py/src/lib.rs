@@ -120,8 +120,7 @@ fn paired_bootstrap(
         &b,
         &v,
         &vln_metrics::bootstrap::standard_stats(t),
-        resamples,
-        seed,
+        vln_metrics::bootstrap::Resampling { resamples, seed },
     )
     .map_err(|e| err(anyhow::anyhow!(e)))?;
     json(&deltas)

@@ -6,6 +6,7 @@ use crate::session::{Session, SessionSpec, Shard};
 use dart::{DartConfig, Variant};
 use std::path::PathBuf;
 use vln_data::Task;
+use vln_metrics::bootstrap::Resampling;
 
 /// DART controls: a named variant, then any hyper-parameter or switch overridden by flag.
 /// Defaults are the paper's values (β_rev 0.06; the upstream code default is 0.0).
@@ -178,6 +179,26 @@ impl DartArgs {
                 .map_err(|e| anyhow::anyhow!("sweep setting {}: {e}", p.label()))?;
         }
         Ok(points)
+    }
+}
+
+/// The paired bootstrap of a report's intervals (`compare`, `sweep`).
+#[derive(clap::Args, Clone, Copy)]
+pub struct BootstrapArgs {
+    /// Bootstrap resamples.
+    #[arg(long = "resamples", default_value_t = Resampling::DEFAULT.resamples)]
+    resamples: usize,
+    /// Bootstrap seed.
+    #[arg(long = "seed", default_value_t = Resampling::DEFAULT.seed)]
+    seed: u64,
+}
+
+impl BootstrapArgs {
+    pub fn resampling(&self) -> Resampling {
+        Resampling {
+            resamples: self.resamples,
+            seed: self.seed,
+        }
     }
 }
 

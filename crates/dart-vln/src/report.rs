@@ -29,8 +29,7 @@ pub struct RunMeta {
     pub model: String,
     pub observations: String,
     pub text_encoding_s: f64,
-    pub resamples: usize,
-    pub seed: u64,
+    pub resampling: bootstrap::Resampling,
     pub shard: Option<String>,
 }
 
@@ -95,8 +94,7 @@ pub fn finish(
                 &scored[reference].per_episode,
                 &ev.per_episode,
                 &stats,
-                meta.resamples,
-                meta.seed,
+                meta.resampling,
             )
             .map_err(anyhow::Error::msg)?
         };
@@ -131,7 +129,7 @@ pub fn finish(
         text_encoding_s: meta.text_encoding_s,
         reference: runs[reference].variant.to_string(),
         shard: meta.shard.clone(),
-        bootstrap: serde_json::json!({"resamples": meta.resamples, "seed": meta.seed, "interval": "95% percentile, paired over instructions"}),
+        bootstrap: meta.resampling.to_json(),
         variants: reports,
     };
     let summaries: Vec<&Summary> = scored.iter().map(|e| &e.summary).collect();

@@ -67,6 +67,48 @@ fn mean(it: impl Iterator<Item = f64>) -> f64 {
     }
 }
 
+/// How a paired bootstrap resamples: what every report (`compare`, `sweep`, `score --against`,
+/// `merge`) states beside its intervals and reads back from a summary.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resampling {
+    pub resamples: usize,
+    pub seed: u64,
+}
+
+impl Resampling {
+    /// The project's default: 10,000 resamples, seed 0.
+    pub const DEFAULT: Resampling = Resampling {
+        resamples: 10_000,
+        seed: 0,
+    };
+
+    /// The `bootstrap` object of a summary: these settings and the kind of interval.
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::json!({
+            "resamples": self.resamples,
+            "seed": self.seed,
+            "interval": "95% percentile, paired over instructions",
+        })
+    }
+
+    /// The settings a summary's `bootstrap` object names ([`Self::DEFAULT`]'s where it names
+    /// none, as in summaries written before they were recorded).
+    pub fn from_json(v: &serde_json::Value) -> Resampling {
+        Resampling {
+            resamples: v["resamples"]
+                .as_u64()
+                .map_or(Self::DEFAULT.resamples, |n| n as usize),
+            seed: v["seed"].as_u64().unwrap_or(Self::DEFAULT.seed),
+        }
+    }
+}
+
+impl Default for Resampling {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
 /// The difference `variant − baseline` of one statistic with its 95 % interval.
 #[derive(Debug, Clone, Serialize, serde::Deserialize, PartialEq)]
 pub struct Delta {
@@ -84,9 +126,9 @@ pub fn paired_bootstrap(
     base: &[EpisodeScore],
     variant: &[EpisodeScore],
     stats: &[(&str, Statistic)],
-    resamples: usize,
-    seed: u64,
+    resampling: Resampling,
 ) -> Result<Vec<Delta>, String> {
+    let Resampling { resamples, seed } = resampling;
     if base.len() != variant.len() {
         return Err(format!(
             "paired bootstrap needs the same episodes: {} vs {} rows",
@@ -174,7 +216,7 @@ mod tests {
             .map(|i| row(i, (i % 4 != 3) as u8 as f64, 9.0))
             .collect();
         let stats: [(&str, Statistic); 2] = [("SR", stat_sr), ("TL", stat_tl)];
-        let d = paired_bootstrap(&base, &better, &stats, 2000, 1).unwrap();
+        let d = paired_bootstrap(&base, &better, &stats, rs(2000, 1)).unwrap();
         assert!((d[0].delta - 50.0).abs() < 1e-9 && d[0].significant && d[0].ci_low > 0.0);
         assert!(
             (d[1].delta + 1.0).abs() < 1e-9,
@@ -185,12 +227,12 @@ mod tests {
                 && (d[1].ci_high + 1.0).abs() < 1e-9
                 && d[1].significant
         );
-        let same = paired_bootstrap(&base, &base, &stats, 500, 1).unwrap();
+        let same = paired_bootstrap(&base, &base, &stats, rs(500, 1)).unwrap();
         assert!(same.iter().all(|x| x.delta == 0.0 && !x.significant));
         // Deterministic for a seed.
         assert_eq!(
-            paired_bootstrap(&base, &better, &stats, 300, 9).unwrap(),
-            paired_bootstrap(&base, &better, &stats, 300, 9).unwrap()
+            paired_bootstrap(&base, &better, &stats, rs(300, 9)).unwrap(),
+            paired_bootstrap(&base, &better, &stats, rs(300, 9)).unwrap()
         );
     }
 
@@ -198,8 +240,26 @@ mod tests {
     fn mismatched_rows_are_refused() {
         let a = vec![row(1, 1.0, 1.0)];
         let b = vec![row(2, 1.0, 1.0)];
-        assert!(paired_bootstrap(&a, &b, &[("SR", stat_sr)], 10, 0)
+        assert!(paired_bootstrap(&a, &b, &[("SR", stat_sr)], rs(10, 0))
             .unwrap_err()
             .contains("1_0 vs 2_0"));
+    }
+
+    fn rs(resamples: usize, seed: u64) -> Resampling {
+        Resampling { resamples, seed }
+    }
+
+    #[test]
+    fn resampling_reads_back_what_it_writes() {
+        let r = Resampling {
+            resamples: 123,
+            seed: 7,
+        };
+        assert_eq!(Resampling::from_json(&r.to_json()), r);
+        // A summary without the object: the defaults.
+        assert_eq!(
+            Resampling::from_json(&serde_json::Value::Null),
+            Resampling::DEFAULT
+        );
     }
 }

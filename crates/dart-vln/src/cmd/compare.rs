@@ -1,7 +1,7 @@
 //! `dart-vln compare`: every DART variant on the same episodes, the paper's tables, and paired
 //! bootstrap intervals of each variant's difference from the baseline.
 
-use crate::args::{DartArgs, ModelArgs};
+use crate::args::{BootstrapArgs, DartArgs, ModelArgs};
 use crate::ctx::Ctx;
 use crate::report::{finish, RunMeta, VariantRun};
 use crate::session::Shard;
@@ -37,12 +37,8 @@ pub struct CompareArgs {
     /// Only the first N episodes.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Bootstrap resamples.
-    #[arg(long, default_value_t = 10_000)]
-    pub resamples: usize,
-    /// Bootstrap seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub bootstrap: BootstrapArgs,
     /// Run only shard K of N (0 ≤ K < N): episodes whose split index ≡ K mod N. Combine with `merge`.
     #[arg(long, value_name = "K/N")]
     pub shard: Option<Shard>,
@@ -131,8 +127,7 @@ pub fn execute(ctx: &Ctx, a: &CompareArgs) -> anyhow::Result<Compared> {
         model: session.model_summary(&model_dir),
         observations: session.observations_summary(),
         text_encoding_s,
-        resamples: a.resamples,
-        seed: a.seed,
+        resampling: a.bootstrap.resampling(),
         shard: a.shard.map(|s| s.to_string()),
     };
     let full = a.limit.is_none() && a.shard.is_none();

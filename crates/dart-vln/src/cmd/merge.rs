@@ -128,8 +128,7 @@ pub fn run(ctx: &Ctx, a: MergeArgs) -> anyhow::Result<()> {
         model: first.model.clone(),
         observations: first.observations.clone(),
         text_encoding_s: sums.iter().map(|s| s.text_encoding_s).sum(),
-        resamples: first.bootstrap["resamples"].as_u64().unwrap_or(10_000) as usize,
-        seed: first.bootstrap["seed"].as_u64().unwrap_or(0),
+        resampling: vln_metrics::bootstrap::Resampling::from_json(&first.bootstrap),
         shard: None,
     };
     let partial = episodes.len() != all.iter().filter(|e| e.has_reference()).count();

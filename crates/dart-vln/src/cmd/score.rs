@@ -4,6 +4,7 @@ use crate::ctx::Ctx;
 use std::path::PathBuf;
 use std::time::Instant;
 use vln_data::Task;
+use vln_metrics::bootstrap::Resampling;
 use vln_metrics::{ScoreOptions, Summary};
 use vln_scans::ScanSet;
 
@@ -33,9 +34,8 @@ pub struct ScoreArgs {
     against: Option<PathBuf>,
 }
 
-/// Bootstrap resamples and seed of `--against` (those of `compare`).
-const RESAMPLES: usize = 10_000;
-const SEED: u64 = 0;
+/// Bootstrap of `--against`: `compare`'s default.
+const RESAMPLING: Resampling = Resampling::DEFAULT;
 
 pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
     let data = ctx.data_dir()?;
@@ -78,8 +78,7 @@ pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
                 &base.per_episode,
                 &ev.per_episode,
                 &stats,
-                RESAMPLES,
-                SEED,
+                RESAMPLING,
             )
             .map_err(|e| anyhow::anyhow!("{file} against {}: {e}", other.display()))?;
             Some((other, d))
@@ -95,8 +94,10 @@ pub fn run(ctx: &Ctx, a: ScoreArgs) -> anyhow::Result<()> {
         (Some((other, d)), false) => {
             print_summary(&ev.summary, false, &a.split);
             println!(
-                "Δ vs {} (95 % paired-bootstrap CI, {RESAMPLES} resamples, seed {SEED}; * = excludes 0):",
-                other.display()
+                "Δ vs {} (95 % paired-bootstrap CI, {} resamples, seed {}; * = excludes 0):",
+                other.display(),
+                RESAMPLING.resamples,
+                RESAMPLING.seed
             );
             for x in d {
                 println!(

@@ -3,7 +3,7 @@
 //! with paired-bootstrap intervals. Every setting is journalled under a name derived from its
 //! configuration, so an interrupted or extended sweep reruns only what it lacks.
 
-use crate::args::{DartArgs, GridPoint, ModelArgs};
+use crate::args::{BootstrapArgs, DartArgs, GridPoint, ModelArgs};
 use crate::ctx::Ctx;
 use crate::session::Session;
 use anyhow::{bail, Context};
@@ -44,12 +44,8 @@ pub struct SweepArgs {
     /// Only the first N episodes of each split.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Bootstrap resamples.
-    #[arg(long, default_value_t = 10_000)]
-    pub resamples: usize,
-    /// Bootstrap seed.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub bootstrap: BootstrapArgs,
     /// The grid: any DART flag with comma-separated values, e.g. `--decay-lambda 0.05,0.12,0.3`.
     #[command(flatten)]
     pub dart: DartArgs,
@@ -250,8 +246,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         &tune_defaults,
         &scored[chosen],
         &stats,
-        a.resamples,
-        a.seed,
+        a.bootstrap.resampling(),
     )?;
     let model_dir = tune.session.model_summary(&a.m.model_dir(a.task));
     let observations = tune.session.observations_summary();
@@ -266,8 +261,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         &rep_defaults,
         &rep_chosen,
         &stats,
-        a.resamples,
-        a.seed,
+        a.bootstrap.resampling(),
     )?;
 
     let summary = SweepSummary {
@@ -294,7 +288,7 @@ pub fn run(ctx: &Ctx, a: SweepArgs) -> anyhow::Result<()> {
         defaults,
         tune: tune_report,
         report: report_report,
-        bootstrap: serde_json::json!({"resamples": a.resamples, "seed": a.seed, "interval": "95% percentile, paired over instructions"}),
+        bootstrap: a.bootstrap.resampling().to_json(),
     };
     write_outputs(&out, &summary, &points, &scored, metric)?;
     print!("{}", sweep_md(&summary));
@@ -325,15 +319,13 @@ fn split_report(
     defaults: &Scored,
     chosen: &Scored,
     stats: &[(&str, bootstrap::Statistic)],
-    resamples: usize,
-    seed: u64,
+    resampling: bootstrap::Resampling,
 ) -> anyhow::Result<SplitReport> {
     let deltas = bootstrap::paired_bootstrap(
         &defaults.per_episode,
         &chosen.per_episode,
         stats,
-        resamples,
-        seed,
+        resampling,
     )
     .map_err(anyhow::Error::msg)?;
     Ok(SplitReport {
