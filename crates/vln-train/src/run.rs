@@ -13,7 +13,7 @@ use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
 use std::time::Instant;
 use vln_data::{DataDir, Task};
-use vln_nav::{ModelPackage, NavConfig};
+use vln_nav::ModelPackage;
 use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
@@ -58,19 +58,7 @@ fn train_inner(opts: &TrainOptions, log: Log<'_>) -> Result<TrainReport> {
         epoch_size,
         total_steps: opts.epochs * epoch_size.div_ceil(opts.batch_size.max(1)),
     };
-    let meta = ModelPackage {
-        model: run.trainer.cfg.clone(),
-        max_action_len: opts.max_action_len,
-        max_instr_len: opts.max_instr_len,
-        features: Some(opts.features.name().into()),
-        stop_pos: vln_nav::env::StopPosFeature::Upstream,
-        view_text_match: opts.features.text_match_ranges(opts.view_text_match),
-        stop_threshold: None,
-        stop_patience: None,
-        distance_penalty: None,
-        stop_head: None,
-        ensemble: Vec::new(),
-    };
+    let meta = trained_package(opts, run.trainer.cfg.clone());
     let log_path = opts.out_dir.join("train-log.jsonl");
     let mut logs = Vec::new();
     while run.state.epoch < opts.epochs {
@@ -342,25 +330,35 @@ fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -
         .map_err(|e| io_err(&path, format!("loading the --init weights: {e}")))
 }
 
-/// What the rollouts of this run see: its inputs, navigation limits, the DART baseline
-/// variant (training learns the plain navigator), and the loss hyper-parameters.
+/// The package a run writes for model `model`: its observation setting and navigation limits,
+/// with upstream's plain decoding (no decoding rule, no critic, no ensemble).
+fn trained_package(opts: &TrainOptions, model: GridMMConfig) -> ModelPackage {
+    ModelPackage {
+        model,
+        max_action_len: opts.max_action_len,
+        max_instr_len: opts.max_instr_len,
+        features: Some(opts.features.name().into()),
+        stop_pos: vln_nav::env::StopPosFeature::Upstream,
+        view_text_match: opts.features.text_match_ranges(opts.view_text_match),
+        stop_threshold: None,
+        stop_patience: None,
+        distance_penalty: None,
+        stop_head: None,
+        ensemble: Vec::new(),
+    }
+}
+
+/// What the rollouts of this run see: its inputs, the loop settings of the package it writes
+/// with the DART baseline variant (training learns the plain navigator), and the loss
+/// hyper-parameters.
 fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
     TrainCtx {
         scans: &inputs.scans,
         observations: inputs.obs.as_ref(),
         tokenizer: &inputs.tok,
         text: &inputs.text,
-        nav: NavConfig {
-            max_action_len: opts.max_action_len,
-            max_instr_len: opts.max_instr_len,
-            dart: DartConfig::for_variant(Variant::Baseline),
-            stop_pos: vln_nav::env::StopPosFeature::Upstream,
-            view_text_match: opts.features.text_match_ranges(opts.view_text_match),
-            stop_threshold: None,
-            stop_patience: None,
-            distance_penalty: None,
-            stop_head: None,
-        },
+        nav: trained_package(opts, inputs.cfg.clone())
+            .nav_config(DartConfig::for_variant(Variant::Baseline)),
         hyper: Hyper {
             task_is_reverie: opts.task == Task::Reverie,
             teacher_ratio: opts.teacher_ratio,
