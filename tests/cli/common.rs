@@ -68,6 +68,7 @@ pub fn tiny_model_on(
         features: Some(features.into()),
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: Vec::new(),
+        view_room_match: Vec::new(),
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,

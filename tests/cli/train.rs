@@ -170,6 +170,35 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
     assert_eq!(groups.last(), Some(&extra), "{groups:?}");
 
+    // With room-match columns as well: recorded after the text ranges, counted in the view
+    // input (one more group), and applied by eval.
+    let cfg = train_and_eval_captions(
+        &caps,
+        &env,
+        &d.join("run-rooms"),
+        &[
+            "--group-view-features",
+            "--view-text-match",
+            "--view-room-match",
+        ],
+        &d.join("traj-rooms.json"),
+    );
+    let rooms: Vec<[usize; 2]> = serde_json::from_value(cfg["view_room_match"].clone())
+        .unwrap_or_else(|e| panic!("{e}: {cfg}"));
+    assert_eq!(rooms, vln_semantic::CAPTION_ROOM_COLS.to_vec());
+    let room_extra = rooms.len() * vln_nav::room_match::ROOM_MATCH_COLS;
+    assert_eq!(
+        cfg["model"]["image_feat_size"],
+        vln_semantic::CAPTION_VIEW_DIM + extra + room_extra
+    );
+    let groups: Vec<usize> =
+        serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
+    assert_eq!(
+        groups[groups.len() - 2..],
+        [extra, room_extra],
+        "{groups:?}"
+    );
+
     // Fine-tuning: `--init` starts from that package's weights, so at lr 0 the written
     // weights are its own; a package of another model is refused by its differing fields.
     train_and_eval_captions(

@@ -252,11 +252,15 @@ impl Session {
     }
 
     /// The observation setting as reports print it: the source's own description, plus the
-    /// instruction-match columns when the package appends them (they change what the model sees).
+    /// instruction- and room-match columns when the package appends them (they change what the
+    /// model sees).
     pub fn observations_summary(&self) -> String {
         let mut d = self.observations.setting();
         if !self.package.view_text_match.is_empty() {
             d.push_str("; plus per-view instruction-match columns (cosines of the caption and crop captions with each step of the instruction)");
+        }
+        if !self.package.view_room_match.is_empty() {
+            d.push_str("; plus per-view room-match columns (whether the instruction names the view's room labels: anywhere, in its first step, in its last)");
         }
         d
     }

@@ -17,6 +17,7 @@ mod batch;
 pub mod env;
 pub mod graph_map;
 pub mod package;
+pub mod room_match;
 mod step;
 pub mod stop_head;
 pub mod text_match;
@@ -105,6 +106,11 @@ pub struct NavConfig {
     /// (a caption); each gets [`text_match::MATCH_COLS`] columns of its match with the
     /// instruction appended (a property of the trained model; empty = none).
     pub view_text_match: Vec<[usize; 2]>,
+    /// Column ranges `[start, end)` of the observed view feature that hold a room one-hot; each
+    /// gets [`room_match::ROOM_MATCH_COLS`] columns saying where the instruction names that
+    /// room, appended after the text-match columns (a property of the trained model; empty =
+    /// none).
+    pub view_room_match: Vec<[usize; 2]>,
     /// Decoding: STOP wherever STOP's probability reaches this, even where a node scores
     /// higher (a property of the trained model, chosen on val seen; `None` = upstream's plain
     /// argmax). Applied after DART's anti-loop; never during training's own action choice.
@@ -139,6 +145,7 @@ impl NavConfig {
             dart,
             stop_pos,
             view_text_match,
+            view_room_match,
             stop_threshold,
             stop_patience,
             distance_penalty,
@@ -148,6 +155,9 @@ impl NavConfig {
             "NavConfig {{ max_action_len: {max_action_len:?}, max_instr_len: {max_instr_len:?}, \
              dart: {dart:?}, stop_pos: {stop_pos:?}, view_text_match: {view_text_match:?} }}"
         );
+        if !view_room_match.is_empty() {
+            s.push_str(&format!(" view_room_match: {view_room_match:?}"));
+        }
         if let Some(t) = stop_threshold {
             s.push_str(&format!(" stop_threshold: {t:?}"));
         }
@@ -172,6 +182,7 @@ impl Default for NavConfig {
             dart: DartConfig::default(),
             stop_pos: env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
+            view_room_match: Vec::new(),
             stop_threshold: None,
             stop_patience: None,
             distance_penalty: None,
@@ -481,6 +492,8 @@ struct Rollout<'n, 'a, 'p> {
     best_stop_prob: f32,
     walked: f64,
     instr_words: usize,
+    /// The rooms the instruction names, for models with room-match columns.
+    rooms: Option<room_match::RoomMentions>,
 }
 
 impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
@@ -545,6 +558,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             best_stop_prob: 0.0,
             walked: 0.0,
             instr_words: ep.instruction.split_whitespace().count(),
+            rooms: (!nav.cfg.view_room_match.is_empty())
+                .then(|| room_match::RoomMentions::of(&ep.instruction)),
         })
     }
 

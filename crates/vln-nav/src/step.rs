@@ -571,16 +571,39 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         })
     }
 
-    /// Appends the instruction-match columns the model was trained with (if any).
+    /// Appends the instruction-match and then the room-match columns the model was trained
+    /// with (if any).
     fn match_text(&self, obs: &mut Observation) -> Result<(), NavError> {
-        let ranges = &self.nav.cfg.view_text_match;
-        if ranges.is_empty() {
-            return Ok(());
-        }
         let bad = |msg: String| NavError::Input {
             instr_id: self.ep.instr_id.clone(),
             msg,
         };
+        // Both read the observed columns: check the room ranges before the text columns widen
+        // the row.
+        let rooms = &self.nav.cfg.view_room_match;
+        if let Some([a, b]) = rooms.iter().find(|[a, b]| a >= b || *b > obs.view_dim) {
+            return Err(bad(format!(
+                "view_room_match range {a}..{b} is not inside the {}-wide view feature",
+                obs.view_dim
+            )));
+        }
+        self.match_sentences(obs, &bad)?;
+        if let Some(m) = &self.rooms {
+            room_match::append_room_columns(obs, rooms, m);
+        }
+        Ok(())
+    }
+
+    /// The instruction-match columns ([`text_match`]).
+    fn match_sentences(
+        &self,
+        obs: &mut Observation,
+        bad: &dyn Fn(String) -> NavError,
+    ) -> Result<(), NavError> {
+        let ranges = &self.nav.cfg.view_text_match;
+        if ranges.is_empty() {
+            return Ok(());
+        }
         let Some(sub) = &self.text.sub else {
             return Err(bad(
                 "the model matches views against the instruction's sentence embeddings, \

@@ -143,6 +143,19 @@ pub const CAPTION_SENTENCE_COLS: [[usize; 2]; 2] = [
     [VIEW_DIM, VIEW_DIM + MINILM_DIM],
     [VIEW_DIM + MINILM_DIM, VIEW_DIM + 2 * MINILM_DIM],
 ];
+/// Column ranges of a caption-setting view that hold the two room one-hots: the viewpoint's
+/// room and the room of the nearest navigable neighbour in the view (what `train
+/// --view-room-match` matches against the rooms the instruction names).
+pub const CAPTION_ROOM_COLS: [[usize; 2]; 2] = [
+    [
+        VIEW_DIM + 2 * MINILM_DIM + captions::COCO_CLASSES.len(),
+        VIEW_DIM + 2 * MINILM_DIM + captions::COCO_CLASSES.len() + captions::NUM_ROOMS,
+    ],
+    [
+        VIEW_DIM + 2 * MINILM_DIM + captions::COCO_CLASSES.len() + captions::NUM_ROOMS,
+        VIEW_DIM + 2 * MINILM_DIM + captions::COCO_CLASSES.len() + 2 * captions::NUM_ROOMS,
+    ],
+];
 /// Consecutive column groups of a view feature, for a model that embeds each group on its own
 /// (`gridmm::GridMMConfig::image_feat_groups`): the object-name sum, the nearest object's
 /// name, its three scalars, and the navigable-neighbour columns with the object weight sum.

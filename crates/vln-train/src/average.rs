@@ -125,6 +125,7 @@ fn refuse_other_models(
                     "features",
                     "stop_pos",
                     "view_text_match",
+                    "view_room_match",
                     "max_instr_len",
                 ]
                 .contains(&k.as_str())

@@ -63,6 +63,35 @@ impl Features {
         Ok(())
     }
 
+    /// The view columns (room one-hots) matched against the rooms the instruction names with
+    /// `view_room_match` (none when off).
+    pub fn room_match_ranges(&self, on: bool) -> Vec<[usize; 2]> {
+        match self {
+            Features::Captions { parts, .. } if on && parts.rooms => {
+                vln_semantic::CAPTION_ROOM_COLS.to_vec()
+            }
+            _ => Vec::new(),
+        }
+    }
+
+    /// Widens `cfg`'s view input by the room-match columns of this setting (appended after any
+    /// text-match columns; one more column group when the model embeds groups apart). Settings
+    /// without room labels refuse.
+    pub fn add_room_match(&self, cfg: &mut GridMMConfig) -> crate::Result<()> {
+        let extra = self.room_match_ranges(true).len() * vln_nav::room_match::ROOM_MATCH_COLS;
+        if extra == 0 {
+            return Err(crate::TrainError::Other(format!(
+                "--view-room-match needs a caption setting with room labels; {} has none",
+                self.name()
+            )));
+        }
+        cfg.image_feat_size += extra;
+        if !cfg.image_feat_groups.is_empty() {
+            cfg.image_feat_groups.push(extra);
+        }
+        Ok(())
+    }
+
     /// View and grid-slot feature widths.
     pub fn dims(&self) -> (usize, usize) {
         match self {
@@ -178,6 +207,11 @@ pub struct TrainOptions {
     /// Left out of the recorded options when off, so runs from before the flag still resume.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub view_text_match: bool,
+    /// Append room-match columns to the caption setting's views (see [`vln_nav::room_match`]);
+    /// the model config must count them ([`Features::add_room_match`]). Left out of the
+    /// recorded options when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub view_room_match: bool,
     /// Model config (default: [`small_config`]).
     pub model: Option<GridMMConfig>,
     /// Encode all training instructions before the first epoch (else on first use, cached the
@@ -279,6 +313,7 @@ impl TrainOptions {
             feature_dropout: 0.0,
             holdout_scans: 0,
             view_text_match: false,
+            view_room_match: false,
             model: None,
             precompute_text: true,
             progress_bar: true,

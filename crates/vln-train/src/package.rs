@@ -44,6 +44,20 @@ impl Trainer {
         Ok(self.varmap.load(path)?)
     }
 
+    /// Sets every variable from `weights` (by name; each must be there, with its shape).
+    pub fn set_weights(
+        &mut self,
+        weights: &std::collections::HashMap<String, candle_core::Tensor>,
+    ) -> Result<()> {
+        for (name, _) in self.opt.vars() {
+            let t = weights.get(name).ok_or_else(|| {
+                crate::TrainError::Other(format!("no tensor {name} in the weights"))
+            })?;
+            self.varmap.set_one(name, t)?;
+        }
+        Ok(())
+    }
+
     /// Restores weights, optimizer moments and returns the state saved by [`Self::save`].
     pub fn load(&mut self, dir: &Path) -> Result<TrainState> {
         let sp = dir.join("train_state.json");

@@ -299,7 +299,7 @@ fn start_or_resume(
             let _ = std::fs::remove_file(&log_path);
         }
         if let Some(dir) = &opts.init {
-            init_from(&mut trainer, dir, cfg)?;
+            init_from(&mut trainer, dir, cfg, opts)?;
             log(&format!(
                 "initialised from the weights of {} (fresh optimizer and schedule)",
                 dir.display()
@@ -309,12 +309,38 @@ fn start_or_resume(
     Ok((trainer, state))
 }
 
-/// Loads the weights of the package in `dir` into `trainer`, whose model it must describe.
-fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -> Result<()> {
+/// The view weight of a model with one `img_linear` over all view columns.
+const VIEW_WEIGHT: &str = "img_embeddings.img_linear.weight";
+
+/// Loads the weights of the package in `dir` into `trainer`, whose model it must describe, or
+/// describe with room-match columns added (`--view-room-match` from a package without them):
+/// then the view weight gets zero columns for them, so the run starts from exactly that model.
+fn init_from(
+    trainer: &mut Trainer,
+    dir: &std::path::Path,
+    cfg: &GridMMConfig,
+    opts: &TrainOptions,
+) -> Result<()> {
     let pkg = ModelPackage::open(dir)?;
+    let mut theirs = pkg.model.clone();
+    let widen = opts.view_room_match && pkg.view_room_match.is_empty();
+    let extra = match widen {
+        true => opts.features.room_match_ranges(true).len() * vln_nav::room_match::ROOM_MATCH_COLS,
+        false => 0,
+    };
+    if widen {
+        if !theirs.image_feat_groups.is_empty() {
+            return Err(crate::TrainError::Other(format!(
+                "--init {} with --view-room-match: its model embeds view column groups apart; \
+                 only a single view embedding can be widened",
+                dir.display()
+            )));
+        }
+        theirs.image_feat_size += extra;
+    }
     let (want, got) = (
         serde_json::to_value(cfg).expect("json"),
-        serde_json::to_value(&pkg.model).expect("json"),
+        serde_json::to_value(&theirs).expect("json"),
     );
     let differ = crate::package::differing_fields(&want, &got, &"this run", &"the package");
     if !differ.is_empty() {
@@ -325,9 +351,26 @@ fn init_from(trainer: &mut Trainer, dir: &std::path::Path, cfg: &GridMMConfig) -
         )));
     }
     let path = ModelPackage::weights_path(dir);
+    if !widen {
+        return trainer
+            .load_weights(&path)
+            .map_err(|e| io_err(&path, format!("loading the --init weights: {e}")));
+    }
+    let bad = |e: candle_core::Error| io_err(&path, format!("loading the --init weights: {e}"));
+    let mut weights =
+        candle_core::safetensors::load(&path, &candle_core::Device::Cpu).map_err(bad)?;
+    let w = weights
+        .remove(VIEW_WEIGHT)
+        .ok_or_else(|| io_err(&path, format!("no tensor {VIEW_WEIGHT} to widen")))?;
+    let (h, _) = w.dims2().map_err(bad)?;
+    let zeros = candle_core::Tensor::zeros((h, extra), w.dtype(), w.device()).map_err(bad)?;
+    weights.insert(
+        VIEW_WEIGHT.to_string(),
+        candle_core::Tensor::cat(&[&w, &zeros], 1).map_err(bad)?,
+    );
     trainer
-        .load_weights(&path)
-        .map_err(|e| io_err(&path, format!("loading the --init weights: {e}")))
+        .set_weights(&weights)
+        .map_err(|e| io_err(&path, format!("loading the widened --init weights: {e}")))
 }
 
 /// The package a run writes for model `model`: its observation setting and navigation limits,
@@ -340,6 +383,7 @@ fn trained_package(opts: &TrainOptions, model: GridMMConfig) -> ModelPackage {
         features: Some(opts.features.name().into()),
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: opts.features.text_match_ranges(opts.view_text_match),
+        view_room_match: opts.features.room_match_ranges(opts.view_room_match),
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,
@@ -511,5 +555,89 @@ mod tests {
                 .to_string();
             assert!(err.contains("--extra-train reverie"), "{err}");
         }
+    }
+
+    #[test]
+    fn room_match_init_widens_the_view_weight_with_zero_columns() {
+        let root = std::env::temp_dir().join(format!("vln-train-widen-{}", std::process::id()));
+        let (narrow_dir, out) = (root.join("narrow"), root.join("out"));
+        std::fs::create_dir_all(&narrow_dir).unwrap();
+        let narrow = GridMMConfig::tiny();
+        let t0 = Trainer::new(&narrow, 5, 1e-3, 0.0).unwrap();
+        let pkg: ModelPackage =
+            serde_json::from_value(serde_json::json!({"model": narrow, "features": "captions"}))
+                .unwrap();
+        pkg.write_config(&narrow_dir).unwrap();
+        t0.varmap
+            .save(ModelPackage::weights_path(&narrow_dir))
+            .unwrap();
+
+        // The caches are not read by the init.
+        let features = crate::Features::Captions {
+            semantic: "unused".into(),
+            captions: "unused".into(),
+            parts: vln_semantic::CaptionParts::ALL,
+        };
+        let mut opts = TrainOptions::new(Task::R2r, out, features.clone());
+        opts.view_room_match = true;
+        let mut wide = narrow.clone();
+        features.add_room_match(&mut wide).unwrap();
+        let extra = wide.image_feat_size - narrow.image_feat_size;
+        assert_eq!(extra, 2 * vln_nav::room_match::ROOM_MATCH_COLS);
+        let mut t1 = Trainer::new(&wide, 9, 1e-3, 0.0).unwrap();
+        init_from(&mut t1, &narrow_dir, &wide, &opts).unwrap();
+        let before: std::collections::HashMap<&str, candle_core::Tensor> = t0
+            .opt
+            .vars()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        let mut widened = 0;
+        for (name, v) in t1.opt.vars() {
+            let (old, new) = (&before[name], v.as_tensor());
+            let new = match name == VIEW_WEIGHT {
+                true => {
+                    widened += 1;
+                    let d = old.dim(1).unwrap();
+                    let tail = new.narrow(1, d, extra).unwrap();
+                    assert_eq!(
+                        tail.abs()
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .to_scalar::<f32>()
+                            .unwrap(),
+                        0.0
+                    );
+                    new.narrow(1, 0, d).unwrap()
+                }
+                false => new.clone(),
+            };
+            let diff = (old - &new).unwrap().abs().unwrap().sum_all().unwrap();
+            assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+        }
+        assert_eq!(widened, 1);
+
+        // A setting without room labels has nothing to match.
+        let no_rooms = crate::Features::Captions {
+            semantic: "unused".into(),
+            captions: "unused".into(),
+            parts: vln_semantic::CaptionParts {
+                rooms: false,
+                ..vln_semantic::CaptionParts::ALL
+            },
+        };
+        let err = no_rooms
+            .add_room_match(&mut wide.clone())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--view-room-match needs"), "{err}");
+
+        // Without the flag the narrower package describes another model.
+        opts.view_room_match = false;
+        let err = init_from(&mut t1, &narrow_dir, &wide, &opts)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("image_feat_size"), "{err}");
+        std::fs::remove_dir_all(&root).ok();
     }
 }

@@ -61,6 +61,14 @@ pub struct TrainArgs {
     /// `view_text_match`; `eval` and `compare` apply it from the model's config).
     #[arg(long)]
     pub view_text_match: bool,
+    /// Caption settings with room labels: append to every view, for the viewpoint's room and
+    /// the room its nearest candidate leads into, whether the instruction names that room
+    /// anywhere, in its first step, in its last (a fixed word list per region class; package
+    /// field `view_room_match`; `eval` and `compare` apply it from the model's config). With
+    /// `--init` from a model without them, the new input columns start at zero weight, so the
+    /// fine-tune starts from exactly that model.
+    #[arg(long)]
+    pub view_room_match: bool,
     /// Disk cache of the frozen instruction features (default: `text-<task>.safetensors` in the
     /// cache folder); made on the first run, reused after.
     #[arg(long, value_name = "FILE")]
@@ -182,7 +190,11 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     if a.view_text_match {
         features.add_text_match(&mut cfg)?;
     }
+    if a.view_room_match {
+        features.add_room_match(&mut cfg)?;
+    }
     o.view_text_match = a.view_text_match;
+    o.view_room_match = a.view_room_match;
     o.model = Some(cfg);
     o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
         vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))

@@ -224,6 +224,7 @@ pub fn check(
                 dart: dart_cfg,
                 stop_pos: vln_nav::env::StopPosFeature::Upstream,
                 view_text_match: Vec::new(),
+                view_room_match: Vec::new(),
                 stop_threshold: None,
                 stop_patience: None,
                 distance_penalty: None,
