@@ -119,17 +119,12 @@ impl RoomMentions {
 /// view width grows by `ranges.len() · ROOM_MATCH_COLS`). Ranges lie inside the view feature
 /// (checked by the caller).
 pub fn append_room_columns(obs: &mut Observation, ranges: &[[usize; 2]], m: &RoomMentions) {
-    let dv = obs.view_dim;
-    let extra = ranges.len() * ROOM_MATCH_COLS;
-    let mut views = Vec::with_capacity(obs.views.len() / dv.max(1) * (dv + extra));
-    for row in obs.views.chunks(dv.max(1)) {
-        views.extend_from_slice(row);
-        for &[a, b] in ranges {
-            views.extend(m.columns(&row[a..b]));
-        }
-    }
-    obs.views = views;
-    obs.view_dim = dv + extra;
+    obs.append_view_columns(ranges.len() * ROOM_MATCH_COLS, |row| {
+        ranges
+            .iter()
+            .flat_map(|&[a, b]| m.columns(&row[a..b]))
+            .collect::<Vec<f32>>()
+    });
 }
 
 #[cfg(test)]

@@ -65,17 +65,12 @@ pub fn append_match_columns(
     ranges: &[[usize; 2]],
     sub: &SubInstructionEmbeddings,
 ) {
-    let dv = obs.view_dim;
-    let extra = ranges.len() * MATCH_COLS;
-    let mut views = Vec::with_capacity(obs.views.len() / dv.max(1) * (dv + extra));
-    for row in obs.views.chunks(dv.max(1)) {
-        views.extend_from_slice(row);
-        for &[a, b] in ranges {
-            views.extend(match_columns(&row[a..b], sub));
-        }
-    }
-    obs.views = views;
-    obs.view_dim = dv + extra;
+    obs.append_view_columns(ranges.len() * MATCH_COLS, |row| {
+        ranges
+            .iter()
+            .flat_map(|&[a, b]| match_columns(&row[a..b], sub))
+            .collect::<Vec<f32>>()
+    });
 }
 
 #[cfg(test)]

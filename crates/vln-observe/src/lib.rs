@@ -100,6 +100,28 @@ pub struct Observation {
     pub origin: Option<[f64; 3]>,
 }
 
+impl Observation {
+    /// Widens every view row by `extra` columns, those `columns(row)` computes from the row as
+    /// it was (the derived inputs a model appends: instruction or room matches). `columns` must
+    /// give exactly `extra` values.
+    pub fn append_view_columns<I: IntoIterator<Item = f32>>(
+        &mut self,
+        extra: usize,
+        mut columns: impl FnMut(&[f32]) -> I,
+    ) {
+        let dv = self.view_dim;
+        let mut views = Vec::with_capacity(self.views.len() / dv.max(1) * (dv + extra));
+        for row in self.views.chunks(dv.max(1)) {
+            views.extend_from_slice(row);
+            let before = views.len();
+            views.extend(columns(row));
+            debug_assert_eq!(views.len() - before, extra, "appended columns");
+        }
+        self.views = views;
+        self.view_dim = dv + extra;
+    }
+}
+
 /// A source of observations (feature files, caches, synthetic generators).
 pub trait ObservationSource: Send + Sync {
     /// Human-readable name of the observation setting, printed in every output.

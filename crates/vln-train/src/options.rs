@@ -50,17 +50,11 @@ impl Features {
     /// of a view to match, so it refuses.
     pub fn add_text_match(&self, cfg: &mut GridMMConfig) -> crate::Result<()> {
         let extra = self.text_match_ranges(true).len() * vln_nav::text_match::MATCH_COLS;
-        if extra == 0 {
-            return Err(crate::TrainError::Other(format!(
-                "--view-text-match needs a caption setting (views with captions); {} has none",
-                self.name()
-            )));
-        }
-        cfg.image_feat_size += extra;
-        if !cfg.image_feat_groups.is_empty() {
-            cfg.image_feat_groups.push(extra);
-        }
-        Ok(())
+        self.widen(
+            cfg,
+            extra,
+            "--view-text-match needs a caption setting (views with captions)",
+        )
     }
 
     /// The view columns (room one-hots) matched against the rooms the instruction names with
@@ -79,9 +73,19 @@ impl Features {
     /// without room labels refuse.
     pub fn add_room_match(&self, cfg: &mut GridMMConfig) -> crate::Result<()> {
         let extra = self.room_match_ranges(true).len() * vln_nav::room_match::ROOM_MATCH_COLS;
+        self.widen(
+            cfg,
+            extra,
+            "--view-room-match needs a caption setting with room labels",
+        )
+    }
+
+    /// `extra` appended view columns in `cfg` (one more group when it embeds groups apart);
+    /// none means this setting has nothing to match (`needs` says what it lacks).
+    fn widen(&self, cfg: &mut GridMMConfig, extra: usize, needs: &str) -> crate::Result<()> {
         if extra == 0 {
             return Err(crate::TrainError::Other(format!(
-                "--view-room-match needs a caption setting with room labels; {} has none",
+                "{needs}; {} has none",
                 self.name()
             )));
         }
