@@ -322,12 +322,10 @@ fn init_from(
     opts: &TrainOptions,
 ) -> Result<()> {
     let pkg = ModelPackage::open(dir)?;
-    let mut theirs = pkg.model.clone();
+    // With --view-room-match from a package without the columns: its model as this run widens
+    // it (the one widening path), and how many columns that adds.
     let widen = opts.view_room_match && pkg.view_room_match.is_empty();
-    let extra = match widen {
-        true => opts.features.room_match_ranges(true).len() * vln_nav::room_match::ROOM_MATCH_COLS,
-        false => 0,
-    };
+    let mut theirs = pkg.model.clone();
     if widen {
         if !theirs.image_feat_groups.is_empty() {
             return Err(crate::TrainError::Other(format!(
@@ -336,8 +334,9 @@ fn init_from(
                 dir.display()
             )));
         }
-        theirs.image_feat_size += extra;
+        opts.features.add_room_match(&mut theirs)?;
     }
+    let extra = theirs.image_feat_size - pkg.model.image_feat_size;
     let (want, got) = (
         serde_json::to_value(cfg).expect("json"),
         serde_json::to_value(&theirs).expect("json"),
