@@ -14,15 +14,30 @@ use vln_data::io::write_atomic_with;
 use vln_nav::ModelPackage;
 
 /// Writes into `out` the package whose weights are the mean of the weights of the packages
-/// `dirs` (summed in the order given, then divided by their count) and whose `config.json` is
-/// theirs. Every package must have the same `config.json` (model, observation setting, loop
-/// and decoding settings; a difference is refused naming its fields) and the same tensors with
-/// the same shapes. Returns the written package.
+/// `dirs` (summed in the order given, then divided by their count). Every package must be of
+/// one model (model config, observation setting and instruction length; a difference is
+/// refused naming its fields) with the same tensors and shapes. The loop and decoding settings
+/// are the first package's, as for an ensemble: a soup of a fine-tune with the package it
+/// started from is the common case where they differ, and the differences are logged. Returns
+/// the written package.
 pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     let (first, rest) = at_least_two(dirs, "averaging")?;
     let package = ModelPackage::open(first)?;
     for dir in rest {
-        refuse_other_models(first, &package, dir, &ModelPackage::open(dir)?, true)?;
+        let other = ModelPackage::open(dir)?;
+        refuse_other_models(first, &package, dir, &other, false)?;
+        // The critic and the ensemble members are dropped below whatever they were.
+        let differ: Vec<String> = setting_differences(first, &package, dir, &other, true)
+            .into_iter()
+            .filter(|d| !d.starts_with("stop_head ") && !d.starts_with("ensemble "))
+            .collect();
+        if !differ.is_empty() {
+            tracing::info!(
+                "loop and decoding settings of {} kept (the average's are the first package's): {}",
+                first.display(),
+                differ.join(", ")
+            );
+        }
     }
     let mut sum = load_weights(first)?;
     for dir in rest {
@@ -114,6 +129,28 @@ fn refuse_other_models(
     got: &ModelPackage,
     all: bool,
 ) -> Result<()> {
+    let differ = setting_differences(first, want, dir, got, all);
+    if differ.is_empty() {
+        return Ok(());
+    }
+    Err(TrainError::Other(format!(
+        "{} and {} are packages of different models or settings: {}",
+        first.display(),
+        dir.display(),
+        differ.join(", ")
+    )))
+}
+
+/// The config.json fields in which `got` (in `dir`) differs from `want` (in `first`), each
+/// with both values: the model's own fields, then the package's others (with `all`, the loop
+/// and decoding settings too; without it, only those that make the model).
+fn setting_differences(
+    first: &Path,
+    want: &ModelPackage,
+    dir: &Path,
+    got: &ModelPackage,
+    all: bool,
+) -> Vec<String> {
     let json = |p: &ModelPackage| {
         let mut v = serde_json::to_value(p).expect("json");
         let o = v.as_object_mut().expect("an object");
@@ -148,15 +185,7 @@ fn refuse_other_models(
         &a,
         &b,
     ));
-    if differ.is_empty() {
-        return Ok(());
-    }
-    Err(TrainError::Other(format!(
-        "{} and {} are packages of different models or settings: {}",
-        first.display(),
-        dir.display(),
-        differ.join(", ")
-    )))
+    differ
 }
 
 /// Writes into `out` an ensemble package of the packages `dirs`: the first one's config.json
@@ -313,6 +342,28 @@ mod tests {
         let cfg = ModelPackage::open(&d.join("avg")).unwrap();
         assert_eq!((cfg.stop_threshold, cfg.stop_head), (Some(0.35), None));
         assert_eq!(avg.stop_head, None);
+    }
+
+    /// A soup of a fine-tune with its starting package: their decoding settings differ, and
+    /// the average takes the first package's instead of refusing.
+    #[test]
+    fn the_average_takes_the_first_packages_decoding_settings() {
+        let d = tmp("decoding");
+        for (name, w, tau, limit) in [("a", 1.0, Some(0.35), 13), ("b", 3.0, None, 15)] {
+            package(&d.join(name), "semantic", &[("w", vec![w])]);
+            let mut p = ModelPackage::open(&d.join(name)).unwrap();
+            p.stop_threshold = tau;
+            p.max_action_len = limit;
+            p.write_config(&d.join(name)).unwrap();
+        }
+        average_packages(&[d.join("a"), d.join("b")], &d.join("ab")).unwrap();
+        let cfg = ModelPackage::open(&d.join("ab")).unwrap();
+        assert_eq!((cfg.stop_threshold, cfg.max_action_len), (Some(0.35), 13));
+        average_packages(&[d.join("b"), d.join("a")], &d.join("ba")).unwrap();
+        let cfg = ModelPackage::open(&d.join("ba")).unwrap();
+        assert_eq!((cfg.stop_threshold, cfg.max_action_len), (None, 15));
+        let w = load_weights(&d.join("ba")).unwrap();
+        assert_eq!(w["w"].to_vec1::<f32>().unwrap(), vec![2.0]);
     }
 
     #[test]

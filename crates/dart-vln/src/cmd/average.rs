@@ -9,7 +9,8 @@ pub struct AverageArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Packages to average (e.g. the kept `epoch-NN` folders of one `train --keep-checkpoints`
-    /// run): the same config.json, the same tensors.
+    /// run): one model (model config, observation setting), the same tensors; the loop and
+    /// decoding settings are the first package's.
     #[arg(required = true, num_args = 2.., value_name = "PACKAGE")]
     pub packages: Vec<PathBuf>,
 }
