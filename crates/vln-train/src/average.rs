@@ -155,7 +155,7 @@ fn setting_differences(
         let mut v = serde_json::to_value(p).expect("json");
         let o = v.as_object_mut().expect("an object");
         if !all {
-            // Loop and decoding settings: the ensemble's are the first package's.
+            // Loop and decoding settings: an ensemble's and an average's are the first package's.
             o.retain(|k, _| {
                 [
                     "model",
