@@ -27,10 +27,9 @@ pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
         let other = ModelPackage::open(dir)?;
         refuse_other_models(first, &package, dir, &other, false)?;
         // The critic and the ensemble members are dropped below whatever they were.
-        let differ: Vec<String> = setting_differences(first, &package, dir, &other, true)
-            .into_iter()
-            .filter(|d| !d.starts_with("stop_head ") && !d.starts_with("ensemble "))
-            .collect();
+        let differ = setting_differences(first, &package, dir, &other, &|k| {
+            !["stop_head", "ensemble"].contains(&k)
+        });
         if !differ.is_empty() {
             tracing::info!(
                 "loop and decoding settings of {} kept (the average's are the first package's): {}",
@@ -129,7 +128,13 @@ fn refuse_other_models(
     got: &ModelPackage,
     all: bool,
 ) -> Result<()> {
-    let differ = setting_differences(first, want, dir, got, all);
+    // Without `all`, loop and decoding settings: an ensemble's and an average's are the first
+    // package's.
+    let model_only = |k: &str| MODEL_FIELDS.contains(&k);
+    let differ = match all {
+        true => setting_differences(first, want, dir, got, &|_| true),
+        false => setting_differences(first, want, dir, got, &model_only),
+    };
     if differ.is_empty() {
         return Ok(());
     }
@@ -141,33 +146,28 @@ fn refuse_other_models(
     )))
 }
 
-/// The config.json fields in which `got` (in `dir`) differs from `want` (in `first`), each
-/// with both values: the model's own fields, then the package's others (with `all`, the loop
-/// and decoding settings too; without it, only those that make the model).
+/// The config.json fields that make the model (the rest are loop and decoding settings).
+const MODEL_FIELDS: [&str; 6] = [
+    "model",
+    "features",
+    "stop_pos",
+    "view_text_match",
+    "view_room_match",
+    "max_instr_len",
+];
+
+/// The config.json fields among those `keep` accepts in which `got` (in `dir`) differs from
+/// `want` (in `first`), each with both values: the model's own fields, then the package's others.
 fn setting_differences(
     first: &Path,
     want: &ModelPackage,
     dir: &Path,
     got: &ModelPackage,
-    all: bool,
+    keep: &dyn Fn(&str) -> bool,
 ) -> Vec<String> {
     let json = |p: &ModelPackage| {
         let mut v = serde_json::to_value(p).expect("json");
-        let o = v.as_object_mut().expect("an object");
-        if !all {
-            // Loop and decoding settings: an ensemble's and an average's are the first package's.
-            o.retain(|k, _| {
-                [
-                    "model",
-                    "features",
-                    "stop_pos",
-                    "view_text_match",
-                    "view_room_match",
-                    "max_instr_len",
-                ]
-                .contains(&k.as_str())
-            });
-        }
+        v.as_object_mut().expect("an object").retain(|k, _| keep(k));
         v
     };
     let (want, got) = (json(want), json(got));
