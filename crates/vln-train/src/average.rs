@@ -25,7 +25,7 @@ pub fn average_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     let package = ModelPackage::open(first)?;
     for dir in rest {
         let other = ModelPackage::open(dir)?;
-        refuse_other_models(first, &package, dir, &other, false)?;
+        refuse_other_models(first, &package, dir, &other)?;
         // The critic and the ensemble members are dropped below whatever they were.
         let differ = setting_differences(first, &package, dir, &other, &|k| {
             !["stop_head", "ensemble"].contains(&k)
@@ -119,22 +119,16 @@ fn refuse_other_tensors(
 }
 
 /// Refuses `got` (the package in `dir`) unless it is a package of the model of `want` (in
-/// `first`): the same model config, observation setting and instruction length, and with
-/// `all`, the same loop and decoding settings too. The error names every field that differs.
+/// `first`): the same model config, observation setting and instruction length. Loop and
+/// decoding settings may differ: an ensemble's and an average's are the first package's. The
+/// error names every field that differs.
 fn refuse_other_models(
     first: &Path,
     want: &ModelPackage,
     dir: &Path,
     got: &ModelPackage,
-    all: bool,
 ) -> Result<()> {
-    // Without `all`, loop and decoding settings: an ensemble's and an average's are the first
-    // package's.
-    let model_only = |k: &str| MODEL_FIELDS.contains(&k);
-    let differ = match all {
-        true => setting_differences(first, want, dir, got, &|_| true),
-        false => setting_differences(first, want, dir, got, &model_only),
-    };
+    let differ = setting_differences(first, want, dir, got, &|k| MODEL_FIELDS.contains(&k));
     if differ.is_empty() {
         return Ok(());
     }
@@ -221,7 +215,7 @@ pub fn ensemble_packages(dirs: &[PathBuf], out: &Path) -> Result<ModelPackage> {
     for dir in rest {
         let p = ModelPackage::open(dir)?;
         check(dir, &p)?;
-        refuse_other_models(first, &package, dir, &p, false)?;
+        refuse_other_models(first, &package, dir, &p)?;
         refuse_other_tensors(first, &base, dir, &load_weights(dir)?)?;
     }
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
