@@ -4,14 +4,27 @@
 use crate::error::io_err;
 use crate::{Result, TrainError, Trainer};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
-use vln_data::io::{read_json, write_atomic, write_atomic_with};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use vln_data::io::{read_json, sha256_file, write_atomic, write_atomic_with};
 use vln_nav::ModelPackage;
+
+/// The resume files beside the package.
+const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+const STATE_FILE: &str = "train_state.json";
 
 impl Trainer {
     /// Writes the model package (`config.json` with this trainer's model config and the loop
-    /// settings of `package`, `model.safetensors`), `optimizer.safetensors` and
-    /// `train_state.json` into `dir`, each through a temporary file; the state file is last.
+    /// settings of `package`, `model.safetensors`), `optimizer.safetensors` (and the goal head)
+    /// and `train_state.json` into `dir` as one unit.
+    ///
+    /// Why two phases: each file is written through a temporary file, but a run killed between
+    /// two of them would leave (say) epoch-19 weights beside epoch-18 moments and state, which a
+    /// resume would load without a word and train on to another result. So the weight files are
+    /// first staged as `<file>.next`, then `train_state.json` (with each staged file's SHA-256)
+    /// is renamed into place — the commit point — and only then are the staged files renamed
+    /// over the old ones. [`Self::load`] completes a save killed after its commit point and
+    /// refuses files that match no committed state.
     pub fn save(&self, dir: &Path, package: &ModelPackage, state: &TrainState) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
         ModelPackage {
@@ -19,24 +32,35 @@ impl Trainer {
             ..package.clone()
         }
         .write_config(dir)?;
-        write_atomic_with(&ModelPackage::weights_path(dir), |tmp| {
+        let mut files = BTreeMap::new();
+        let mut stage = |name: &str, write: &dyn Fn(&Path) -> Result<()>| -> Result<()> {
+            let next = staged(dir, name);
+            write_atomic_with(&next, write)?;
+            files.insert(name.to_string(), sha256_file(&next)?);
+            Ok(())
+        };
+        stage(vln_nav::package::WEIGHTS_FILE, &|tmp| {
             self.varmap.save(tmp).map_err(TrainError::from)
         })?;
         if let Some(head) = &self.goal {
-            write_atomic_with(&dir.join(crate::goal_head::FILE), |tmp| {
+            stage(crate::goal_head::FILE, &|tmp| {
                 head.varmap.save(tmp).map_err(TrainError::from)
             })?;
         }
-        write_atomic_with(&dir.join("optimizer.safetensors"), |tmp| {
+        stage(OPTIMIZER_FILE, &|tmp| {
             self.opt.save(tmp).map_err(TrainError::from)
         })?;
+        let on_disk = StateOnDisk {
+            state: state.clone(),
+            files,
+        };
         write_atomic(
-            &dir.join("train_state.json"),
-            serde_json::to_string_pretty(state)
+            &dir.join(STATE_FILE),
+            serde_json::to_string_pretty(&on_disk)
                 .expect("json")
                 .as_bytes(),
         )?;
-        Ok(())
+        settle(dir, &on_disk)
     }
 
     /// Replaces the weights (in place, so the optimizer keeps its variables) with `path`'s.
@@ -59,9 +83,12 @@ impl Trainer {
     }
 
     /// Restores weights, optimizer moments and returns the state saved by [`Self::save`].
+    /// A checkpoint whose files are not the ones its state committed is an error naming the
+    /// file; one from before the state recorded digests loads unchecked.
     pub fn load(&mut self, dir: &Path) -> Result<TrainState> {
-        let sp = dir.join("train_state.json");
-        let state: TrainState = read_json(&sp)?;
+        let on_disk: StateOnDisk = read_json(&dir.join(STATE_FILE))?;
+        settle(dir, &on_disk)?;
+        let state = on_disk.state;
         self.load_weights(&ModelPackage::weights_path(dir))?;
         if let Some(head) = &mut self.goal {
             let p = dir.join(crate::goal_head::FILE);
@@ -69,7 +96,7 @@ impl Trainer {
                 .load(&p)
                 .map_err(|e| io_err(&p, format!("loading the goal head: {e}")))?;
         }
-        self.opt.load(&dir.join("optimizer.safetensors"))?;
+        self.opt.load(&dir.join(OPTIMIZER_FILE))?;
         self.opt.step_t = state.optimizer_steps;
         Ok(state)
     }
@@ -131,6 +158,50 @@ pub struct TrainState {
     pub stream_pos: u64,
     pub train_secs: f64,
     pub options: serde_json::Value,
+}
+
+/// `train_state.json` as written: the state and the SHA-256 of each file it commits.
+#[derive(Serialize, Deserialize)]
+struct StateOnDisk {
+    #[serde(flatten)]
+    state: TrainState,
+    /// Empty in checkpoints written before the two-phase save.
+    #[serde(default)]
+    files: BTreeMap<String, String>,
+}
+
+/// Where [`Trainer::save`] stages `name` before its commit point.
+fn staged(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.next"))
+}
+
+/// Brings `dir` to the state `on_disk` committed: a staged file with the committed digest is
+/// renamed into place (a save killed after its commit point), one with another digest is
+/// removed (a save killed before it); then every committed file must have its digest.
+fn settle(dir: &Path, on_disk: &StateOnDisk) -> Result<()> {
+    for (name, digest) in &on_disk.files {
+        let (path, next) = (dir.join(name), staged(dir, name));
+        if next.is_file() {
+            match sha256_file(&next)? == *digest {
+                true => std::fs::rename(&next, &path).map_err(|e| io_err(&path, e))?,
+                false => std::fs::remove_file(&next).map_err(|e| io_err(&next, e))?,
+            }
+        }
+        if sha256_file(&path)? != *digest {
+            return Err(io_err(
+                &path,
+                format!(
+                    "not the file {STATE_FILE} (epoch {}) was saved with: the checkpoint \
+                     holds files of different saves, so resuming it would not continue the \
+                     run; the weights of each kept epoch (`--keep-checkpoints`) are in {}/epoch-NN \
+                     (`train --init` starts from one with a fresh optimizer)",
+                    on_disk.state.epoch,
+                    dir.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

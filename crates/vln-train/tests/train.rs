@@ -254,6 +254,76 @@ fn checkpoint_resume_round_trip() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn a_checkpoint_is_one_unit_even_when_a_save_is_cut_off() {
+    let e = env();
+    let text = FakeText;
+    let c = ctx(&e, &text, 0.5);
+    let batch = batch(&e);
+    let base = std::env::temp_dir().join(format!("vln-train-unit-{}", std::process::id()));
+    let (a, b) = (base.join("a"), base.join("b"));
+    // `a`: the checkpoint after 2 steps; `b`: the same run saved after a third step.
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    for _ in 0..2 {
+        t.batch_step(&c, &batch).unwrap();
+    }
+    save_after_two_steps(&t, &a);
+    t.batch_step(&c, &batch).unwrap();
+    save_after_two_steps(&t, &b);
+    let read = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    let steps = |d: &std::path::Path| {
+        let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
+        r.load(d).map(|s| s.optimizer_steps)
+    };
+
+    // Cut off before its commit point: the staged weights are dropped, `a` resumes as saved.
+    std::fs::write(
+        a.join("model.safetensors.next"),
+        read(&b, "model.safetensors"),
+    )
+    .unwrap();
+    assert_eq!(steps(&a).unwrap(), 2);
+    assert!(!a.join("model.safetensors.next").exists());
+
+    // Cut off after it (state and optimizer of `b` in place, its weights still staged): the
+    // load completes the save and resumes `b`.
+    let c_dir = base.join("c");
+    std::fs::create_dir_all(&c_dir).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(a.join(f), c_dir.join(f)).unwrap();
+    }
+    std::fs::copy(
+        b.join("model.safetensors"),
+        c_dir.join("model.safetensors.next"),
+    )
+    .unwrap();
+    for f in ["optimizer.safetensors", "train_state.json"] {
+        std::fs::copy(b.join(f), c_dir.join(f)).unwrap();
+    }
+    assert_eq!(steps(&c_dir).unwrap(), 3);
+    assert_eq!(
+        read(&c_dir, "model.safetensors"),
+        read(&b, "model.safetensors")
+    );
+
+    // Later weights beside an earlier state and moments (no staged file): refused, naming the
+    // file and the epoch of the state.
+    std::fs::copy(b.join("model.safetensors"), a.join("model.safetensors")).unwrap();
+    let err = steps(&a).unwrap_err().to_string();
+    assert!(
+        err.contains("model.safetensors") && err.contains("epoch 2"),
+        "{err}"
+    );
+    // A state from before the digests were recorded loads as it did (unchecked: the state's
+    // own step count, the later weights).
+    let mut legacy: serde_json::Value =
+        serde_json::from_slice(&read(&a, "train_state.json")).unwrap();
+    legacy.as_object_mut().unwrap().remove("files").unwrap();
+    std::fs::write(a.join("train_state.json"), legacy.to_string()).unwrap();
+    assert_eq!(steps(&a).unwrap(), 2);
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 /// (Summed navigation CE, supervised steps) of one teacher-forced batch step of a fresh model,
 /// with `set` applied to the hyper-parameters. Teacher forcing keeps the decisions (and the one
 /// STOP step per episode) independent of the hyper-parameters.

@@ -94,7 +94,8 @@ pub struct TrainArgs {
     /// columns is zeroed, the same columns at every view and step (0 = off).
     #[arg(long, default_value_t = 0.0, value_name = "P")]
     pub feature_dropout: f64,
-    /// Continue from the last checkpoint in --out.
+    /// Continue from the last checkpoint in --out. A checkpoint is saved as one unit (a save cut
+    /// off part-way is completed or dropped); files from different saves are refused.
     #[arg(long)]
     pub resume: bool,
     /// Fine-tune: start from the weights of this model folder (its config.json must describe
