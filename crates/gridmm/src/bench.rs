@@ -219,10 +219,7 @@ pub fn seeded_model(cfg: &GridMMConfig, dev: &Device, seed: u64) -> Result<GridM
         tensors.insert(name.clone(), v);
     }
     drop(data);
-    Ok(GridMM::new(
-        cfg,
-        VarBuilder::from_tensors(tensors, DType::F32, dev),
-    )?)
+    GridMM::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, dev))
 }
 
 pub fn run_bench(opts: &BenchOptions) -> Result<BenchReport> {

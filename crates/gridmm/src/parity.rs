@@ -86,8 +86,8 @@ impl ParityReport {
         let _ = writeln!(s, "weights {}", self.weights.display());
         let _ = writeln!(
             s,
-            "{:<w$}  {:<14}  {:>11}  {}",
-            "tensor", "shape", "max|Δ|", "result"
+            "{:<w$}  {:<14}  {:>11}  result",
+            "tensor", "shape", "max|Δ|"
         );
         for d in &self.diffs {
             let _ = writeln!(

@@ -86,7 +86,12 @@ impl ObservationSource for SyntheticObservations {
                     .collect(),
                 dim,
                 directions: (0..k)
-                    .map(|_| [rng.uniform_f32() * 6.28, rng.uniform_f32() - 0.5])
+                    .map(|_| {
+                        [
+                            rng.uniform_f32() * std::f32::consts::TAU,
+                            rng.uniform_f32() - 0.5,
+                        ]
+                    })
                     .collect(),
                 sizes: (0..k)
                     .map(|_| {
