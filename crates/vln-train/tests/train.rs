@@ -231,10 +231,7 @@ fn checkpoint_resume_round_trip() {
     // Reference: 3 uninterrupted steps.
     let (_, reference) = losses(&e, 3, 0.5);
     // 2 steps, checkpoint, fresh trainer with another seed, load, 1 more step.
-    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    for _ in 0..2 {
-        t.batch_step(&c, &batch).unwrap();
-    }
+    let (t, _) = losses(&e, 2, 0.5);
     let dir = std::env::temp_dir().join(format!("vln-train-ckpt-{}", std::process::id()));
     save_after_two_steps(&t, &dir);
     let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
@@ -257,19 +254,11 @@ fn checkpoint_resume_round_trip() {
 #[test]
 fn a_checkpoint_is_one_unit_even_when_a_save_is_cut_off() {
     let e = env();
-    let text = FakeText;
-    let c = ctx(&e, &text, 0.5);
-    let batch = batch(&e);
     let base = std::env::temp_dir().join(format!("vln-train-unit-{}", std::process::id()));
     let (a, b) = (base.join("a"), base.join("b"));
     // `a`: the checkpoint after 2 steps; `b`: the same run saved after a third step.
-    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    for _ in 0..2 {
-        t.batch_step(&c, &batch).unwrap();
-    }
-    save_after_two_steps(&t, &a);
-    t.batch_step(&c, &batch).unwrap();
-    save_after_two_steps(&t, &b);
+    save_after_two_steps(&losses(&e, 2, 0.5).0, &a);
+    save_after_two_steps(&losses(&e, 3, 0.5).0, &b);
     let read = |d: &std::path::Path, f: &str| std::fs::read(d.join(f)).unwrap();
     let steps = |d: &std::path::Path| {
         let mut r = Trainer::new(&tiny(), 99, 3e-3, 0.0).unwrap();
