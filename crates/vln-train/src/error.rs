@@ -9,8 +9,10 @@ pub enum TrainError {
     Tensor(#[from] candle_core::Error),
     #[error("{0}")]
     Model(#[from] gridmm::GridMMError),
+    /// Boxed (with `Package`): the two are 128 bytes each, and every `Result` of the crate
+    /// would carry that size on its happy path too.
     #[error("{0}")]
-    Nav(#[from] NavError),
+    Nav(Box<NavError>),
     #[error("{0}")]
     Data(#[from] vln_data::DataError),
     #[error("{0}")]
@@ -28,12 +30,24 @@ pub enum TrainError {
     #[error(transparent)]
     File(#[from] vln_data::io::FileError),
     #[error(transparent)]
-    Package(#[from] vln_nav::PackageError),
+    Package(Box<vln_nav::PackageError>),
     #[error("{0}")]
     Other(String),
 }
 
 pub type Result<T> = std::result::Result<T, TrainError>;
+
+impl From<NavError> for TrainError {
+    fn from(e: NavError) -> Self {
+        TrainError::Nav(Box::new(e))
+    }
+}
+
+impl From<vln_nav::PackageError> for TrainError {
+    fn from(e: vln_nav::PackageError) -> Self {
+        TrainError::Package(Box::new(e))
+    }
+}
 
 /// A filesystem error at `path`.
 pub(crate) fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {

@@ -455,7 +455,7 @@ impl Run<'_> {
             batches += 1;
             agg.add(&st);
             bar.inc(b as u64);
-            if opts.log_every > 0 && batches % opts.log_every == 0 {
+            if opts.log_every > 0 && batches.is_multiple_of(opts.log_every) {
                 let el = t0.elapsed().as_secs_f64();
                 log(&batch_line(epoch, done, epoch_size, &agg, &st, el));
             }
