@@ -207,7 +207,7 @@ impl PySlotMemory {
         positions: Vec<[f32; 2]>,
         valid: Vec<bool>,
     ) -> PyResult<String> {
-        if features.len() % 4 != 0 {
+        if !features.len().is_multiple_of(4) {
             return Err(err(anyhow::anyhow!(
                 "features: {} bytes is not a whole number of float32 values",
                 features.len()

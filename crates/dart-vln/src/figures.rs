@@ -320,75 +320,6 @@ pub fn ms_per_step_svg(s: &CompareSummary) -> String {
     o
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn ticks_are_round_and_include_zero() {
-        assert_eq!(ticks(-1.15, 1.15), vec![-1.0, 0.0, 1.0]);
-        assert_eq!(ticks(-0.9, 0.9), vec![-0.5, 0.0, 0.5]);
-        assert_eq!(ticks(0.0, 9.0), vec![0.0, 2.5, 5.0, 7.5]);
-        assert_eq!(tick_label(0.5), "+0.5");
-        assert_eq!(tick_label(-2.0), "-2");
-        assert_eq!(tick_label(0.0), "0");
-    }
-
-    /// Variants that cost the same per step draw coinciding lines; each must still show.
-    #[test]
-    fn coinciding_lines_all_stay_visible() {
-        let variant = |name: &str| VariantReport {
-            variant: name.into(),
-            summary: serde_json::Value::Null,
-            runtime_s: 1.0,
-            episode_seconds_sum: 1.0,
-            resumed_episodes: 0,
-            anti_loop: Default::default(),
-            endings: Default::default(),
-            deltas: vec![],
-            ms_per_step: vec![30.0, 31.0, 29.5, 30.2, 30.0, 28.0, 27.5, 30.0],
-        };
-        let s = CompareSummary {
-            task: "r2r".into(),
-            split: "val_unseen".into(),
-            episodes: 8,
-            observations: String::new(),
-            model: String::new(),
-            text_encoding_s: 0.0,
-            reference: String::new(),
-            shard: None,
-            bootstrap: serde_json::Value::Null,
-            variants: ["baseline", "decay-only", "decay+anti-loop"]
-                .map(variant)
-                .into(),
-        };
-        let svg = ms_per_step_svg(&s);
-        // Hide the legend: its swatches would show every colour whatever the lines do.
-        let svg = svg.replace("<g id=\"legend\">", "<g id=\"legend\" display=\"none\">");
-        let tree = resvg::usvg::Tree::from_str(&svg, &Default::default()).unwrap();
-        let size = tree.size().to_int_size();
-        let mut px = resvg::tiny_skia::Pixmap::new(size.width(), size.height()).unwrap();
-        resvg::render(&tree, Default::default(), &mut px.as_mut());
-        for (i, c) in COLOURS[..3].iter().enumerate().rev() {
-            let rgb: Vec<u8> = (0..3)
-                .map(|k| u8::from_str_radix(&c[1 + 2 * k..3 + 2 * k], 16).unwrap())
-                .collect();
-            let n = px
-                .pixels()
-                .iter()
-                .filter(|p| {
-                    p.alpha() == 255
-                        && [p.red(), p.green(), p.blue()]
-                            .iter()
-                            .zip(&rgb)
-                            .all(|(a, b)| a.abs_diff(*b) < 12)
-                })
-                .count();
-            assert!(n > 150, "line {i} ({c}) shows {n} px");
-        }
-    }
-}
-
 /// `sweep.svg`: one horizontal bar per setting of a sweep (its `metric` on the tuning split),
 /// the chosen one filled, the paper's defaults as a dashed line, each bar labelled with its
 /// setting and value.
@@ -487,4 +418,73 @@ pub fn sweep_svg(
         esc(metric)
     );
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_are_round_and_include_zero() {
+        assert_eq!(ticks(-1.15, 1.15), vec![-1.0, 0.0, 1.0]);
+        assert_eq!(ticks(-0.9, 0.9), vec![-0.5, 0.0, 0.5]);
+        assert_eq!(ticks(0.0, 9.0), vec![0.0, 2.5, 5.0, 7.5]);
+        assert_eq!(tick_label(0.5), "+0.5");
+        assert_eq!(tick_label(-2.0), "-2");
+        assert_eq!(tick_label(0.0), "0");
+    }
+
+    /// Variants that cost the same per step draw coinciding lines; each must still show.
+    #[test]
+    fn coinciding_lines_all_stay_visible() {
+        let variant = |name: &str| VariantReport {
+            variant: name.into(),
+            summary: serde_json::Value::Null,
+            runtime_s: 1.0,
+            episode_seconds_sum: 1.0,
+            resumed_episodes: 0,
+            anti_loop: Default::default(),
+            endings: Default::default(),
+            deltas: vec![],
+            ms_per_step: vec![30.0, 31.0, 29.5, 30.2, 30.0, 28.0, 27.5, 30.0],
+        };
+        let s = CompareSummary {
+            task: "r2r".into(),
+            split: "val_unseen".into(),
+            episodes: 8,
+            observations: String::new(),
+            model: String::new(),
+            text_encoding_s: 0.0,
+            reference: String::new(),
+            shard: None,
+            bootstrap: serde_json::Value::Null,
+            variants: ["baseline", "decay-only", "decay+anti-loop"]
+                .map(variant)
+                .into(),
+        };
+        let svg = ms_per_step_svg(&s);
+        // Hide the legend: its swatches would show every colour whatever the lines do.
+        let svg = svg.replace("<g id=\"legend\">", "<g id=\"legend\" display=\"none\">");
+        let tree = resvg::usvg::Tree::from_str(&svg, &Default::default()).unwrap();
+        let size = tree.size().to_int_size();
+        let mut px = resvg::tiny_skia::Pixmap::new(size.width(), size.height()).unwrap();
+        resvg::render(&tree, Default::default(), &mut px.as_mut());
+        for (i, c) in COLOURS[..3].iter().enumerate().rev() {
+            let rgb: Vec<u8> = (0..3)
+                .map(|k| u8::from_str_radix(&c[1 + 2 * k..3 + 2 * k], 16).unwrap())
+                .collect();
+            let n = px
+                .pixels()
+                .iter()
+                .filter(|p| {
+                    p.alpha() == 255
+                        && [p.red(), p.green(), p.blue()]
+                            .iter()
+                            .zip(&rgb)
+                            .all(|(a, b)| a.abs_diff(*b) < 12)
+                })
+                .count();
+            assert!(n > 150, "line {i} ({c}) shows {n} px");
+        }
+    }
 }

@@ -23,7 +23,7 @@ pub fn default_model(task: Task) -> PathBuf {
         Task::R2r => "r2r-captions-small",
         Task::Reverie => "reverie-captions-small",
     };
-    let here = PathBuf::from("models").join(&name);
+    let here = PathBuf::from("models").join(name);
     if here.is_dir() {
         return here;
     }

@@ -403,11 +403,7 @@ fn sweep_csv(s: &SweepSummary, points: &[GridPoint]) -> String {
     for (i, p) in s.points.iter().enumerate() {
         let mut row = vec![(i + 1).to_string()];
         row.extend(p.varied.iter().map(|(_, v)| v.clone()));
-        for c in cols
-            .iter()
-            .copied()
-            .chain(["backtrack_rate", "steps"].into_iter())
-        {
+        for c in cols.iter().copied().chain(["backtrack_rate", "steps"]) {
             row.push(format!("{:.4}", p.summary[c].as_f64().unwrap_or(f64::NAN)));
         }
         row.push(format!("{:.2}", p.runtime_s));
