@@ -60,7 +60,13 @@ impl Trainer {
                 .expect("json")
                 .as_bytes(),
         )?;
-        settle(dir, &on_disk)
+        // Past the commit point: the staged files are the committed ones (just hashed), so
+        // they are renamed in without a second read; `load` checks them.
+        for name in on_disk.files.keys() {
+            let path = dir.join(name);
+            std::fs::rename(staged(dir, name), &path).map_err(|e| io_err(&path, e))?;
+        }
+        Ok(())
     }
 
     /// Replaces the weights (in place, so the optimizer keeps its variables) with `path`'s.
@@ -100,6 +106,11 @@ impl Trainer {
         self.opt.step_t = state.optimizer_steps;
         Ok(state)
     }
+}
+
+/// Whether `dir` holds a checkpoint that [`Trainer::load`] can resume from.
+pub(crate) fn has_checkpoint(dir: &Path) -> bool {
+    dir.join(STATE_FILE).is_file()
 }
 
 /// Copies the checkpoint's `config.json` and `model.safetensors` into `dir/epoch-NN/`: a model

@@ -2,7 +2,7 @@
 //! followed by validation, a checkpoint and a log line.
 
 use crate::error::io_err;
-use crate::package::keep_epoch;
+use crate::package::{has_checkpoint, keep_epoch};
 use crate::progress::{batch_line, epoch_bar};
 use crate::stream::Stream;
 use crate::{
@@ -282,7 +282,7 @@ fn start_or_resume(
     };
     let log_path = opts.out_dir.join("train-log.jsonl");
     std::fs::create_dir_all(&opts.out_dir).map_err(|e| io_err(&opts.out_dir, e))?;
-    if opts.resume && opts.out_dir.join("train_state.json").is_file() {
+    if opts.resume && has_checkpoint(&opts.out_dir) {
         let s = trainer.load(&opts.out_dir)?;
         log(&format!(
             "resumed from {} after epoch {} ({} optimizer steps; AdamW moments restored)",
