@@ -324,7 +324,7 @@ impl ExploredGraph<String> for PyPaths<'_> {
         let r = self
             .obj
             .call_method1("path", (from, to))
-            .and_then(|p| p.extract::<Option<Vec<String>>>().map_err(Into::into));
+            .and_then(|p| p.extract::<Option<Vec<String>>>());
         r.unwrap_or_else(|e| {
             *self.error.borrow_mut() = Some(e);
             None

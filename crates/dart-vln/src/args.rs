@@ -77,10 +77,13 @@ pub struct DartArgs {
     pub read_prune: Vec<bool>,
 }
 
+/// How one flag value sets a [`DartConfig`].
+type SetConfig = Box<dyn Fn(&mut DartConfig)>;
+
 /// One flag of [`DartArgs`] that was given: its values, and how each sets a [`DartConfig`].
 struct Axis {
     flag: String,
-    values: Vec<(String, Box<dyn Fn(&mut DartConfig)>)>,
+    values: Vec<(String, SetConfig)>,
 }
 
 /// One setting of a [`DartArgs::grid`]: the flag values that make it, and its configuration.
@@ -116,7 +119,7 @@ impl DartArgs {
                     out.push(Axis {
                         flag: format!("--{}", stringify!($field).replace('_', "-")),
                         values: self.$field.iter().map(|&v| {
-                            let set: Box<dyn Fn(&mut DartConfig)> =
+                            let set: SetConfig =
                                 Box::new(move |c: &mut DartConfig| c.$target = v);
                             (v.to_string(), set)
                         }).collect(),

@@ -170,7 +170,7 @@ impl<'a> Navigator<'a> {
             .map(|ep| {
                 self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
                     instr_id: ep.instr_id.clone(),
-                    source,
+                    source: Box::new(source),
                 })
             })
             .collect::<Result<Vec<_>, _>>()?;

@@ -116,11 +116,11 @@ impl Default for Extent {
 
 impl Extent {
     pub fn include(&mut self, xy: [f32; 2]) {
-        for k in 0..2 {
-            let v = xy[k] as f64;
+        for ((lo, hi), v) in self.min.iter_mut().zip(&mut self.max).zip(xy) {
+            let v = v as f64;
             if v.is_finite() {
-                self.min[k] = self.min[k].min(v);
-                self.max[k] = self.max[k].max(v);
+                *lo = lo.min(v);
+                *hi = hi.max(v);
             }
         }
     }
@@ -138,11 +138,9 @@ impl Extent {
     /// Half side of the egocentric square: ⅔ of the largest distance from `cur` to an extreme.
     pub fn half_len(&self, cur: [f64; 2]) -> f64 {
         let mut m: f64 = 0.0;
-        for k in 0..2 {
-            if self.min[k].is_finite() {
-                m = m
-                    .max((self.max[k] - cur[k]).abs())
-                    .max((self.min[k] - cur[k]).abs());
+        for ((lo, hi), c) in self.min.iter().zip(&self.max).zip(cur) {
+            if lo.is_finite() {
+                m = m.max((hi - c).abs()).max((lo - c).abs());
             }
         }
         (2.0 / 3.0) * m

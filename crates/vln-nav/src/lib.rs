@@ -40,39 +40,41 @@ use vln_scans::{Scan, ScanSet};
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
 use vln_text::TextFeatures;
 
+/// An episode's failure, naming the episode. The sources are boxed so that the
+/// `Result<_, NavError>` every step returns stays small (clippy's `result_large_err`).
 #[derive(Debug, thiserror::Error)]
 pub enum NavError {
     #[error("{instr_id}: {source}")]
     Model {
         instr_id: String,
-        source: gridmm::GridMMError,
+        source: Box<gridmm::GridMMError>,
     },
     #[error("{instr_id}: {source}")]
     Tensor {
         instr_id: String,
-        source: candle_core::Error,
+        source: Box<candle_core::Error>,
     },
     #[error("{instr_id}: observation: {source}")]
     Observe {
         instr_id: String,
-        source: vln_observe::ObserveError,
+        source: Box<vln_observe::ObserveError>,
     },
     #[error("{instr_id}: {source}")]
     Scan {
         instr_id: String,
-        source: vln_scans::ScanError,
+        source: Box<vln_scans::ScanError>,
     },
     #[error("{instr_id}: DART: {source}")]
     Dart {
         instr_id: String,
-        source: dart::DartError,
+        source: Box<dart::DartError>,
     },
     #[error("{instr_id}: {msg}")]
     Input { instr_id: String, msg: String },
     #[error("{instr_id}: {source}")]
     Text {
         instr_id: String,
-        source: vln_text::TextError,
+        source: Box<vln_text::TextError>,
     },
 }
 
@@ -81,7 +83,7 @@ impl NavError {
     fn model(instr_id: &str) -> impl Fn(gridmm::GridMMError) -> NavError + Copy + '_ {
         move |source| NavError::Model {
             instr_id: instr_id.to_string(),
-            source,
+            source: Box::new(source),
         }
     }
 
@@ -89,7 +91,7 @@ impl NavError {
     fn tensor(instr_id: &str) -> impl Fn(candle_core::Error) -> NavError + Copy + '_ {
         move |source| NavError::Tensor {
             instr_id: instr_id.to_string(),
-            source,
+            source: Box::new(source),
         }
     }
 }
@@ -328,7 +330,7 @@ impl<'a> Navigator<'a> {
                 .features(&ep.instruction, self.cfg.max_instr_len.min(max_pos))
                 .map_err(|source| NavError::Text {
                     instr_id: ep.instr_id.clone(),
-                    source,
+                    source: Box::new(source),
                 })?;
             let l = feats.dim(1).map_err(t)?;
             let masks = Tensor::ones((1, l), DType::U8, self.device()).map_err(t)?;
@@ -350,7 +352,7 @@ impl<'a> Navigator<'a> {
                     vln_text::SubInstructionEmbeddings::encode(enc, &ep.instruction, max_len)
                         .map_err(|source| NavError::Text {
                             instr_id: ep.instr_id.clone(),
-                            source,
+                            source: Box::new(source),
                         })?,
                 )
             };
@@ -444,7 +446,7 @@ impl<'a> Navigator<'a> {
     ) -> Result<(EpisodeResult, Vec<StepTrace>), NavError> {
         let scan = self.scans.get(&ep.scan).map_err(|source| NavError::Scan {
             instr_id: ep.instr_id.clone(),
-            source,
+            source: Box::new(source),
         })?;
         let mut r = Rollout::new(self, ep, &scan, text)?;
         r.policy = policy;
@@ -521,13 +523,13 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         }
         let start = scan.index_of(ep.start()).map_err(|source| NavError::Scan {
             instr_id: ep.instr_id.clone(),
-            source,
+            source: Box::new(source),
         })?;
         let memory =
             SlotMemory::new(nav.observations.grid_dim(), &nav.cfg.dart).map_err(|source| {
                 NavError::Dart {
                     instr_id: ep.instr_id.clone(),
-                    source,
+                    source: Box::new(source),
                 }
             })?;
         // The simulator snaps the start heading to the nearest of the 12 view columns.
@@ -566,14 +568,14 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     fn t_err(&self, source: candle_core::Error) -> NavError {
         NavError::Tensor {
             instr_id: self.ep.instr_id.clone(),
-            source,
+            source: Box::new(source),
         }
     }
 
     fn m_err(&self, source: gridmm::GridMMError) -> NavError {
         NavError::Model {
             instr_id: self.ep.instr_id.clone(),
-            source,
+            source: Box::new(source),
         }
     }
 

@@ -158,7 +158,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             .observe(&self.ep.scan, &cur_id)
             .map_err(|source| NavError::Observe {
                 instr_id: self.ep.instr_id.clone(),
-                source,
+                source: Box::new(source),
             })?;
         self.match_text(&mut obs)?;
         self.check_obs(&obs)?;
@@ -323,7 +323,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     ) -> Result<Tensor, NavError> {
         let te = |e| NavError::Tensor {
             instr_id: self.ep.instr_id.clone(),
-            source: e,
+            source: Box::new(e),
         };
         let pano = pano_embeds.i(0).map_err(te)?;
         let avg = pano.mean(0).map_err(te)?;
@@ -505,7 +505,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                     )
                     .map_err(|source| NavError::Dart {
                         instr_id: self.ep.instr_id.clone(),
-                        source,
+                        source: Box::new(source),
                     })?;
                 self.counters.record(&outcome);
                 let chosen = match nav.cfg.distance_penalty {
@@ -760,7 +760,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             .observe(&p.feats, &p.xy, &p.valid)
             .map_err(|source| NavError::Dart {
                 instr_id: self.ep.instr_id.clone(),
-                source,
+                source: Box::new(source),
             })?;
         let written: &[[f32; 2]] = if self.nav.cfg.dart.write_update {
             self.memory.positions()

@@ -221,8 +221,7 @@ fn missing_truncated_or_garbled_files_are_named() {
             Some(&[SCAN.into()]),
             &mut |_, _| {},
         )
-        .err()
-        .expect("must fail")
+        .expect_err("must fail")
         .to_string()
     };
     let t = tempfile::tempdir().unwrap();

@@ -32,7 +32,7 @@ impl Policy for TrainPolicy<'_> {
     fn choose(&mut self, s: &StepView<'_>) -> std::result::Result<usize, NavError> {
         let terr = |source| NavError::Tensor {
             instr_id: s.episode.instr_id.clone(),
-            source,
+            source: Box::new(source),
         };
         let expert = expert::expert_action(s.scan, s.cur, s.nodes, s.visited, self.goals);
         let logits: Vec<f32> = s

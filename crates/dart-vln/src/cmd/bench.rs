@@ -93,7 +93,7 @@ impl vln_nav::Policy for Walk {
             .and_then(|t| t.to_vec1())
             .map_err(|source| vln_nav::NavError::Tensor {
                 instr_id: s.episode.instr_id.clone(),
-                source,
+                source: Box::new(source),
             })?;
         let best = (1..logits.len())
             .filter(|&a| logits[a].is_finite())
