@@ -57,12 +57,11 @@ fn main() -> anyhow::Result<()> {
     let (mut slots_read, mut slots_floored, mut cells_floored) = (0usize, 0usize, 0usize);
     for ep in eps.iter().step_by((eps.len() / n.max(1)).max(1)).take(n) {
         let scan = scans.get(&ep.scan)?;
-        let (mut feats, mut xys, mut valid, mut born): (
-            Vec<Vec<f32>>,
-            Vec<[f32; 2]>,
-            Vec<bool>,
-            Vec<u32>,
-        ) = Default::default();
+        // The episode's memory so far, one entry per slot: content, place, validity, birth step.
+        let mut feats: Vec<Vec<f32>> = Vec::new();
+        let mut xys: Vec<[f32; 2]> = Vec::new();
+        let mut valid: Vec<bool> = Vec::new();
+        let mut born: Vec<u32> = Vec::new();
         let mut extent = vln_nav::env::Extent::default();
         for (t, vp) in ep.path.iter().enumerate() {
             let o = obs.observe(&ep.scan, vp)?;
@@ -107,19 +106,17 @@ fn main() -> anyhow::Result<()> {
                     .map(|&i| memory_weight(t as u32 - born[i], 1, 1.0, &cfg) as f64)
                     .collect();
                 let z: f64 = w.iter().sum();
+                // Plain mean of the cell's slots vs the decay-weighted mean, per dimension.
                 let d = feats[members[0]].len();
-                let (mut num, mut den) = (0f64, 0f64);
-                for k in 0..d {
-                    let mean: f64 = members.iter().map(|&i| feats[i][k] as f64).sum::<f64>()
-                        / members.len() as f64;
-                    let dec: f64 = members
-                        .iter()
-                        .zip(&w)
-                        .map(|(&i, wi)| wi / z * feats[i][k] as f64)
-                        .sum();
-                    num += (dec - mean).powi(2);
-                    den += mean.powi(2);
+                let (mut mean, mut dec) = (vec![0f64; d], vec![0f64; d]);
+                for (&i, wi) in members.iter().zip(&w) {
+                    for ((m, dd), &x) in mean.iter_mut().zip(dec.iter_mut()).zip(&feats[i]) {
+                        *m += x as f64 / members.len() as f64;
+                        *dd += wi / z * x as f64;
+                    }
                 }
+                let num: f64 = mean.iter().zip(&dec).map(|(m, d)| (d - m).powi(2)).sum();
+                let den: f64 = mean.iter().map(|m| m * m).sum();
                 changes.push((num / den.max(1e-30)).sqrt());
             }
         }

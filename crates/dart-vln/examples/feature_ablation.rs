@@ -101,16 +101,17 @@ fn main() -> anyhow::Result<()> {
             blank(cols.clone(), slot_kind, o);
             Ok(())
         });
-        let v = vln_train::validate(
-            &model,
-            &scans,
-            &b,
-            &tok,
-            &text,
-            task,
-            &eps,
-            pkg.nav_config(dart::DartConfig::default()),
-        )?;
+        let nav = vln_nav::Navigator {
+            model: &model,
+            members: &[],
+            scans: &scans,
+            observations: &b,
+            tokenizer: &tok,
+            text_features: Some(&text),
+            cfg: pkg.nav_config(dart::DartConfig::default()),
+            stop_head: None,
+        };
+        let v = vln_train::validate(&nav, task, &eps)?;
         println!(
             "{name:<24} {:>6.2} {:>6.2} {:>6.2} {:>6.2} {:>6.2}",
             v.sr, v.spl, v.osr, v.ne, v.rgs

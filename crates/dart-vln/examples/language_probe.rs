@@ -63,17 +63,18 @@ fn main() -> anyhow::Result<()> {
         "{:<28} {:>6} {:>6} {:>6} {:>6}",
         "instruction", "SR", "SPL", "OSR", "NE"
     );
+    let nav = vln_nav::Navigator {
+        model: &model,
+        members: &[],
+        scans: &scans,
+        observations: obs.as_ref(),
+        tokenizer: &tok,
+        text_features: Some(&text),
+        cfg: pkg.nav_config(dart::DartConfig::default()),
+        stop_head: None,
+    };
     for (name, set) in [("its own", &eps), ("another episode's", &swapped)] {
-        let v = vln_train::validate(
-            &model,
-            &scans,
-            obs.as_ref(),
-            &tok,
-            &text,
-            task,
-            set,
-            pkg.nav_config(dart::DartConfig::default()),
-        )?;
+        let v = vln_train::validate(&nav, task, set)?;
         println!(
             "{name:<28} {:>6.2} {:>6.2} {:>6.2} {:>6.2}",
             v.sr, v.spl, v.osr, v.ne

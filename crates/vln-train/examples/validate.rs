@@ -48,21 +48,22 @@ fn main() {
         .unwrap();
     let v = pool
         .install(|| {
-            vln_train::validate(
-                &model,
-                &scans,
-                &obs,
-                &tok,
-                &text,
-                task,
-                &eps,
-                vln_nav::NavConfig {
+            let nav = vln_nav::Navigator {
+                model: &model,
+                members: &[],
+                scans: &scans,
+                observations: &obs,
+                tokenizer: &tok,
+                text_features: Some(&text),
+                cfg: vln_nav::NavConfig {
                     max_action_len,
                     max_instr_len,
                     stop_pos: vln_nav::env::StopPosFeature::Upstream,
                     ..Default::default()
                 },
-            )
+                stop_head: None,
+            };
+            vln_train::validate(&nav, task, &eps)
         })
         .unwrap();
     println!(

@@ -2,16 +2,12 @@
 
 use crate::Result;
 use dart::{DartConfig, Variant};
-use gridmm::GridMM;
 use rayon::prelude::*;
 use serde::Serialize;
 use std::time::Instant;
 use vln_data::Task;
 use vln_nav::{NavConfig, NavError, Navigator};
-use vln_observe::ObservationSource;
-use vln_scans::ScanSet;
-use vln_tasks::{tokenize::InstructionTokenizer, Episode};
-use vln_text::TextFeatures;
+use vln_tasks::Episode;
 
 /// Validation scores of one epoch (validation subset, baseline variant, argmax).
 #[derive(Debug, Clone, Serialize)]
@@ -57,30 +53,19 @@ pub fn hold_out_scans(
     Ok((kept, out, held))
 }
 
-/// Argmax (DART baseline) navigation of `eps`, scored with `vln_metrics::score`.
-pub fn validate(
-    model: &GridMM,
-    scans: &ScanSet,
-    obs: &dyn ObservationSource,
-    tok: &InstructionTokenizer,
-    text: &dyn TextFeatures,
-    task: Task,
-    eps: &[Episode],
-    nav: NavConfig,
-) -> Result<ValScores> {
+/// Argmax navigation of `eps` by `nav`'s model in `nav`'s world, scored with
+/// `vln_metrics::score`. The DART variant is forced to the baseline and the STOP critic and
+/// ensemble members are dropped, so per-epoch figures measure the weights alone.
+pub fn validate(nav: &Navigator, task: Task, eps: &[Episode]) -> Result<ValScores> {
     let t0 = Instant::now();
     let nav = Navigator {
         stop_head: None,
-        model,
         members: &[],
-        scans,
-        observations: obs,
-        tokenizer: tok,
-        text_features: Some(text),
         cfg: NavConfig {
             dart: DartConfig::for_variant(Variant::Baseline),
-            ..nav
+            ..nav.cfg.clone()
         },
+        ..*nav
     };
     let res: std::result::Result<Vec<_>, NavError> = eps
         .par_iter()
@@ -101,7 +86,7 @@ pub fn validate(
         task,
         eps,
         &trajs,
-        scans,
+        nav.scans,
         "validation",
         &vln_metrics::ScoreOptions::default(),
     )?;
