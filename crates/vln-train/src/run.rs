@@ -13,7 +13,7 @@ use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
 use std::time::Instant;
 use vln_data::{DataDir, Task};
-use vln_nav::{ModelPackage, Navigator};
+use vln_nav::ModelPackage;
 use vln_observe::ObservationSource;
 use vln_scans::ScanSet;
 use vln_tasks::{tokenize::InstructionTokenizer, Episode};
@@ -472,16 +472,7 @@ impl Run<'_> {
         if inputs.val_eps.is_empty() {
             return Ok(None);
         }
-        let nav = Navigator {
-            model: &self.trainer.model,
-            members: &[],
-            scans: &inputs.scans,
-            observations: inputs.obs.as_ref(),
-            tokenizer: &inputs.tok,
-            text_features: Some(&inputs.text),
-            cfg: self.ctx.nav.clone(),
-            stop_head: None,
-        };
+        let nav = self.trainer.navigator(&self.ctx);
         Ok(Some(validate(&nav, self.opts.task, &inputs.val_eps)?))
     }
 
