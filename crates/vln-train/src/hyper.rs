@@ -18,6 +18,12 @@ pub struct Hyper {
     /// Weight of the goal auxiliary's BCE per step (0 = off; see `goal_head`).
     #[serde(default)]
     pub goal_weight: f64,
+    /// Share of the navigation target moved to STOP at viewpoints where stopping already
+    /// succeeds but the expert walks on to the goal (R2R: within 3 m; 0 = off). The expert says
+    /// STOP only at the goal itself, so a navigator that passes through the success radius is
+    /// taught to walk on; this teaches that stopping there is also right.
+    #[serde(default)]
+    pub near_goal_stop: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
     /// Rate of the per-episode feature-column dropout of views and grid slots (0 = off; see

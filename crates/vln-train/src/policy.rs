@@ -15,9 +15,13 @@ pub struct TrainPolicy<'g> {
     pub stop_weight: f64,
     pub nav_losses: Vec<Tensor>,
     pub ground_losses: Vec<Tensor>,
-    /// The goal auxiliary: its head, weight, and whether stopping at each viewpoint of the
-    /// scan succeeds (`vln_metrics::success_at`, by viewpoint index).
-    pub goal: Option<(&'g GoalHead, f64, Vec<bool>)>,
+    /// The goal auxiliary: its head and weight.
+    pub goal: Option<(&'g GoalHead, f64)>,
+    /// [`crate::Hyper::near_goal_stop`].
+    pub near_goal_stop: f64,
+    /// Whether stopping at each viewpoint of the scan succeeds (`vln_metrics::success_at`, by
+    /// viewpoint index); filled only when the goal auxiliary or `near_goal_stop` reads it.
+    pub success: Vec<bool>,
     pub goal_losses: Vec<Tensor>,
     /// Steps where the expert agreed with the model's argmax.
     pub agree: usize,
@@ -50,8 +54,18 @@ impl Policy for TrainPolicy<'_> {
                     b
                 }
             });
+        let succeeds = |v: usize| self.success.get(v).copied().unwrap_or(false);
         if let Some(e) = expert.filter(|&e| selectable(e)) {
             let ce = ce_at(s.fused_logits, e).map_err(terr)?;
+            // Where stopping already succeeds and the expert walks on: a target of
+            // (1 − m) on the expert's move and m on STOP.
+            let m = self.near_goal_stop;
+            let ce = if m > 0.0 && e != 0 && selectable(0) && succeeds(s.cur) {
+                let stop = ce_at(s.fused_logits, 0).map_err(terr)?;
+                ((ce * (1.0 - m)).and_then(|c| c + (stop * m)?)).map_err(terr)?
+            } else {
+                ce
+            };
             // A weight of exactly 1 leaves the graph (and the shipped runs) bit for bit as before.
             let ce = if e == 0 && self.stop_weight != 1.0 {
                 (ce * self.stop_weight).map_err(terr)?
@@ -61,8 +75,8 @@ impl Policy for TrainPolicy<'_> {
             self.nav_losses.push(ce);
             self.agree += (e == argmax) as usize;
         }
-        if let Some((head, w, success)) = &self.goal {
-            let at = |v: usize| success.get(v).copied().unwrap_or(false) as u8 as f32;
+        if let Some((head, w)) = &self.goal {
+            let at = |v: usize| succeeds(v) as u8 as f32;
             let targets: Vec<f32> = std::iter::once(at(s.cur))
                 .chain(s.nodes.iter().map(|&v| at(v)))
                 .collect();

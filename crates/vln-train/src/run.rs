@@ -408,6 +408,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             grounding_weight: opts.grounding_weight,
             stop_weight: opts.stop_weight,
             goal_weight: opts.goal_weight,
+            near_goal_stop: opts.near_goal_stop,
             clip_norm: opts.clip_norm,
             feature_dropout: opts.feature_dropout,
             seed: opts.seed,

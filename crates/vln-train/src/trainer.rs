@@ -176,23 +176,27 @@ impl Trainer {
             stop_weight: ctx.hyper.stop_weight,
             nav_losses: Vec::new(),
             ground_losses: Vec::new(),
-            goal: match &self.goal {
-                Some(head) if ctx.hyper.goal_weight > 0.0 => {
-                    let task = match ctx.hyper.task_is_reverie {
-                        true => vln_data::Task::Reverie,
-                        false => vln_data::Task::R2r,
-                    };
-                    let reference: Vec<usize> = ep
-                        .path
-                        .iter()
-                        .filter_map(|v| scan.index_of(v).ok())
-                        .collect();
-                    let success = (0..scan.len())
-                        .map(|v| vln_metrics::success_at(task, &scan, v, &reference, &goals))
-                        .collect();
-                    Some((head, ctx.hyper.goal_weight, success))
-                }
-                _ => None,
+            goal: self
+                .goal
+                .as_ref()
+                .filter(|_| ctx.hyper.goal_weight > 0.0)
+                .map(|head| (head, ctx.hyper.goal_weight)),
+            near_goal_stop: ctx.hyper.near_goal_stop,
+            success: if ctx.hyper.goal_weight > 0.0 || ctx.hyper.near_goal_stop > 0.0 {
+                let task = match ctx.hyper.task_is_reverie {
+                    true => vln_data::Task::Reverie,
+                    false => vln_data::Task::R2r,
+                };
+                let reference: Vec<usize> = ep
+                    .path
+                    .iter()
+                    .filter_map(|v| scan.index_of(v).ok())
+                    .collect();
+                (0..scan.len())
+                    .map(|v| vln_metrics::success_at(task, &scan, v, &reference, &goals))
+                    .collect()
+            } else {
+                Vec::new()
             },
             goal_losses: Vec::new(),
             agree: 0,

@@ -139,6 +139,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             grounding_weight: 1.0,
             stop_weight: 1.0,
             goal_weight: 0.0,
+            near_goal_stop: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             seed: 5,
@@ -343,6 +344,40 @@ fn stop_weight_scales_only_the_stop_step_loss() {
         "linear in the weight: {l1} {l2} {l3}"
     );
     assert!(stop_ce < l1, "the move steps stay unweighted");
+}
+
+#[test]
+fn near_goal_stop_moves_target_mass_to_stop_only_where_stopping_succeeds() {
+    let e = env();
+    let text = FakeText;
+    let b = batch(&e);
+    // Six teacher-forced steps: five plain ones (so STOP's score has moved away from the
+    // others'), then one whose loss is read at share m. Teacher-forced: the same walk at
+    // every share, so only the targets differ.
+    let loss = |m: f64| {
+        let plain = ctx(&e, &text, 1.0);
+        let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+        for _ in 0..5 {
+            t.batch_step(&plain, &b).unwrap();
+        }
+        let mut c = ctx(&e, &text, 1.0);
+        c.hyper.near_goal_stop = m;
+        let s = t.batch_step(&c, &b).unwrap();
+        (s.nav_loss_sum, s.steps)
+    };
+    let (l0, n0) = loss(0.0);
+    let (lh, nh) = loss(0.5);
+    let (l1, n1) = loss(1.0);
+    assert_eq!((n0, nh), (nh, n1), "same supervised steps");
+    assert!(
+        (l1 - l0).abs() > 1e-2,
+        "the real paths pass within 3 m of their goals before reaching them: {l0} {l1}"
+    );
+    // Each affected step's loss is (1 − m)·CE(expert) + m·CE(STOP): linear in m.
+    assert!(
+        (lh - 0.5 * (l0 + l1)).abs() < 1e-4 * l1.abs().max(1.0),
+        "linear in the share: {l0} {lh} {l1}"
+    );
 }
 
 #[test]

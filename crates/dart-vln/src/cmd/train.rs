@@ -46,6 +46,12 @@ pub struct TrainArgs {
     /// never in the model package.
     #[arg(long, default_value_t = 0.0)]
     pub goal_weight: f64,
+    /// Share M of the navigation target moved to STOP where stopping already succeeds but the
+    /// expert walks on to the goal (R2R: within 3 m of it; REVERIE's success is the goal
+    /// viewpoint itself, so nothing changes there): the loss is (1 − M)·CE(expert) + M·CE(STOP)
+    /// at such steps (0 = off, the expert alone).
+    #[arg(long, default_value_t = 0.0, value_name = "M")]
+    pub near_goal_stop: f64,
     /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
@@ -142,6 +148,12 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             a.goal_weight
         );
     }
+    if !(0.0..=1.0).contains(&a.near_goal_stop) {
+        anyhow::bail!(
+            "--near-goal-stop {}: a share must lie in [0, 1]",
+            a.near_goal_stop
+        );
+    }
     let semantic = match a.features {
         Some(f) => f,
         None => {
@@ -181,6 +193,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.grounding_weight = a.grounding_weight;
     o.stop_weight = a.stop_weight;
     o.goal_weight = a.goal_weight;
+    o.near_goal_stop = a.near_goal_stop;
     let mut cfg = vln_train::small_config(a.task, &features);
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
