@@ -24,6 +24,11 @@ pub struct Hyper {
     /// taught to walk on; this teaches that stopping there is also right.
     #[serde(default)]
     pub near_goal_stop: f64,
+    /// Weight of the path-cost policy gradient on sampled rollouts (0 = off; see
+    /// `path_cost`): imitation supervises one step at a time, this charges each sampled
+    /// decision with the excess walk and failure that follow it.
+    #[serde(default)]
+    pub path_cost_weight: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
     /// Rate of the per-episode feature-column dropout of views and grid slots (0 = off; see

@@ -11,6 +11,7 @@
 //!   parameter in episode order, so results do not depend on scheduling), checkpoints;
 //! * [`GoalHead`]: the goal auxiliary (`--goal-weight`), a training-only head on the graph
 //!   tokens that learns where stopping would succeed;
+//! * [`PathCost`]: the path-cost policy gradient on sampled rollouts (`--path-cost-weight`);
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
 //! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
 //!   navigator's own decisions;
@@ -32,6 +33,7 @@ mod goal_head;
 mod hyper;
 mod options;
 mod package;
+mod path_cost;
 mod policy;
 mod progress;
 mod report;
@@ -49,6 +51,7 @@ pub use goal_head::GoalHead;
 pub use hyper::Hyper;
 pub use options::{small_config, ExtraTrain, Features, TrainOptions};
 pub use package::TrainState;
+pub use path_cost::PathCost;
 pub use policy::TrainPolicy;
 pub use report::{EpochLog, TrainReport};
 pub use run::train;

@@ -1,6 +1,6 @@
 //! The training policy: imitation loss at every step, then teacher forcing or sampling.
 
-use crate::{expert, GoalHead};
+use crate::{expert, GoalHead, PathCost};
 use candle_core::{IndexOp, Tensor};
 use vln_nav::{NavError, Policy, StepView};
 use vln_rng::Rng;
@@ -20,9 +20,13 @@ pub struct TrainPolicy<'g> {
     /// [`crate::Hyper::near_goal_stop`].
     pub near_goal_stop: f64,
     /// Whether stopping at each viewpoint of the scan succeeds (`vln_metrics::success_at`, by
-    /// viewpoint index); filled only when the goal auxiliary or `near_goal_stop` reads it.
+    /// viewpoint index); filled only when the goal auxiliary, `near_goal_stop` or the path-cost
+    /// term reads it.
     pub success: Vec<bool>,
     pub goal_losses: Vec<Tensor>,
+    /// The path-cost term's record of a sampled episode ([`crate::Hyper::path_cost_weight`]);
+    /// `None` when off or teacher-forced.
+    pub path_cost: Option<PathCost>,
     /// Steps where the expert agreed with the model's argmax.
     pub agree: usize,
 }
@@ -114,6 +118,25 @@ impl Policy for TrainPolicy<'_> {
                 }
             })
             .collect();
-        Ok(self.rng.categorical(&w).unwrap_or(argmax))
+        let a = self.rng.categorical(&w).unwrap_or(argmax);
+        if let Some(pc) = self.path_cost.as_mut() {
+            let logp = candle_nn::ops::log_softmax(s.fused_logits, 1)
+                .and_then(|lp| lp.i((0, a)))
+                .map_err(terr)?;
+            if a == 0 {
+                pc.record_stop(logp, succeeds(s.cur));
+            } else {
+                let v = s.nodes[a - 1];
+                let to_goal = |x: usize| {
+                    self.goals
+                        .iter()
+                        .map(|&g| s.scan.distance(x, g))
+                        .fold(f64::INFINITY, f64::min)
+                };
+                let walk = s.graph.distance(s.cur, v);
+                pc.record_move(logp, walk, to_goal(s.cur), to_goal(v), succeeds(v));
+            }
+        }
+        Ok(a)
     }
 }

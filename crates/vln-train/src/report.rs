@@ -17,6 +17,10 @@ pub struct EpochLog {
     /// Mean weighted BCE of the goal auxiliary per step (`--goal-weight`; absent when off).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub goal_loss: Option<f64>,
+    /// Mean cost of the sampled episodes under the path-cost term, metres of excess walk plus
+    /// the failure charge (`--path-cost-weight`; absent when off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path_cost: Option<f64>,
     /// Share of supervised steps where the model's argmax equals the expert.
     pub expert_agreement: f64,
     pub val: Option<ValScores>,
@@ -45,6 +49,8 @@ impl EpochLog {
             loss: agg.nav_loss_sum / agg.steps.max(1) as f64,
             ground_loss: agg.ground_loss_sum / agg.ground_steps.max(1) as f64,
             goal_loss: (agg.goal_steps > 0).then(|| agg.goal_loss_sum / agg.goal_steps as f64),
+            path_cost: (agg.path_cost_episodes > 0)
+                .then(|| agg.path_cost_sum / agg.path_cost_episodes as f64),
             expert_agreement: agg.agree as f64 / agg.steps.max(1) as f64,
             val,
             lr,

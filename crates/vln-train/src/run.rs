@@ -409,6 +409,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             stop_weight: opts.stop_weight,
             goal_weight: opts.goal_weight,
             near_goal_stop: opts.near_goal_stop,
+            path_cost_weight: opts.path_cost_weight,
             clip_norm: opts.clip_norm,
             feature_dropout: opts.feature_dropout,
             seed: opts.seed,

@@ -2,7 +2,7 @@
 //! checkpoint format, in `package.rs`).
 
 use crate::feature_dropout::episode_dropout;
-use crate::{adamw, expert, GoalHead, Hyper, Result, TrainPolicy};
+use crate::{adamw, expert, GoalHead, Hyper, PathCost, Result, TrainPolicy};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gridmm::{GridMM, GridMMConfig};
@@ -39,6 +39,10 @@ pub struct BatchStats {
     /// Sum of the goal auxiliary's weighted BCE over its steps (every supervised step).
     pub goal_loss_sum: f64,
     pub goal_steps: usize,
+    /// Sampled episodes under the path-cost term and their summed cost (metres of excess walk
+    /// plus the failure charge, [`crate::PathCost`]).
+    pub path_cost_episodes: usize,
+    pub path_cost_sum: f64,
     pub agree: usize,
     pub grad_norm: f64,
     /// Thread-seconds in rollouts (forward) and in backward.
@@ -56,6 +60,8 @@ impl BatchStats {
         self.ground_steps += o.ground_steps;
         self.goal_loss_sum += o.goal_loss_sum;
         self.goal_steps += o.goal_steps;
+        self.path_cost_episodes += o.path_cost_episodes;
+        self.path_cost_sum += o.path_cost_sum;
         self.agree += o.agree;
         self.fwd_secs += o.fwd_secs;
         self.bwd_secs += o.bwd_secs;
@@ -182,7 +188,10 @@ impl Trainer {
                 .filter(|_| ctx.hyper.goal_weight > 0.0)
                 .map(|head| (head, ctx.hyper.goal_weight)),
             near_goal_stop: ctx.hyper.near_goal_stop,
-            success: if ctx.hyper.goal_weight > 0.0 || ctx.hyper.near_goal_stop > 0.0 {
+            success: if ctx.hyper.goal_weight > 0.0
+                || ctx.hyper.near_goal_stop > 0.0
+                || ctx.hyper.path_cost_weight > 0.0
+            {
                 let task = match ctx.hyper.task_is_reverie {
                     true => vln_data::Task::Reverie,
                     false => vln_data::Task::R2r,
@@ -199,6 +208,7 @@ impl Trainer {
                 Vec::new()
             },
             goal_losses: Vec::new(),
+            path_cost: (ctx.hyper.path_cost_weight > 0.0 && !teacher).then(PathCost::default),
             agree: 0,
         };
         let t0 = Instant::now();
@@ -214,13 +224,20 @@ impl Trainer {
             fwd_secs,
             ..Default::default()
         };
-        let all: Vec<Tensor> = pol
+        let mut all: Vec<Tensor> = pol
             .nav_losses
             .iter()
             .chain(pol.ground_losses.iter())
             .chain(pol.goal_losses.iter())
             .cloned()
             .collect();
+        if let Some(pc) = &pol.path_cost {
+            if let Some((l, cost)) = pc.loss(ctx.hyper.path_cost_weight)? {
+                all.push(l);
+                st.path_cost_episodes = 1;
+                st.path_cost_sum = cost;
+            }
+        }
         if all.is_empty() {
             return Ok((vec![None; self.opt.len()], st));
         }

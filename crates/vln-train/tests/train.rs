@@ -140,6 +140,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             stop_weight: 1.0,
             goal_weight: 0.0,
             near_goal_stop: 0.0,
+            path_cost_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             seed: 5,
@@ -473,4 +474,40 @@ fn the_goal_head_is_checkpointed_beside_the_model_and_resumed() {
     let err = r.load(&dir).unwrap_err().to_string();
     assert!(err.contains("goal-head.safetensors"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Two batch steps at path-cost weight `w` and teacher ratio `tr`: each step's (navigation CE
+/// sum, path-cost episodes, path-cost sum).
+fn path_cost_steps(e: &Env, w: f64, tr: f64) -> Vec<(f64, usize, f64)> {
+    let text = FakeText;
+    let mut c = ctx(e, &text, tr);
+    c.hyper.path_cost_weight = w;
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    let b = batch(e);
+    (0..2)
+        .map(|_| {
+            let s = t.batch_step(&c, &b).unwrap();
+            (s.nav_loss_sum, s.path_cost_episodes, s.path_cost_sum)
+        })
+        .collect()
+}
+
+#[test]
+fn the_path_cost_term_charges_sampled_walks_only() {
+    let e = env();
+    let off = path_cost_steps(&e, 0.0, 0.0);
+    let on = path_cost_steps(&e, 1.0, 0.0);
+    assert_eq!(off[0].1, 0, "off: no episode is charged");
+    assert_eq!(on[0].1, e.eps.len(), "every sampled episode is charged");
+    assert!(
+        on[0].2 > 0.0,
+        "an untrained navigator's walks cost something"
+    );
+    assert_eq!(on[0].0, off[0].0, "the term adds no imitation loss");
+    assert_ne!(on[1].0, off[1].0, "its gradient moves the weights");
+    assert_eq!(path_cost_steps(&e, 1.0, 0.0), on, "reproducible");
+    // Teacher-forced episodes walk the expert's path: nothing is charged, nothing changes.
+    let forced = path_cost_steps(&e, 1.0, 1.0);
+    assert_eq!(forced, path_cost_steps(&e, 0.0, 1.0));
+    assert_eq!(forced[0].1, 0);
 }

@@ -52,6 +52,13 @@ pub struct TrainArgs {
     /// at such steps (0 = off, the expert alone).
     #[arg(long, default_value_t = 0.0, value_name = "M")]
     pub near_goal_stop: f64,
+    /// Weight W of the path-cost policy gradient on the sampled (not teacher-forced) rollouts
+    /// (0 = off): each sampled decision's log-probability is charged with the excess walk of
+    /// the rest of its episode (metres walked beyond the distance gained toward the goal) plus
+    /// 10 m if the episode ends where stopping fails, per 10 m, times W; a REINFORCE term beside
+    /// the imitation loss that sees whole walks, as SPL does.
+    #[arg(long, default_value_t = 0.0, value_name = "W")]
+    pub path_cost_weight: f64,
     /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
@@ -154,6 +161,12 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             a.near_goal_stop
         );
     }
+    if !(a.path_cost_weight >= 0.0 && a.path_cost_weight.is_finite()) {
+        anyhow::bail!(
+            "--path-cost-weight {}: a weight must be finite and ≥ 0",
+            a.path_cost_weight
+        );
+    }
     let semantic = match a.features {
         Some(f) => f,
         None => {
@@ -194,6 +207,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.stop_weight = a.stop_weight;
     o.goal_weight = a.goal_weight;
     o.near_goal_stop = a.near_goal_stop;
+    o.path_cost_weight = a.path_cost_weight;
     let mut cfg = vln_train::small_config(a.task, &features);
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
