@@ -29,6 +29,10 @@ pub struct Hyper {
     /// decision with the excess walk and failure that follow it.
     #[serde(default)]
     pub path_cost_weight: f64,
+    /// Weight of the self-critical SPL term on sampled rollouts (0 = off; see `self_critic`):
+    /// the sampled walk's SPL minus the greedy walk's weighs its decisions' log-probabilities.
+    #[serde(default)]
+    pub scst_weight: f64,
     /// Global gradient-norm clip (0 = off).
     pub clip_norm: f64,
     /// Rate of the per-episode feature-column dropout of views and grid slots (0 = off; see

@@ -12,6 +12,8 @@
 //! * [`GoalHead`]: the goal auxiliary (`--goal-weight`), a training-only head on the graph
 //!   tokens that learns where stopping would succeed;
 //! * [`PathCost`]: the path-cost policy gradient on sampled rollouts (`--path-cost-weight`);
+//! * `self_critic`: the self-critical SPL policy gradient on sampled rollouts, greedy walk as
+//!   baseline (`--scst-weight`);
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
 //! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
 //!   navigator's own decisions;
@@ -39,6 +41,7 @@ mod progress;
 mod report;
 mod run;
 mod schedule;
+mod self_critic;
 mod stop_critic;
 mod stream;
 mod tokenizer;

@@ -207,6 +207,10 @@ pub struct TrainOptions {
     /// runs from before the flag still resume.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub path_cost_weight: f64,
+    /// See [`crate::Hyper::scst_weight`]. Left out of the recorded options when 0, so runs
+    /// from before the flag still resume.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub scst_weight: f64,
     pub clip_norm: f64,
     /// EnvDrop-style feature dropout: per episode, this share of view and grid-slot feature
     /// columns is zeroed (0 = off).
@@ -323,6 +327,7 @@ impl TrainOptions {
             goal_weight: 0.0,
             near_goal_stop: 0.0,
             path_cost_weight: 0.0,
+            scst_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             holdout_scans: 0,

@@ -27,6 +27,9 @@ pub struct TrainPolicy<'g> {
     /// The path-cost term's record of a sampled episode ([`crate::Hyper::path_cost_weight`]);
     /// `None` when off or teacher-forced.
     pub path_cost: Option<PathCost>,
+    /// `log π(a_t)` of each sampled decision, for the self-critical term
+    /// ([`crate::Hyper::scst_weight`]); `None` when off or teacher-forced.
+    pub sampled_logps: Option<Vec<Tensor>>,
     /// Steps where the expert agreed with the model's argmax.
     pub agree: usize,
 }
@@ -119,10 +122,16 @@ impl Policy for TrainPolicy<'_> {
             })
             .collect();
         let a = self.rng.categorical(&w).unwrap_or(argmax);
+        if self.path_cost.is_none() && self.sampled_logps.is_none() {
+            return Ok(a);
+        }
+        let logp = candle_nn::ops::log_softmax(s.fused_logits, 1)
+            .and_then(|lp| lp.i((0, a)))
+            .map_err(terr)?;
+        if let Some(v) = self.sampled_logps.as_mut() {
+            v.push(logp.clone());
+        }
         if let Some(pc) = self.path_cost.as_mut() {
-            let logp = candle_nn::ops::log_softmax(s.fused_logits, 1)
-                .and_then(|lp| lp.i((0, a)))
-                .map_err(terr)?;
             if a == 0 {
                 pc.record_stop(logp, succeeds(s.cur));
             } else {

@@ -40,8 +40,16 @@ pub(crate) fn batch_line(
         0 => String::new(),
         n => format!(" path cost {:.2} m", agg.path_cost_sum / n as f64),
     };
+    let scst = match agg.scst_episodes {
+        0 => String::new(),
+        n => format!(
+            " spl sampled {:.3} greedy {:.3}",
+            agg.scst_sampled_spl / n as f64,
+            agg.scst_greedy_spl / n as f64
+        ),
+    };
     format!(
-        "epoch {epoch} {done}/{epoch_size} loss {:.4}{goal}{cost} agree {:.3} gnorm {:.2} {:.1} ms/step {:.2} eps/s (fwd {:.0} / bwd {:.0} thread-ms/step)",
+        "epoch {epoch} {done}/{epoch_size} loss {:.4}{goal}{cost}{scst} agree {:.3} gnorm {:.2} {:.1} ms/step {:.2} eps/s (fwd {:.0} / bwd {:.0} thread-ms/step)",
         agg.nav_loss_sum / agg.steps.max(1) as f64,
         agg.agree as f64 / agg.steps.max(1) as f64,
         last.grad_norm,

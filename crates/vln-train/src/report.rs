@@ -21,6 +21,10 @@ pub struct EpochLog {
     /// the failure charge (`--path-cost-weight`; absent when off).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub path_cost: Option<f64>,
+    /// Mean SPL of the sampled and of the greedy walks of the sampled episodes under the
+    /// self-critical term (`--scst-weight`; absent when off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scst_spl: Option<[f64; 2]>,
     /// Share of supervised steps where the model's argmax equals the expert.
     pub expert_agreement: f64,
     pub val: Option<ValScores>,
@@ -51,6 +55,10 @@ impl EpochLog {
             goal_loss: (agg.goal_steps > 0).then(|| agg.goal_loss_sum / agg.goal_steps as f64),
             path_cost: (agg.path_cost_episodes > 0)
                 .then(|| agg.path_cost_sum / agg.path_cost_episodes as f64),
+            scst_spl: (agg.scst_episodes > 0).then(|| {
+                let n = agg.scst_episodes as f64;
+                [agg.scst_sampled_spl / n, agg.scst_greedy_spl / n]
+            }),
             expert_agreement: agg.agree as f64 / agg.steps.max(1) as f64,
             val,
             lr,

@@ -410,6 +410,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             goal_weight: opts.goal_weight,
             near_goal_stop: opts.near_goal_stop,
             path_cost_weight: opts.path_cost_weight,
+            scst_weight: opts.scst_weight,
             clip_norm: opts.clip_norm,
             feature_dropout: opts.feature_dropout,
             seed: opts.seed,

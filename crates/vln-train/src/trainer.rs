@@ -2,7 +2,7 @@
 //! checkpoint format, in `package.rs`).
 
 use crate::feature_dropout::episode_dropout;
-use crate::{adamw, expert, GoalHead, Hyper, PathCost, Result, TrainPolicy};
+use crate::{adamw, expert, self_critic, GoalHead, Hyper, PathCost, Result, TrainPolicy};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use gridmm::{GridMM, GridMMConfig};
@@ -43,6 +43,11 @@ pub struct BatchStats {
     /// plus the failure charge, [`crate::PathCost`]).
     pub path_cost_episodes: usize,
     pub path_cost_sum: f64,
+    /// Sampled episodes under the self-critical term, and their sampled and greedy walks'
+    /// summed SPL (`crate::self_critic`).
+    pub scst_episodes: usize,
+    pub scst_sampled_spl: f64,
+    pub scst_greedy_spl: f64,
     pub agree: usize,
     pub grad_norm: f64,
     /// Thread-seconds in rollouts (forward) and in backward.
@@ -62,9 +67,19 @@ impl BatchStats {
         self.goal_steps += o.goal_steps;
         self.path_cost_episodes += o.path_cost_episodes;
         self.path_cost_sum += o.path_cost_sum;
+        self.scst_episodes += o.scst_episodes;
+        self.scst_sampled_spl += o.scst_sampled_spl;
+        self.scst_greedy_spl += o.scst_greedy_spl;
         self.agree += o.agree;
         self.fwd_secs += o.fwd_secs;
         self.bwd_secs += o.bwd_secs;
+    }
+}
+
+fn task_of(h: &Hyper) -> vln_data::Task {
+    match h.task_is_reverie {
+        true => vln_data::Task::Reverie,
+        false => vln_data::Task::R2r,
     }
 }
 
@@ -192,10 +207,7 @@ impl Trainer {
                 || ctx.hyper.near_goal_stop > 0.0
                 || ctx.hyper.path_cost_weight > 0.0
             {
-                let task = match ctx.hyper.task_is_reverie {
-                    true => vln_data::Task::Reverie,
-                    false => vln_data::Task::R2r,
-                };
+                let task = task_of(&ctx.hyper);
                 let reference: Vec<usize> = ep
                     .path
                     .iter()
@@ -209,11 +221,25 @@ impl Trainer {
             },
             goal_losses: Vec::new(),
             path_cost: (ctx.hyper.path_cost_weight > 0.0 && !teacher).then(PathCost::default),
+            sampled_logps: (ctx.hyper.scst_weight > 0.0 && !teacher).then(Vec::new),
             agree: 0,
         };
         let t0 = Instant::now();
         let text = nav.encode_text(ep)?;
-        nav.run_with(ep, &text, Some(&mut pol))?;
+        let walked = nav.run_with(ep, &text, Some(&mut pol))?;
+        // The self-critical baseline: the same model's greedy walk of this instruction.
+        let scst = match &pol.sampled_logps {
+            Some(logps) => {
+                let greedy = nav.run(ep, &text)?;
+                let task = task_of(&ctx.hyper);
+                let (s, g) = (
+                    self_critic::spl_of(task, &scan, ep, &walked.path),
+                    self_critic::spl_of(task, &scan, ep, &greedy.path),
+                );
+                Some((self_critic::loss(logps, s, g, ctx.hyper.scst_weight)?, s, g))
+            }
+            None => None,
+        };
         let fwd_secs = t0.elapsed().as_secs_f64();
         let mut st = BatchStats {
             episodes: 1,
@@ -231,6 +257,12 @@ impl Trainer {
             .chain(pol.goal_losses.iter())
             .cloned()
             .collect();
+        if let Some((l, s, g)) = scst {
+            all.extend(l);
+            st.scst_episodes = 1;
+            st.scst_sampled_spl = s;
+            st.scst_greedy_spl = g;
+        }
         if let Some(pc) = &pol.path_cost {
             if let Some((l, cost)) = pc.loss(ctx.hyper.path_cost_weight)? {
                 all.push(l);

@@ -141,6 +141,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             goal_weight: 0.0,
             near_goal_stop: 0.0,
             path_cost_weight: 0.0,
+            scst_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
             seed: 5,
@@ -509,5 +510,45 @@ fn the_path_cost_term_charges_sampled_walks_only() {
     // Teacher-forced episodes walk the expert's path: nothing is charged, nothing changes.
     let forced = path_cost_steps(&e, 1.0, 1.0);
     assert_eq!(forced, path_cost_steps(&e, 0.0, 1.0));
+    assert_eq!(forced[0].1, 0);
+}
+
+/// Two batch steps at self-critical weight `w` and teacher ratio `tr`: each step's (navigation
+/// CE sum, charged episodes, sampled SPL sum, greedy SPL sum).
+fn scst_steps(e: &Env, w: f64, tr: f64) -> Vec<(f64, usize, f64, f64)> {
+    let text = FakeText;
+    let mut c = ctx(e, &text, tr);
+    c.hyper.scst_weight = w;
+    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
+    let b = batch(e);
+    (0..2)
+        .map(|_| {
+            let s = t.batch_step(&c, &b).unwrap();
+            (
+                s.nav_loss_sum,
+                s.scst_episodes,
+                s.scst_sampled_spl,
+                s.scst_greedy_spl,
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn the_self_critical_term_reads_sampled_and_greedy_walks_only_when_sampling() {
+    let e = env();
+    let off = scst_steps(&e, 0.0, 0.0);
+    let on = scst_steps(&e, 1.0, 0.0);
+    assert_eq!(off[0].1, 0, "off: no greedy walks");
+    assert_eq!(on[0].1, e.eps.len(), "one greedy walk per sampled episode");
+    for &(_, n, s, g) in &on {
+        assert!((0.0..=n as f64).contains(&s) && (0.0..=n as f64).contains(&g));
+    }
+    assert_eq!(on[0].0, off[0].0, "the term adds no imitation loss");
+    assert_eq!(scst_steps(&e, 1.0, 0.0), on, "reproducible");
+    // (An untrained navigator's walks all fail, so the advantage, and the term, is 0 here;
+    // its sign and size are the unit tests' in `self_critic`.)
+    let forced = scst_steps(&e, 1.0, 1.0);
+    assert_eq!(forced, scst_steps(&e, 0.0, 1.0));
     assert_eq!(forced[0].1, 0);
 }

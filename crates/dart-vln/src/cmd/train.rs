@@ -59,6 +59,13 @@ pub struct TrainArgs {
     /// the imitation loss that sees whole walks, as SPL does.
     #[arg(long, default_value_t = 0.0, value_name = "W")]
     pub path_cost_weight: f64,
+    /// Weight W of the self-critical SPL term on the sampled (not teacher-forced) rollouts (0 =
+    /// off): each sampled walk's SPL minus the SPL of the model's greedy walk of the same
+    /// instruction weighs the sum of its decisions' log-probabilities, times W (a policy
+    /// gradient with the greedy walk as baseline; one more forward-only rollout per sampled
+    /// episode).
+    #[arg(long, default_value_t = 0.0, value_name = "W")]
+    pub scst_weight: f64,
     /// REVERIE: add the learned name-match term `og_match_scale · cos(object name, instruction)`
     /// to the object logits (config `og_text_match`); `false` trains the upstream `og_head` alone.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
@@ -167,6 +174,12 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             a.path_cost_weight
         );
     }
+    if !(a.scst_weight >= 0.0 && a.scst_weight.is_finite()) {
+        anyhow::bail!(
+            "--scst-weight {}: a weight must be finite and ≥ 0",
+            a.scst_weight
+        );
+    }
     let semantic = match a.features {
         Some(f) => f,
         None => {
@@ -208,6 +221,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.goal_weight = a.goal_weight;
     o.near_goal_stop = a.near_goal_stop;
     o.path_cost_weight = a.path_cost_weight;
+    o.scst_weight = a.scst_weight;
     let mut cfg = vln_train::small_config(a.task, &features);
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
