@@ -111,7 +111,8 @@ mod tests {
         p.record_stop(lp(-0.25), false);
         assert_eq!(p.costs_to_go(), vec![14.0, 10.0, 10.0]);
         let (l, c) = p.loss(0.5).unwrap().unwrap();
-        let want = 0.5 * (-1.0 * 1.4 - 0.5 * 1.0 - 0.25 * 1.0);
+        // Σ log π · C / 10: −1 · 1.4 − 0.5 · 1.0 − 0.25 · 1.0, times W = 0.5.
+        let want = -0.5 * (1.4 + 0.5 + 0.25);
         assert!((l.to_scalar::<f32>().unwrap() as f64 - want).abs() < 1e-6);
         assert_eq!(c, 14.0);
         assert!(PathCost::default().loss(1.0).unwrap().is_none());

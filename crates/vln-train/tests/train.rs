@@ -477,19 +477,22 @@ fn the_goal_head_is_checkpointed_beside_the_model_and_resumed() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Two batch steps at path-cost weight `w` and teacher ratio `tr`: each step's (navigation CE
-/// sum, path-cost episodes, path-cost sum).
-fn path_cost_steps(e: &Env, w: f64, tr: f64) -> Vec<(f64, usize, f64)> {
+/// Two batch steps at teacher ratio `tr` with `set` applied to the hyper-parameters.
+fn two_steps(e: &Env, tr: f64, set: impl Fn(&mut Hyper)) -> Vec<vln_train::BatchStats> {
     let text = FakeText;
     let mut c = ctx(e, &text, tr);
-    c.hyper.path_cost_weight = w;
+    set(&mut c.hyper);
     let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
     let b = batch(e);
-    (0..2)
-        .map(|_| {
-            let s = t.batch_step(&c, &b).unwrap();
-            (s.nav_loss_sum, s.path_cost_episodes, s.path_cost_sum)
-        })
+    (0..2).map(|_| t.batch_step(&c, &b).unwrap()).collect()
+}
+
+/// [`two_steps`] at path-cost weight `w`: each step's (navigation CE sum, path-cost episodes,
+/// path-cost sum).
+fn path_cost_steps(e: &Env, w: f64, tr: f64) -> Vec<(f64, usize, f64)> {
+    two_steps(e, tr, |h| h.path_cost_weight = w)
+        .iter()
+        .map(|s| (s.nav_loss_sum, s.path_cost_episodes, s.path_cost_sum))
         .collect()
 }
 
@@ -513,23 +516,14 @@ fn the_path_cost_term_charges_sampled_walks_only() {
     assert_eq!(forced[0].1, 0);
 }
 
-/// Two batch steps at self-critical weight `w` and teacher ratio `tr`: each step's (navigation
-/// CE sum, charged episodes, sampled SPL sum, greedy SPL sum).
+/// [`two_steps`] at self-critical weight `w`: each step's (navigation CE sum, charged
+/// episodes, sampled SPL sum, greedy SPL sum).
 fn scst_steps(e: &Env, w: f64, tr: f64) -> Vec<(f64, usize, f64, f64)> {
-    let text = FakeText;
-    let mut c = ctx(e, &text, tr);
-    c.hyper.scst_weight = w;
-    let mut t = Trainer::new(&tiny(), 11, 3e-3, 0.0).unwrap();
-    let b = batch(e);
-    (0..2)
-        .map(|_| {
-            let s = t.batch_step(&c, &b).unwrap();
-            (
-                s.nav_loss_sum,
-                s.scst_episodes,
-                s.scst_sampled_spl,
-                s.scst_greedy_spl,
-            )
+    two_steps(e, tr, |h| h.scst_weight = w)
+        .iter()
+        .map(|s| {
+            let n = s.scst_episodes;
+            (s.nav_loss_sum, n, s.scst_sampled_spl, s.scst_greedy_spl)
         })
         .collect()
 }
