@@ -15,18 +15,24 @@ use vln_scans::Scan;
 use vln_tasks::Episode;
 
 /// SPL of a walk `walked` (viewpoint ids, one per hop, as [`vln_nav::EpisodeResult::path`])
-/// of `ep` (0 when it fails), by the scoring rule.
-pub(crate) fn spl_of(task: Task, scan: &Scan, ep: &Episode, walked: &[String]) -> f64 {
-    let idx = |ids: &[String]| -> Vec<usize> {
-        ids.iter().filter_map(|v| scan.index_of(v).ok()).collect()
-    };
-    let path = idx(walked);
-    let reference = idx(&ep.path);
+/// of `ep` (0 when it fails), by the scoring rule; `reference` and `goals` are the episode's
+/// viewpoint indices, computed once by the caller for both walks.
+pub(crate) fn spl_of(
+    task: Task,
+    scan: &Scan,
+    ep: &Episode,
+    walked: &[String],
+    reference: &[usize],
+    goals: &[usize],
+) -> f64 {
+    let path: Vec<usize> = walked
+        .iter()
+        .filter_map(|v| scan.index_of(v).ok())
+        .collect();
     if path.is_empty() || reference.is_empty() {
         return 0.0;
     }
-    let goals = crate::expert::goal_indices(scan, ep);
-    vln_metrics::score_episode(task, scan, ep, &path, &reference, &goals, None).spl
+    vln_metrics::score_episode(task, scan, ep, &path, reference, goals, None).spl
 }
 
 /// `−weight · (sampled − greedy) · Σ_t log π(a_t)` over the sampled decisions' log-probabilities
@@ -58,20 +64,15 @@ mod tests {
         let eps = vln_tasks::load_split(&d, Task::R2r, "val_seen").expect("split");
         let ep = &eps[0];
         let scan = scans.get(&ep.scan).unwrap();
-        assert_eq!(
-            spl_of(Task::R2r, &scan, ep, &ep.path),
-            1.0,
-            "the reference path"
-        );
-        assert_eq!(
-            spl_of(Task::R2r, &scan, ep, &ep.path[..1]),
-            0.0,
-            "standing still"
-        );
+        let reference: Vec<usize> = ep.path.iter().map(|v| scan.index_of(v).unwrap()).collect();
+        let goals = crate::expert::goal_indices(&scan, ep);
+        let spl_of = |walk: &[String]| spl_of(Task::R2r, &scan, ep, walk, &reference, &goals);
+        assert_eq!(spl_of(&ep.path), 1.0, "the reference path");
+        assert_eq!(spl_of(&ep.path[..1]), 0.0, "standing still");
         // There and back again, then on to the goal: the same end, a longer walk.
         let mut detour = ep.path.clone();
         detour.splice(3..3, [ep.path[1].clone(), ep.path[2].clone()]);
-        let spl = spl_of(Task::R2r, &scan, ep, &detour);
+        let spl = spl_of(&detour);
         assert!(0.0 < spl && spl < 1.0, "{spl}");
     }
 

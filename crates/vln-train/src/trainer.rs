@@ -182,6 +182,12 @@ impl Trainer {
         }
         let scan = ctx.scans.get(&ep.scan)?;
         let goals = expert::goal_indices(&scan, ep);
+        // The reference path's viewpoints (success rule and SPL); a handful of lookups.
+        let reference: Vec<usize> = ep
+            .path
+            .iter()
+            .filter_map(|v| scan.index_of(v).ok())
+            .collect();
         let mut mode = Rng::derive(ctx.hyper.seed, key, 1);
         let teacher = mode.uniform() < ctx.hyper.teacher_ratio;
         let mut pol = TrainPolicy {
@@ -208,11 +214,6 @@ impl Trainer {
                 || ctx.hyper.path_cost_weight > 0.0
             {
                 let task = task_of(&ctx.hyper);
-                let reference: Vec<usize> = ep
-                    .path
-                    .iter()
-                    .filter_map(|v| scan.index_of(v).ok())
-                    .collect();
                 (0..scan.len())
                     .map(|v| vln_metrics::success_at(task, &scan, v, &reference, &goals))
                     .collect()
@@ -232,10 +233,10 @@ impl Trainer {
             Some(logps) => {
                 let greedy = nav.run(ep, &text)?;
                 let task = task_of(&ctx.hyper);
-                let (s, g) = (
-                    self_critic::spl_of(task, &scan, ep, &walked.path),
-                    self_critic::spl_of(task, &scan, ep, &greedy.path),
-                );
+                let spl = |walk: &[String]| {
+                    self_critic::spl_of(task, &scan, ep, walk, &reference, &goals)
+                };
+                let (s, g) = (spl(&walked.path), spl(&greedy.path));
                 Some((self_critic::loss(logps, s, g, ctx.hyper.scst_weight)?, s, g))
             }
             None => None,
