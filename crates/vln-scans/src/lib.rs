@@ -227,6 +227,15 @@ impl Scan {
         self.dist[a * self.len() + b]
     }
 
+    /// Shortest-path distance from `a` to the nearest of `targets` (∞ when none is reachable):
+    /// the distance to a goal set, as the expert, the trainer's path cost and `show` read it.
+    pub fn distance_to_nearest(&self, a: usize, targets: &[usize]) -> f64 {
+        targets
+            .iter()
+            .map(|&t| self.distance(a, t))
+            .fold(f64::INFINITY, f64::min)
+    }
+
     /// Euclidean distance between two viewpoints.
     pub fn euclidean(&self, a: usize, b: usize) -> f64 {
         nalgebra::distance(&self.viewpoints[a].pos, &self.viewpoints[b].pos)
@@ -407,6 +416,8 @@ mod tests {
         );
         assert!((s.euclidean(i("a"), i("d")) - 4.0).abs() < 1e-12);
         assert!((s.distance(i("d"), i("e")) - 10.0).abs() < 1e-12);
+        assert!((s.distance_to_nearest(i("a"), &[i("d"), i("c")]) - 7.0).abs() < 1e-12);
+        assert_eq!(s.distance_to_nearest(i("a"), &[]), f64::INFINITY);
         assert_eq!(
             s.shortest_path(i("a"), i("d")).unwrap(),
             vec![i("a"), i("b"), i("c"), i("d")]

@@ -18,14 +18,6 @@ pub fn goal_indices(scan: &Scan, ep: &vln_tasks::Episode) -> Vec<usize> {
     g
 }
 
-/// Metres from `v` to the nearest of `goals` on the full scan graph (∞ when none is reachable).
-pub fn distance_to_goal(scan: &Scan, v: usize, goals: &[usize]) -> f64 {
-    goals
-        .iter()
-        .map(|&g| scan.distance(v, g))
-        .fold(f64::INFINITY, f64::min)
-}
-
 /// The expert's score index at `cur`: 0 (STOP) at a goal; otherwise `j + 1` for the
 /// non-visited node `nodes[j]` minimising `d(cur, v) + min_g d(v, g)` on the full scan graph
 /// (first minimum wins); `None` when no non-visited node is reachable.
@@ -39,7 +31,7 @@ pub fn expert_action(
     if goals.contains(&cur) {
         return Some(0);
     }
-    let to_goal = |v: usize| distance_to_goal(scan, v, goals);
+    let to_goal = |v: usize| scan.distance_to_nearest(v, goals);
     let mut best: Option<(usize, f64)> = None;
     for (j, &v) in nodes.iter().enumerate() {
         if visited.contains(&v) {

@@ -136,7 +136,7 @@ impl Policy for TrainPolicy<'_> {
                 pc.record_stop(logp, succeeds(s.cur));
             } else {
                 let v = s.nodes[a - 1];
-                let to_goal = |x: usize| expert::distance_to_goal(s.scan, x, self.goals);
+                let to_goal = |x: usize| s.scan.distance_to_nearest(x, self.goals);
                 let walk = s.graph.distance(s.cur, v);
                 pc.record_move(logp, walk, to_goal(s.cur), to_goal(v), succeeds(v));
             }

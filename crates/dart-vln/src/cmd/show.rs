@@ -164,10 +164,7 @@ pub fn render(
     // Legend labels first: the legend box is sized to the longest.
     let mut labels = vec![format!("reference ({:.1} m)", path_len(scan, &reference))];
     for ((v, _), path) in paths.iter().zip(&drawn) {
-        let ne = goals
-            .iter()
-            .map(|&g| scan.distance(*path.last().unwrap_or(&start), g))
-            .fold(f64::INFINITY, f64::min);
+        let ne = scan.distance_to_nearest(*path.last().unwrap_or(&start), &goals);
         labels.push(format!(
             "{v} ({:.1} m, NE {:.1} m)",
             path_len(scan, path),
