@@ -83,6 +83,23 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
         "{err}"
     );
 
+    // One that also reads the instruction-match summary of the views here (the shipped model
+    // has match columns): 2 × 128 token entries + 7 scalars + 6 match columns.
+    let pkg3 = d.join("all-match");
+    let (ok, _, err) = fit(
+        &pkg3,
+        &["--epochs", "2", "--hidden", "4", "--inputs", "all-match"],
+    );
+    assert!(ok, "{err}");
+    assert_eq!(read_json(&pkg3.join("stop-head-log.json"))["inputs"], "all-match");
+    let head = vln_nav::StopHead::load(&pkg3.join("stop-head.safetensors")).unwrap();
+    assert_eq!(head.inputs(), 2 * 128 + 7 + 6);
+    let (ok, _, err) = eval(pkg3.to_str(), &[], &d.join("all-match.json"));
+    assert!(
+        ok && err.contains("STOP critic gives success at least 0.5"),
+        "{err}"
+    );
+
     // A package whose critic file is missing, a bad probability, the model's own folder as --out.
     std::fs::remove_file(pkg.join("stop-head.safetensors")).unwrap();
     let (ok, _, err) = eval(Some(pkg_s), &[], &d.join("none.json"));

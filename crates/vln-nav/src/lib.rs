@@ -494,6 +494,8 @@ struct Rollout<'n, 'a, 'p> {
     best_stop_prob: f32,
     walked: f64,
     instr_words: usize,
+    /// The instruction-match summary of the views at the current viewpoint (critic input).
+    here_match: [f32; text_match::HERE_COLS],
     /// The rooms the instruction names, for models with room-match columns.
     rooms: Option<room_match::RoomMentions>,
 }
@@ -560,6 +562,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             best_stop_prob: 0.0,
             walked: 0.0,
             instr_words: ep.instruction.split_whitespace().count(),
+            here_match: [0.0; text_match::HERE_COLS],
             rooms: (!nav.cfg.view_room_match.is_empty())
                 .then(|| room_match::RoomMentions::of(&ep.instruction)),
         })

@@ -160,7 +160,7 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 instr_id: self.ep.instr_id.clone(),
                 source: Box::new(source),
             })?;
-        self.match_text(&mut obs)?;
+        self.here_match = self.match_text(&mut obs)?;
         self.check_obs(&obs)?;
         self.loop_state.begin_step(&cur);
         self.gmap.step_ids.insert(cur, t + 1);
@@ -432,23 +432,24 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
                 from_start: self.scan.euclidean(self.path[0], cur),
                 visited: visited.len(),
                 instr_words: self.instr_words,
+                here_match: self.here_match,
             };
             stop_head::stop_features(&s.stop_token, &s.cur_token, &ctx)
         });
         self.best_stop_prob = self.best_stop_prob.max(probs[0]);
         let critic = match (nav.cfg.stop_head, nav.stop_head, &features) {
             (Some(_), Some(head), Some(x)) => {
-                let x = head.input_of(x);
-                if x.len() != head.inputs() {
+                let Some(x) = head.input_of(x) else {
                     return Err(NavError::Input {
                         instr_id: self.ep.instr_id.clone(),
                         msg: format!(
-                            "the STOP critic takes {} inputs, this model gives {}",
+                            "the STOP critic takes {} inputs, which are none of the parts of \
+                             the {} this model gives",
                             head.inputs(),
                             x.len()
                         ),
                     });
-                }
+                };
                 Some(head.prob(x))
             }
             _ => None,
@@ -572,8 +573,9 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
     }
 
     /// Appends the instruction-match and then the room-match columns the model was trained
-    /// with (if any).
-    fn match_text(&self, obs: &mut Observation) -> Result<(), NavError> {
+    /// with (if any); gives the STOP critic's summary of the instruction-match columns
+    /// ([`text_match::here_columns`]).
+    fn match_text(&self, obs: &mut Observation) -> Result<[f32; text_match::HERE_COLS], NavError> {
         let bad = |msg: String| NavError::Input {
             instr_id: self.ep.instr_id.clone(),
             msg,
@@ -588,10 +590,11 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
             )));
         }
         self.match_sentences(obs, &bad)?;
+        let here = text_match::here_columns(obs, self.nav.cfg.view_text_match.len(), 0);
         if let Some(m) = &self.rooms {
             room_match::append_room_columns(obs, rooms, m);
         }
-        Ok(())
+        Ok(here)
     }
 
     /// The instruction-match columns ([`text_match`]).

@@ -10,8 +10,9 @@
 //!
 //! Input ([`stop_features`]): the [STOP] token of the graph map and the current viewpoint's
 //! [CLS] token after the fusion encoder, the navigator's STOP probability (now and its best so
-//! far), and progress cues ([`StopContext`]); or the scalars alone ([`StopHead::reads_tokens`]),
-//! which do not depend on the houses the navigator has seen. Standardised, then `Linear → ReLU → Linear → sigmoid`. One file owns the weights
+//! far), progress cues and how well the views here match the instruction ([`StopContext`]); or
+//! a part of that ([`StopInputs`]): the scalars alone do not depend on the houses the
+//! navigator has seen. Standardised, then `Linear → ReLU → Linear → sigmoid`. One file owns the weights
 //! ([`STOP_HEAD_FILE`], read and written only here); the math is small enough that plain loops
 //! are faster than tensor calls at batch 1.
 
@@ -24,6 +25,67 @@ pub const STOP_HEAD_FILE: &str = "stop-head.safetensors";
 
 /// Scalar inputs after the two token states ([`StopContext::scalars`]).
 pub const SCALAR_FEATURES: usize = 7;
+
+/// Instruction-match inputs after the scalars ([`StopContext::here_match`]).
+pub const MATCH_FEATURES: usize = crate::text_match::HERE_COLS;
+
+/// Which parts of a [`stop_features`] input (token states, scalars, match columns) a critic
+/// reads. A critic's input count says which ([`StopInputs::of`]), so a package needs no
+/// further field and critics fitted before the match columns existed read as they did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopInputs {
+    /// Token states and scalars.
+    All,
+    /// The scalars alone.
+    Scalars,
+    /// Token states, scalars and the match columns.
+    AllMatch,
+    /// The scalars and the match columns.
+    ScalarsMatch,
+}
+
+impl StopInputs {
+    /// The `--inputs` names, in the order of [`StopInputs::parse`].
+    pub const NAMES: [&'static str; 4] = ["all", "scalars", "all-match", "scalars-match"];
+
+    pub fn parse(name: &str) -> Option<Self> {
+        let all = [Self::All, Self::Scalars, Self::AllMatch, Self::ScalarsMatch];
+        Self::NAMES.iter().position(|n| *n == name).map(|k| all[k])
+    }
+
+    /// The part of `x`, a [`stop_features`] input, this kind reads.
+    pub fn select(self, x: &[f32]) -> &[f32] {
+        let tokens = x.len().saturating_sub(SCALAR_FEATURES + MATCH_FEATURES);
+        let scalars_end = tokens + SCALAR_FEATURES;
+        match self {
+            Self::All => &x[..scalars_end],
+            Self::Scalars => &x[tokens..scalars_end],
+            Self::AllMatch => x,
+            Self::ScalarsMatch => &x[tokens..],
+        }
+    }
+
+    /// The kind whose part of a `features`-long input has `inputs` entries; `None` if none
+    /// has, or two have (token states as wide as the match columns, which no model has).
+    pub fn of(inputs: usize, features: usize) -> Option<Self> {
+        let tokens = features.checked_sub(SCALAR_FEATURES + MATCH_FEATURES)?;
+        let mut kinds = [Self::All, Self::Scalars, Self::AllMatch, Self::ScalarsMatch]
+            .into_iter()
+            .filter(|k| {
+                inputs
+                    == match k {
+                        Self::All => tokens + SCALAR_FEATURES,
+                        Self::Scalars => SCALAR_FEATURES,
+                        Self::AllMatch => features,
+                        Self::ScalarsMatch => SCALAR_FEATURES + MATCH_FEATURES,
+                    }
+            });
+        match (kinds.next(), kinds.next()) {
+            (Some(k), None) => Some(k),
+            _ => None,
+        }
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum StopHeadError {
@@ -56,6 +118,9 @@ pub struct StopContext {
     pub visited: usize,
     /// Words of the instruction.
     pub instr_words: usize,
+    /// The instruction-match columns summarised over the views here
+    /// ([`crate::text_match::here_columns`]; zeros for a model without them).
+    pub here_match: [f32; MATCH_FEATURES],
 }
 
 impl StopContext {
@@ -75,18 +140,16 @@ impl StopContext {
     }
 }
 
-/// What the critic reads at one decision: the two token states, then [`StopContext::scalars`].
+/// What a critic can read at one decision: the two token states, then
+/// [`StopContext::scalars`], then [`StopContext::here_match`].
 pub fn stop_features(stop_token: &[f32], cur_token: &[f32], ctx: &StopContext) -> Vec<f32> {
-    let mut x = Vec::with_capacity(stop_token.len() + cur_token.len() + SCALAR_FEATURES);
+    let mut x =
+        Vec::with_capacity(stop_token.len() + cur_token.len() + SCALAR_FEATURES + MATCH_FEATURES);
     x.extend_from_slice(stop_token);
     x.extend_from_slice(cur_token);
     x.extend_from_slice(&ctx.scalars());
+    x.extend_from_slice(&ctx.here_match);
     x
-}
-
-/// The scalars at the end of a [`stop_features`] input (what a scalars-only critic reads).
-pub fn scalar_tail(x: &[f32]) -> &[f32] {
-    &x[x.len().saturating_sub(SCALAR_FEATURES)..]
 }
 
 /// `sigmoid(w2 · relu(W1 · (x − mean) / std + b1) + b2)`.
@@ -111,10 +174,9 @@ impl StopHead {
         self.b1.len()
     }
 
-    /// Whether it reads the token states too, or only [`StopContext::scalars`] (a critic with
-    /// exactly [`SCALAR_FEATURES`] inputs).
+    /// Whether it reads the token states too, or only the scalars (and match columns).
     pub fn reads_tokens(&self) -> bool {
-        self.inputs() != SCALAR_FEATURES
+        ![SCALAR_FEATURES, SCALAR_FEATURES + MATCH_FEATURES].contains(&self.inputs())
     }
 
     /// The standardised input (what the first layer sees); also the training side's input.
@@ -125,12 +187,10 @@ impl StopHead {
             .collect()
     }
 
-    /// What this critic reads of a [`stop_features`] input: all of it, or [`scalar_tail`].
-    pub fn input_of<'x>(&self, features: &'x [f32]) -> &'x [f32] {
-        match self.reads_tokens() {
-            true => features,
-            false => scalar_tail(features),
-        }
+    /// What this critic reads of a [`stop_features`] input ([`StopInputs::of`]); `None` when
+    /// no part of it has this critic's input count (a critic of another model).
+    pub fn input_of<'x>(&self, features: &'x [f32]) -> Option<&'x [f32]> {
+        StopInputs::of(self.inputs(), features.len()).map(|k| k.select(features))
     }
 
     /// The probability that stopping here succeeds. `x` must have [`Self::inputs`] entries.
@@ -237,6 +297,34 @@ mod tests {
             w2: vec![1.5, -2.0],
             b2: 0.1,
         }
+    }
+
+    #[test]
+    fn each_kind_reads_its_part_and_the_input_count_names_the_kind() {
+        // Two 4-wide token states, 7 scalars, the match columns.
+        let n = 8 + SCALAR_FEATURES + MATCH_FEATURES;
+        let x: Vec<f32> = (0..n).map(|k| k as f32).collect();
+        let scalars: Vec<f32> = (8..8 + SCALAR_FEATURES).map(|k| k as f32).collect();
+        assert_eq!(StopInputs::Scalars.select(&x), &scalars[..]);
+        assert_eq!(StopInputs::All.select(&x), &x[..8 + SCALAR_FEATURES]);
+        assert_eq!(StopInputs::AllMatch.select(&x), &x[..]);
+        assert_eq!(StopInputs::ScalarsMatch.select(&x), &x[8..]);
+        // Token states as wide as the match columns: two kinds read as many, so neither.
+        let m = MATCH_FEATURES;
+        assert_eq!(
+            StopInputs::of(m + SCALAR_FEATURES, 2 * m + SCALAR_FEATURES),
+            None
+        );
+        for (k, name) in StopInputs::NAMES.iter().enumerate() {
+            let kind = StopInputs::parse(name).unwrap();
+            assert_eq!(StopInputs::of(kind.select(&x).len(), n), Some(kind), "{k}");
+        }
+        assert_eq!(StopInputs::parse("tokens"), None);
+        assert_eq!(StopInputs::of(5, n), None);
+        let mut h = head();
+        assert_eq!(h.input_of(&x), None, "3 inputs: no part of these features");
+        h.mean = vec![0.0; SCALAR_FEATURES];
+        assert_eq!(h.input_of(&x), Some(&scalars[..]));
     }
 
     #[test]

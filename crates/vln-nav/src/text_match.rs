@@ -73,6 +73,43 @@ pub fn append_match_columns(
     });
 }
 
+/// Match ranges [`here_columns`] summarises (the caption and the crop captions).
+pub const HERE_RANGES: usize = 2;
+
+/// Columns of [`here_columns`]: per summarised range, the best over the viewpoint's views.
+pub const HERE_COLS: usize = 3 * HERE_RANGES;
+
+/// What the views at this viewpoint say about stopping here, read off the match columns that
+/// [`append_match_columns`] appended (`ranges` of them, the last columns of each row but
+/// `after`): for each of the first [`HERE_RANGES`] ranges, the best over the 36 views of the
+/// cosine with the last step, with the best-matching step and with the whole instruction;
+/// zeros where a model has fewer ranges.
+///
+/// Why: they say whether the goal the instruction's last step describes is in sight, from
+/// sentence similarities alone, which do not depend on the houses a model was trained in (the
+/// STOP critic's token states do).
+pub fn here_columns(obs: &Observation, ranges: usize, after: usize) -> [f32; HERE_COLS] {
+    let mut out = [0f32; HERE_COLS];
+    let dv = obs.view_dim;
+    let Some(first) = dv.checked_sub(after + ranges * MATCH_COLS) else {
+        return out;
+    };
+    for k in 0..ranges.min(HERE_RANGES) {
+        let c = first + k * MATCH_COLS;
+        let best = |j: usize| {
+            obs.views
+                .chunks_exact(dv)
+                .map(|row| row[c + j])
+                .fold(f32::NEG_INFINITY, f32::max)
+        };
+        // Columns: best step 0, first 1, last 2, whole 3.
+        out[3 * k] = best(2);
+        out[3 * k + 1] = best(0);
+        out[3 * k + 2] = best(3);
+    }
+    out.map(|v| if v.is_finite() { v } else { 0.0 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -100,5 +137,11 @@ mod tests {
                 0.0, 1.0, 0.0, 9.0, 1.0, 0.0, 1.0, 0.8, 1.0
             ]
         );
+        // The second view shows the last step (cosine 1), the first the whole best (0.6).
+        assert_eq!(here_columns(&obs, 1, 0), [1.0, 1.0, 0.8, 0.0, 0.0, 0.0]);
+        // Two more columns after the match columns (a room match) are skipped.
+        obs.append_view_columns(2, |_| [5.0, 5.0]);
+        assert_eq!(here_columns(&obs, 1, 2), [1.0, 1.0, 0.8, 0.0, 0.0, 0.0]);
+        assert_eq!(here_columns(&obs, 0, 2), [0.0; HERE_COLS]);
     }
 }

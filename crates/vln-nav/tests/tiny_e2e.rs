@@ -602,7 +602,8 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
     use vln_nav::StopHead;
     let s = setup(Task::R2r, 53, 12);
     let hidden = s.model.config().hidden_size;
-    let d = 2 * hidden + vln_nav::stop_head::SCALAR_FEATURES;
+    let k = vln_nav::stop_head::SCALAR_FEATURES;
+    let d = 2 * hidden + k;
     let plain_nav = navigator(&s, NavConfig::default());
     let collected: Vec<_> = s
         .episodes
@@ -620,8 +621,11 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
                 .stop_features
                 .as_ref()
                 .expect("a collecting run keeps the input");
-            assert_eq!(f.len(), d);
-            let scalars = &f[2 * hidden..];
+            let m = vln_nav::stop_head::MATCH_FEATURES;
+            assert_eq!(f.len(), d + m);
+            // No match columns in this model: their summary is zero.
+            assert_eq!(&f[d..], &vec![0.0; m][..]);
+            let scalars = &f[2 * hidden..d];
             assert_eq!(
                 scalars[..3],
                 [x.probs[0], best, t as f32 / 15.0],
@@ -684,7 +688,6 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
     );
     let by_head = with(&threshold_like, Some(0.5), NavConfig::default());
     // The same critic on the scalars alone (its first input is STOP's probability).
-    let k = vln_nav::stop_head::SCALAR_FEATURES;
     let scalars_only = StopHead {
         mean: vec![0.0; k],
         std: vec![1.0; k],
@@ -747,7 +750,8 @@ fn stop_head_stops_where_the_critic_reaches_its_threshold() {
             a.instr_id
         );
         for (x, y) in ta.iter().zip(tb) {
-            let want = reads_states.prob(x.stop_features.as_ref().unwrap());
+            let f = x.stop_features.as_ref().unwrap();
+            let want = reads_states.prob(reads_states.input_of(f).unwrap());
             assert_eq!(y.stop_head, Some(want));
             assert_eq!((&x.viewpoint, x.action), (&y.viewpoint, y.action));
             q.push(want);

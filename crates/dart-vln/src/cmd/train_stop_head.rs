@@ -7,7 +7,8 @@ use anyhow::Context;
 use dart::Variant;
 use std::path::PathBuf;
 use vln_data::Task;
-use vln_nav::{stop_head::STOP_HEAD_FILE, ModelPackage};
+use vln_nav::stop_head::{StopInputs, STOP_HEAD_FILE};
+use vln_nav::ModelPackage;
 use vln_train::{StopCriticOptions, StopSample};
 
 #[derive(clap::Args)]
@@ -36,9 +37,11 @@ pub struct TrainStopHeadArgs {
     #[arg(long, default_value = "0.5", value_parser = crate::args::parse_probability)]
     pub threshold: f32,
     /// What the critic reads: `all` (the navigator's [STOP] and current-viewpoint token states
-    /// and the scalars) or `scalars` (STOP probability now and best so far, decision index,
-    /// metres walked, metres from the start, nodes visited, instruction words).
-    #[arg(long, default_value = "all", value_parser = ["all", "scalars"])]
+    /// and the scalars), `scalars` (STOP probability now and best so far, decision index,
+    /// metres walked, metres from the start, nodes visited, instruction words), or either with
+    /// `-match` (plus, for the caption and the crop captions, the best over the views here of
+    /// the cosine with the instruction's last step, its best-matching step and the whole).
+    #[arg(long, default_value = "all", value_parser = vln_nav::stop_head::StopInputs::NAMES)]
     pub inputs: String,
     /// Hidden units of the critic.
     #[arg(long, default_value_t = 64)]
@@ -62,6 +65,7 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
     if a.out == model_dir {
         anyhow::bail!("--out {}: the model's own folder", a.out.display());
     }
+    let inputs = StopInputs::parse(&a.inputs).context("--inputs")?;
     let t0 = std::time::Instant::now();
     let mut session = a.m.session(ctx, a.task, &a.split, a.limit, None)?;
     // The rollouts are the navigator's own decisions: no critic in them.
@@ -87,10 +91,7 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
                 .stop_features
                 .as_deref()
                 .context("a collecting rollout kept no critic input")?;
-            let features = match a.inputs.as_str() {
-                "scalars" => vln_nav::stop_head::scalar_tail(all).to_vec(),
-                _ => all.to_vec(),
-            };
+            let features = inputs.select(all).to_vec();
             samples.push(StopSample {
                 features,
                 success: vln_metrics::success_at(a.task, &scan, vp, &reference, &goals),
@@ -105,9 +106,9 @@ pub fn run(ctx: &Ctx, a: TrainStopHeadArgs) -> anyhow::Result<()> {
         holdout: a.holdout,
         seed: a.seed,
         // The navigator's STOP probability, the first scalar.
-        reference_feature: Some(match a.inputs.as_str() {
-            "scalars" => 0,
-            _ => 2 * session.model.config().hidden_size,
+        reference_feature: Some(match inputs {
+            StopInputs::Scalars | StopInputs::ScalarsMatch => 0,
+            StopInputs::All | StopInputs::AllMatch => 2 * session.model.config().hidden_size,
         }),
         ..StopCriticOptions::default()
     };
