@@ -80,6 +80,53 @@ fn reverie_every_variant_is_scored() {
     every_variant_scores("reverie");
 }
 
+/// A part of train by scan is a split like any other: `train-heldout-N` is evaluated and
+/// scored, its episodes are not in `train-kept-N`, and a bad N is named.
+#[test]
+fn training_scans_held_out_are_a_split() {
+    let d = tmp("heldout");
+    tiny_model(&d, false);
+    let out = d.join("held.json");
+    let out_s = out.to_str().unwrap();
+    let run = |split: &str| {
+        dart_vln(&[
+            "eval",
+            "--task",
+            "r2r",
+            "--split",
+            split,
+            "--model",
+            d.to_str().unwrap(),
+            "--limit",
+            "6",
+            "--out",
+            out_s,
+        ])
+    };
+    let (ok, _, err) = run("train-heldout-6");
+    assert!(ok, "{err}");
+    let score = |split: &str| {
+        dart_vln(&[
+            "score",
+            "--task",
+            "r2r",
+            "--split",
+            split,
+            "--allow-partial",
+            "--json",
+            out_s,
+        ])
+    };
+    let (ok, js, err) = score("train-heldout-6");
+    assert!(ok, "{err}");
+    let s: serde_json::Value = serde_json::from_str(js.trim()).unwrap();
+    assert_eq!(s["episodes"], 6, "{s}");
+    let (ok, _, err) = score("train-kept-6");
+    assert!(!ok, "held-out episodes scored as kept ones: {err}");
+    let (ok, _, err) = run("train-kept-0");
+    assert!(!ok && err.contains("whole number"), "{err}");
+}
+
 #[test]
 fn bad_variant_and_model_are_named() {
     let d = tmp("bad");

@@ -91,7 +91,10 @@ fn a_fitted_critic_is_packaged_and_used_by_eval() {
         &["--epochs", "2", "--hidden", "4", "--inputs", "all-match"],
     );
     assert!(ok, "{err}");
-    assert_eq!(read_json(&pkg3.join("stop-head-log.json"))["inputs"], "all-match");
+    assert_eq!(
+        read_json(&pkg3.join("stop-head-log.json"))["inputs"],
+        "all-match"
+    );
     let head = vln_nav::StopHead::load(&pkg3.join("stop-head.safetensors")).unwrap();
     assert_eq!(head.inputs(), 2 * 128 + 7 + 6);
     let (ok, _, err) = eval(pkg3.to_str(), &[], &d.join("all-match.json"));

@@ -31,6 +31,13 @@ pub enum TaskError {
         split: String,
         path: PathBuf,
     },
+    #[error(
+        "{n} training scans to hold out (train --holdout-scans, splits train-heldout-N and \
+         train-kept-N): the training split has only {scans}"
+    )]
+    HoldOut { n: usize, scans: usize },
+    #[error("split {0:?}: train-heldout-N and train-kept-N take a whole number N ≥ 1 of scans")]
+    HoldOutCount(String),
     #[error("{0}")]
     Tokenizer(String),
 }
@@ -85,8 +92,62 @@ fn id_string(v: &serde_json::Value) -> String {
     }
 }
 
-/// Episodes of one split, in file order.
+/// Training episodes split by scan ([`hold_out_scans`]), each part in the split's order.
+#[derive(Debug, Clone)]
+pub struct HeldOut {
+    pub kept: Vec<Episode>,
+    pub held_out: Vec<Episode>,
+    /// The held-out scans, sorted.
+    pub scans: Vec<String>,
+}
+
+/// Splits training episodes by scan: `n` scans evenly spaced in sorted order are held out.
+///
+/// Why: choices judged on val seen reward a model for knowing its training houses (val seen
+/// shares them); a model trained on the kept part (`train --holdout-scans N`) meets the
+/// held-out houses as it meets unseen ones, and nothing is chosen on val unseen.
+pub fn hold_out_scans(eps: Vec<Episode>, n: usize) -> Result<HeldOut, TaskError> {
+    let mut scans: Vec<String> = eps.iter().map(|e| e.scan.clone()).collect();
+    scans.sort();
+    scans.dedup();
+    if n >= scans.len() {
+        return Err(TaskError::HoldOut {
+            n,
+            scans: scans.len(),
+        });
+    }
+    let held: Vec<String> = (0..n).map(|i| scans[i * scans.len() / n].clone()).collect();
+    let (held_out, kept): (Vec<Episode>, Vec<Episode>) =
+        eps.into_iter().partition(|e| held.contains(&e.scan));
+    Ok(HeldOut {
+        kept,
+        held_out,
+        scans: held,
+    })
+}
+
+/// The split names derived from train by [`hold_out_scans`]: `train-heldout-N` (the episodes
+/// of the N held-out scans) and `train-kept-N` (the rest): (held-out part?, N).
+fn derived_train_split(split: &str) -> Option<(bool, &str)> {
+    split
+        .strip_prefix("train-heldout-")
+        .map(|n| (true, n))
+        .or_else(|| split.strip_prefix("train-kept-").map(|n| (false, n)))
+}
+
+/// Episodes of one split, in file order: a split file's name (`train`, `val_seen`,
+/// `val_unseen`, ...) or a part of train by scan, `train-heldout-N` / `train-kept-N`
+/// ([`hold_out_scans`]).
 pub fn load_split(data: &DataDir, task: Task, split: &str) -> Result<Vec<Episode>, TaskError> {
+    if let Some((held, n)) = derived_train_split(split) {
+        let n = n
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| TaskError::HoldOutCount(split.to_string()))?;
+        let parts = hold_out_scans(load_split(data, task, "train")?, n)?;
+        return Ok(if held { parts.held_out } else { parts.kept });
+    }
     let path = data.split_file(task, split);
     if !path.is_file() {
         return Err(TaskError::UnknownSplit {
@@ -209,6 +270,85 @@ mod tests {
         assert_eq!(e[0].instr_id, "9_5_0");
         assert_eq!(e[0].obj_id.as_deref(), Some("5"));
         assert_eq!(e[0].goals, vec!["a".to_string(), "c".to_string()]);
+    }
+
+    fn ep(scan: &str, k: usize) -> Episode {
+        Episode {
+            instr_id: format!("{scan}_{k}"),
+            scan: scan.into(),
+            path_id: k.to_string(),
+            path: vec!["a".into()],
+            heading: 0.0,
+            instruction: String::new(),
+            obj_id: None,
+            goals: vec!["a".into()],
+        }
+    }
+
+    #[test]
+    fn held_out_scans_leave_training_entirely() {
+        let eps: Vec<Episode> = ["d", "a", "c", "b", "a", "e", "f", "d"]
+            .iter()
+            .enumerate()
+            .map(|(k, s)| ep(s, k))
+            .collect();
+        let HeldOut {
+            kept,
+            held_out: out,
+            scans: held,
+        } = hold_out_scans(eps, 2).unwrap();
+        assert_eq!(held, vec!["a".to_string(), "d".to_string()]);
+        assert_eq!(out.len(), 4);
+        assert!(out.iter().all(|e| held.contains(&e.scan)));
+        assert!(kept.iter().all(|e| !held.contains(&e.scan)));
+        assert_eq!(kept.len() + out.len(), 8);
+        // Order within each part is the split's.
+        assert_eq!(kept[0].instr_id, "c_2");
+        let err = hold_out_scans(vec![ep("a", 0)], 1).unwrap_err().to_string();
+        assert!(err.contains("has only 1"), "{err}");
+    }
+
+    /// `train-heldout-N` and `train-kept-N` are the two parts of train that
+    /// `hold_out_scans(train, N)` gives; a bad N names the split.
+    #[test]
+    fn train_parts_by_scan_are_splits() {
+        let d = tmpdir("parts");
+        std::fs::create_dir_all(d.join("R2R")).unwrap();
+        let item = |scan: &str, id: usize| {
+            format!(
+                r#"{{"scan":"{scan}","path_id":{id},"path":["a","b"],"heading":0.0,"instructions":["go"]}}"#
+            )
+        };
+        let items: Vec<String> = ["s3", "s1", "s2", "s1", "s4"]
+            .iter()
+            .enumerate()
+            .map(|(k, s)| item(s, k))
+            .collect();
+        write(
+            &d.join("R2R"),
+            "R2R_train.json",
+            &format!("[{}]", items.join(",")),
+        );
+        let data = DataDir::at(&d).unwrap();
+        let ids = |split: &str| -> Vec<String> {
+            load_split(&data, Task::R2r, split)
+                .unwrap()
+                .into_iter()
+                .map(|e| e.instr_id)
+                .collect()
+        };
+        // Scans sorted: s1 s2 s3 s4; two held out: s1 and s3.
+        assert_eq!(ids("train-heldout-2"), ["0_0", "1_0", "3_0"]);
+        assert_eq!(ids("train-kept-2"), ["2_0", "4_0"]);
+        assert_eq!(ids("train").len(), 5);
+        for bad in ["train-kept-0", "train-heldout-x"] {
+            let err = load_split(&data, Task::R2r, bad).unwrap_err().to_string();
+            assert!(err.contains(bad) && err.contains("whole number"), "{err}");
+        }
+        let err = load_split(&data, Task::R2r, "train-heldout-4")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("has only 4"), "{err}");
     }
 
     #[test]

@@ -64,4 +64,4 @@ pub use stop_critic::{
 };
 pub use tokenizer::zero_id_tokenizer;
 pub use trainer::{BatchStats, TrainCtx, Trainer};
-pub use validate::{fixed_subset, hold_out_scans, validate, ValScores};
+pub use validate::{fixed_subset, validate, ValScores};

@@ -6,8 +6,8 @@ use crate::package::{has_checkpoint, keep_epoch};
 use crate::progress::{batch_line, epoch_bar};
 use crate::stream::Stream;
 use crate::{
-    fixed_subset, hold_out_scans, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog,
-    Hyper, Result, TrainCtx, TrainError, TrainOptions, TrainReport, TrainState, Trainer, ValScores,
+    fixed_subset, small_config, validate, zero_id_tokenizer, BatchStats, EpochLog, Hyper, Result,
+    TrainCtx, TrainError, TrainOptions, TrainReport, TrainState, Trainer, ValScores,
 };
 use dart::{DartConfig, Variant};
 use gridmm::GridMMConfig;
@@ -109,7 +109,11 @@ impl Inputs {
         let data = DataDir::locate(None)?;
         let mut train_eps = vln_tasks::load_split(&data, opts.task, "train")?;
         let (val_all, held) = if opts.holdout_scans > 0 {
-            let (kept, out, held) = hold_out_scans(train_eps, opts.holdout_scans)?;
+            let vln_tasks::HeldOut {
+                kept,
+                held_out: out,
+                scans: held,
+            } = vln_tasks::hold_out_scans(train_eps, opts.holdout_scans)?;
             tracing::info!(
                 "held out of training, validated on: {} scans, {} episodes ({})",
                 held.len(),

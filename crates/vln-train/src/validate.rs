@@ -30,29 +30,6 @@ pub fn fixed_subset(eps: &[Episode], n: usize) -> Vec<Episode> {
     (0..n).map(|i| eps[i * eps.len() / n].clone()).collect()
 }
 
-/// Splits training episodes by scan: `n` scans evenly spaced in sorted order are held out.
-/// Returns (kept episodes, held-out episodes, held-out scans). A generalisation check for
-/// choices made during training that never reads val unseen (val seen shares its houses
-/// with train, so it rewards memorising them).
-pub fn hold_out_scans(
-    eps: Vec<Episode>,
-    n: usize,
-) -> Result<(Vec<Episode>, Vec<Episode>, Vec<String>)> {
-    let mut scans: Vec<String> = eps.iter().map(|e| e.scan.clone()).collect();
-    scans.sort();
-    scans.dedup();
-    if n >= scans.len() {
-        return Err(crate::TrainError::Other(format!(
-            "--holdout-scans {n}: the training split has only {} scans",
-            scans.len()
-        )));
-    }
-    let held: Vec<String> = (0..n).map(|i| scans[i * scans.len() / n].clone()).collect();
-    let (out, kept): (Vec<Episode>, Vec<Episode>) =
-        eps.into_iter().partition(|e| held.contains(&e.scan));
-    Ok((kept, out, held))
-}
-
 /// Argmax navigation of `eps` by `nav`'s model in `nav`'s world, scored with
 /// `vln_metrics::score`. The DART variant is forced to the baseline and the STOP critic and
 /// ensemble members are dropped, so per-epoch figures measure the weights alone.
@@ -101,41 +78,4 @@ pub fn validate(nav: &Navigator, task: Task, eps: &[Episode]) -> Result<ValScore
         rgspl: s.rgspl,
         secs: t0.elapsed().as_secs_f64(),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn ep(scan: &str, k: usize) -> Episode {
-        Episode {
-            instr_id: format!("{scan}_{k}"),
-            scan: scan.into(),
-            path_id: k.to_string(),
-            path: vec!["a".into()],
-            heading: 0.0,
-            instruction: String::new(),
-            obj_id: None,
-            goals: vec!["a".into()],
-        }
-    }
-
-    #[test]
-    fn held_out_scans_leave_training_entirely() {
-        let eps: Vec<Episode> = ["d", "a", "c", "b", "a", "e", "f", "d"]
-            .iter()
-            .enumerate()
-            .map(|(k, s)| ep(s, k))
-            .collect();
-        let (kept, out, held) = hold_out_scans(eps, 2).unwrap();
-        assert_eq!(held, vec!["a".to_string(), "d".to_string()]);
-        assert_eq!(out.len(), 4);
-        assert!(out.iter().all(|e| held.contains(&e.scan)));
-        assert!(kept.iter().all(|e| !held.contains(&e.scan)));
-        assert_eq!(kept.len() + out.len(), 8);
-        // Order within each part is the split's.
-        assert_eq!(kept[0].instr_id, "c_2");
-        let err = hold_out_scans(vec![ep("a", 0)], 1).unwrap_err().to_string();
-        assert!(err.contains("--holdout-scans 1"), "{err}");
-    }
 }

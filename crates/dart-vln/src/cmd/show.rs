@@ -21,7 +21,8 @@ pub struct ShowArgs {
     /// Benchmark: r2r or reverie.
     #[arg(long, default_value = "r2r")]
     pub task: Task,
-    /// Split: val_seen, val_unseen (or train).
+    /// Split: val_seen, val_unseen, train, or a part of train by scan: train-heldout-N (the N
+    /// scans `train --holdout-scans N` holds out) or train-kept-N (the rest).
     #[arg(long, default_value = "val_unseen")]
     pub split: String,
     /// The episode's instr_id.

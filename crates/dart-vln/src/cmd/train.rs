@@ -107,7 +107,8 @@ pub struct TrainArgs {
     #[arg(long, default_value = "val_seen")]
     pub val_split: String,
     /// Hold N training scans (evenly spaced in sorted order) out of training and validate on
-    /// their episodes instead of --val-split: a generalisation check that reads no val split.
+    /// their episodes instead of --val-split: a generalisation check that reads no val split
+    /// (the held-out episodes are the split train-heldout-N of eval, compare and score).
     #[arg(long, default_value_t = 0, value_name = "N")]
     pub holdout_scans: usize,
     /// EnvDrop-style feature dropout: per episode, this share of the view and grid-slot feature
