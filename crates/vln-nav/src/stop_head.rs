@@ -45,41 +45,45 @@ pub enum StopInputs {
 }
 
 impl StopInputs {
-    /// The `--inputs` names, in the order of [`StopInputs::parse`].
+    /// Every kind, in the order of [`StopInputs::NAMES`].
+    pub const ALL: [Self; 4] = [Self::All, Self::Scalars, Self::AllMatch, Self::ScalarsMatch];
+
+    /// The `--inputs` names, in the order of [`StopInputs::ALL`].
     pub const NAMES: [&'static str; 4] = ["all", "scalars", "all-match", "scalars-match"];
 
     pub fn parse(name: &str) -> Option<Self> {
-        let all = [Self::All, Self::Scalars, Self::AllMatch, Self::ScalarsMatch];
-        Self::NAMES.iter().position(|n| *n == name).map(|k| all[k])
+        Self::NAMES
+            .iter()
+            .position(|n| *n == name)
+            .map(|k| Self::ALL[k])
+    }
+
+    /// Where this kind's part lies in a `features`-long [`stop_features`] input.
+    fn range(self, features: usize) -> std::ops::Range<usize> {
+        let tokens = features.saturating_sub(SCALAR_FEATURES + MATCH_FEATURES);
+        let scalars_end = tokens + SCALAR_FEATURES;
+        match self {
+            Self::All => 0..scalars_end,
+            Self::Scalars => tokens..scalars_end,
+            Self::AllMatch => 0..features,
+            Self::ScalarsMatch => tokens..features,
+        }
     }
 
     /// The part of `x`, a [`stop_features`] input, this kind reads.
     pub fn select(self, x: &[f32]) -> &[f32] {
-        let tokens = x.len().saturating_sub(SCALAR_FEATURES + MATCH_FEATURES);
-        let scalars_end = tokens + SCALAR_FEATURES;
-        match self {
-            Self::All => &x[..scalars_end],
-            Self::Scalars => &x[tokens..scalars_end],
-            Self::AllMatch => x,
-            Self::ScalarsMatch => &x[tokens..],
-        }
+        &x[self.range(x.len())]
     }
 
     /// The kind whose part of a `features`-long input has `inputs` entries; `None` if none
     /// has, or two have (token states as wide as the match columns, which no model has).
     pub fn of(inputs: usize, features: usize) -> Option<Self> {
-        let tokens = features.checked_sub(SCALAR_FEATURES + MATCH_FEATURES)?;
-        let mut kinds = [Self::All, Self::Scalars, Self::AllMatch, Self::ScalarsMatch]
+        if features < SCALAR_FEATURES + MATCH_FEATURES {
+            return None;
+        }
+        let mut kinds = Self::ALL
             .into_iter()
-            .filter(|k| {
-                inputs
-                    == match k {
-                        Self::All => tokens + SCALAR_FEATURES,
-                        Self::Scalars => SCALAR_FEATURES,
-                        Self::AllMatch => features,
-                        Self::ScalarsMatch => SCALAR_FEATURES + MATCH_FEATURES,
-                    }
-            });
+            .filter(|k| k.range(features).len() == inputs);
         match (kinds.next(), kinds.next()) {
             (Some(k), None) => Some(k),
             _ => None,
