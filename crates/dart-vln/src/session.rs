@@ -140,8 +140,9 @@ pub struct Session {
     pub tokenizer: InstructionTokenizer,
     /// The frozen MiniLM encoder, for models that take text features.
     pub text_features: Option<vln_text::MiniLmText>,
-    /// Disk cache of this split's instruction features, named by task, split and encoder
-    /// weights (`<cache>/text-<task>-<split>-<sha256 prefix>.safetensors`).
+    /// Disk cache of this split's instruction features, named by task, split file and encoder
+    /// weights (`<cache>/text-<task>-<split>-<sha256 prefix>.safetensors`; the parts of train
+    /// share train's, [`vln_tasks::source_split`]).
     text_cache: Option<PathBuf>,
     /// SHA-256 of `model.safetensors`, then of each ensemble member's file, read once (part of
     /// every variant's run id).
@@ -193,7 +194,12 @@ impl Session {
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
         let (text_features, text_cache) = if package.model.text_feature_size > 0 {
             let sha = vln_data::io::sha256_file(&enc.join("model.safetensors"))?;
-            let file = format!("text-{}-{split}-{}.safetensors", task.name(), &sha[..12]);
+            let file = format!(
+                "text-{}-{}-{}.safetensors",
+                task.name(),
+                vln_tasks::source_split(split),
+                &sha[..12]
+            );
             (
                 Some(vln_text::MiniLmText::load(&enc)?),
                 Some(vln_data::cache_dir().join(file)),

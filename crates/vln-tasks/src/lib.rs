@@ -135,6 +135,17 @@ fn derived_train_split(split: &str) -> Option<(bool, &str)> {
         .or_else(|| split.strip_prefix("train-kept-").map(|n| (false, n)))
 }
 
+/// The split file that holds a split's episodes: `train` for the parts of train
+/// (`train-heldout-N`, `train-kept-N`), else the split itself. Caches keyed by split use it,
+/// so a part of train reads train's entries instead of encoding them again.
+pub fn source_split(split: &str) -> &str {
+    if derived_train_split(split).is_some() {
+        "train"
+    } else {
+        split
+    }
+}
+
 /// Episodes of one split, in file order: a split file's name (`train`, `val_seen`,
 /// `val_unseen`, ...) or a part of train by scan, `train-heldout-N` / `train-kept-N`
 /// ([`hold_out_scans`]).
@@ -341,6 +352,9 @@ mod tests {
         assert_eq!(ids("train-heldout-2"), ["0_0", "1_0", "3_0"]);
         assert_eq!(ids("train-kept-2"), ["2_0", "4_0"]);
         assert_eq!(ids("train").len(), 5);
+        assert_eq!(source_split("train-heldout-2"), "train");
+        assert_eq!(source_split("train-kept-2"), "train");
+        assert_eq!(source_split("val_seen"), "val_seen");
         for bad in ["train-kept-0", "train-heldout-x"] {
             let err = load_split(&data, Task::R2r, bad).unwrap_err().to_string();
             assert!(err.contains(bad) && err.contains("whole number"), "{err}");

@@ -16,6 +16,14 @@ pub struct MiniLmText {
     cache: RwLock<HashMap<(usize, String), Tensor>>,
 }
 
+/// Every entry of a disk cache written by [`MiniLmText::save_disk`].
+fn read_disk(path: &Path) -> Result<HashMap<String, Tensor>, TextError> {
+    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| TextError::Malformed {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })
+}
+
 /// A deterministic key for the disk cache (FNV-1a of max_len and the text).
 fn disk_key(max_len: usize, text: &str) -> String {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -110,12 +118,7 @@ impl MiniLmText {
         if !path.is_file() {
             return Ok(0);
         }
-        let m = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| {
-            TextError::Malformed {
-                path: path.to_path_buf(),
-                msg: e.to_string(),
-            }
-        })?;
+        let m = read_disk(path)?;
         let mut c = self.cache.write().expect("text cache lock");
         let mut n = 0;
         for t in texts {
@@ -127,14 +130,21 @@ impl MiniLmText {
         Ok(n)
     }
 
-    /// Writes every cached entry with `max_len` to `path` (atomically).
+    /// Writes every cached entry with `max_len` to `path` (atomically), keeping the entries
+    /// the file already holds: a run that read only part of a shared file (a part of a
+    /// split) adds to it and never drops the rest.
     pub fn save_disk(&self, path: &Path, max_len: usize) -> Result<(), TextError> {
+        let mut m = if path.is_file() {
+            read_disk(path)?
+        } else {
+            HashMap::new()
+        };
         let c = self.cache.read().expect("text cache lock");
-        let m: HashMap<String, Tensor> = c
-            .iter()
-            .filter(|((l, _), _)| *l == max_len)
-            .map(|((l, t), x)| (disk_key(*l, t), x.clone()))
-            .collect();
+        m.extend(
+            c.iter()
+                .filter(|((l, _), _)| *l == max_len)
+                .map(|((l, t), x)| (disk_key(*l, t), x.clone())),
+        );
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| vln_data::io::FileError::Write {
                 path: dir.to_path_buf(),

@@ -107,3 +107,38 @@ fn missing_encoder_files_are_named() {
         .to_string();
     assert!(err.contains("/nonexistent/minilm/config.json"), "{err}");
 }
+
+/// A run that read part of a shared disk cache and encoded more adds to the file: the entries
+/// it never read stay, with the same values.
+#[test]
+fn saving_keeps_the_entries_it_did_not_read() {
+    use crate::{MiniLmText, TextFeatures};
+    let dir = std::env::temp_dir().join(format!("vln-text-cache-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("text.safetensors");
+    let first = MiniLmText::load(&encoder_dir()).unwrap();
+    first
+        .precompute(&["walk past the sofa", "stop at the door"], 80, &|_| {})
+        .unwrap();
+    first.save_disk(&path, 80).unwrap();
+
+    // A second run reads one entry, encodes a new text and saves.
+    let part = MiniLmText::load(&encoder_dir()).unwrap();
+    assert_eq!(part.load_disk(&path, &["stop at the door"], 80).unwrap(), 1);
+    part.features("turn left", 80).unwrap();
+    part.save_disk(&path, 80).unwrap();
+
+    let all = ["walk past the sofa", "stop at the door", "turn left"];
+    let later = MiniLmText::load(&encoder_dir()).unwrap();
+    assert_eq!(later.load_disk(&path, &all, 80).unwrap(), 3);
+    let unread = |t: &MiniLmText| -> Vec<f32> {
+        t.features("walk past the sofa", 80)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    assert_eq!(unread(&later), unread(&first));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
