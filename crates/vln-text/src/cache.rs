@@ -2,9 +2,10 @@
 //! per (instruction, max_len) and cached in memory as f16 (optionally on disk).
 
 use crate::{MiniLm, TextError, TextFeatures};
+use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::Path;
 use std::sync::RwLock;
 
@@ -16,12 +17,41 @@ pub struct MiniLmText {
     cache: RwLock<HashMap<(usize, String), Tensor>>,
 }
 
-/// Every entry of a disk cache written by [`MiniLmText::save_disk`].
-fn read_disk(path: &Path) -> Result<HashMap<String, Tensor>, TextError> {
-    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| TextError::Malformed {
+/// A disk cache written by [`MiniLmText::save_disk`], memory-mapped: a run reads the entries it
+/// wants, not a copy of the whole file (train's is hundreds of MB).
+struct DiskCache<'a> {
+    path: &'a Path,
+    map: MmapedSafetensors,
+    /// The entries' names, read once from the header (a lookup of a missing name in the map
+    /// would build an error each time).
+    names: HashSet<String>,
+}
+
+impl<'a> DiskCache<'a> {
+    fn open(path: &'a Path) -> Result<Self, TextError> {
+        // SAFETY: cache files are only ever replaced by an atomic rename (`save_disk`), never
+        // written in place, so the mapped bytes stay as they were while they are read.
+        let map = unsafe { MmapedSafetensors::new(path) }.map_err(|e| malformed(path, e))?;
+        let names = map.tensors().into_iter().map(|(name, _)| name).collect();
+        Ok(Self { path, map, names })
+    }
+
+    fn contains(&self, name: &str) -> bool {
+        self.names.contains(name)
+    }
+
+    fn load(&self, name: &str) -> Result<Tensor, TextError> {
+        self.map
+            .load(name, &Device::Cpu)
+            .map_err(|e| malformed(self.path, format!("entry {name}: {e}")))
+    }
+}
+
+fn malformed(path: &Path, e: impl std::fmt::Display) -> TextError {
+    TextError::Malformed {
         path: path.to_path_buf(),
         msg: e.to_string(),
-    })
+    }
 }
 
 /// A deterministic key for the disk cache (FNV-1a of max_len and the text).
@@ -118,12 +148,13 @@ impl MiniLmText {
         if !path.is_file() {
             return Ok(0);
         }
-        let m = read_disk(path)?;
+        let disk = DiskCache::open(path)?;
         let mut c = self.cache.write().expect("text cache lock");
         let mut n = 0;
         for t in texts {
-            if let Some(x) = m.get(&disk_key(max_len, t)) {
-                c.insert((max_len, t.to_string()), x.clone());
+            let name = disk_key(max_len, t);
+            if disk.contains(&name) {
+                c.insert((max_len, t.to_string()), disk.load(&name)?);
                 n += 1;
             }
         }
@@ -134,17 +165,21 @@ impl MiniLmText {
     /// the file already holds: a run that read only part of a shared file (a part of a
     /// split) adds to it and never drops the rest.
     pub fn save_disk(&self, path: &Path, max_len: usize) -> Result<(), TextError> {
-        let mut m = if path.is_file() {
-            read_disk(path)?
-        } else {
-            HashMap::new()
-        };
         let c = self.cache.read().expect("text cache lock");
-        m.extend(
-            c.iter()
-                .filter(|((l, _), _)| *l == max_len)
-                .map(|((l, t), x)| (disk_key(*l, t), x.clone())),
-        );
+        let mut m: HashMap<String, Tensor> = c
+            .iter()
+            .filter(|((l, _), _)| *l == max_len)
+            .map(|((l, t), x)| (disk_key(*l, t), x.clone()))
+            .collect();
+        if path.is_file() {
+            let disk = DiskCache::open(path)?;
+            for name in &disk.names {
+                if !m.contains_key(name) {
+                    let x = disk.load(name)?;
+                    m.insert(name.clone(), x);
+                }
+            }
+        }
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| vln_data::io::FileError::Write {
                 path: dir.to_path_buf(),
@@ -152,10 +187,7 @@ impl MiniLmText {
             })?;
         }
         vln_data::io::write_atomic_with(path, |tmp| {
-            candle_core::safetensors::save(&m, tmp).map_err(|e| TextError::Malformed {
-                path: tmp.to_path_buf(),
-                msg: e.to_string(),
-            })
+            candle_core::safetensors::save(&m, tmp).map_err(|e| malformed(tmp, e))
         })
     }
 }

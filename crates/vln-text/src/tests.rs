@@ -142,3 +142,22 @@ fn saving_keeps_the_entries_it_did_not_read() {
     assert_eq!(unread(&later), unread(&first));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A garbled disk cache is an error naming the file, on reading and on saving over it.
+#[test]
+fn a_garbled_disk_cache_is_named() {
+    use crate::MiniLmText;
+    let dir = std::env::temp_dir().join(format!("vln-text-garbled-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("text.safetensors");
+    std::fs::write(&path, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\": not json}").unwrap();
+    let text = MiniLmText::load(&encoder_dir()).unwrap();
+    let err = text
+        .load_disk(&path, &["turn left"], 80)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&path.display().to_string()), "{err}");
+    let err = text.save_disk(&path, 80).unwrap_err().to_string();
+    assert!(err.contains(&path.display().to_string()), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
