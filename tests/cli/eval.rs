@@ -188,6 +188,68 @@ fn eval_with_cache(cache: &Path, out: &Path, args: &[&str]) -> (Vec<u8>, String)
     (std::fs::read(out).unwrap(), err)
 }
 
+/// The parts of train (`train-kept-N`, `train-heldout-N`) read and add to train's instruction
+/// cache: no file of their own, and each part's later run finds what it encoded before, though
+/// the other part saved the file in between.
+#[test]
+fn parts_of_train_share_trains_text_cache() {
+    let d = tmp("text-cache-parts");
+    let args = ["--variant", "baseline", "--limit", "4"];
+    let parts = ["train-kept-6", "train-heldout-6"];
+    // The caption cache of these episodes' scans, built in the shared cache folder as above.
+    for split in parts {
+        let out = d.join(format!("warm-{split}.json"));
+        let mut a = vec!["-q", "eval", "--task", "r2r", "--split", split];
+        a.extend(args);
+        a.extend(["--out", out.to_str().unwrap()]);
+        let (ok, _, err) = dart_vln(&a);
+        assert!(ok, "{err}");
+    }
+    let cache = isolated_cache(&d);
+    let captions = vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE);
+    std::os::unix::fs::symlink(&captions, cache.join(vln_semantic::CAPTION_CACHE_FILE)).unwrap();
+    let run = |split: &str, out: &str| {
+        let out = d.join(out);
+        let mut a = vec!["eval", "--task", "r2r", "--split", split];
+        a.extend(args);
+        a.extend(["--out", out.to_str().unwrap()]);
+        let (ok, _, err) = dart_vln_env(&a, &[("DART_VLN_CACHE", cache.to_str().unwrap())]);
+        assert!(ok, "{err}");
+        err
+    };
+    for (split, out) in parts.iter().zip(["k1.json", "h1.json"]) {
+        let err = run(split, out);
+        assert!(
+            err.contains("0 of 4 instructions found") && err.contains("encoded and saved"),
+            "{split}: {err}"
+        );
+    }
+    let files: Vec<String> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("text-"))
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let sha = files[0]
+        .strip_prefix("text-r2r-train-")
+        .unwrap_or_else(|| panic!("{files:?}"));
+    assert!(
+        sha.split('.')
+            .next()
+            .unwrap()
+            .chars()
+            .all(|c| c.is_ascii_hexdigit()),
+        "{files:?}"
+    );
+    for (split, out) in parts.iter().zip(["k2.json", "h2.json"]) {
+        let err = run(split, out);
+        assert!(
+            err.contains("4 of 4 instructions found") && !err.contains("encoded and saved"),
+            "{split}: {err}"
+        );
+    }
+}
+
 /// The instruction features of a split are cached on disk, keyed by task, split and encoder
 /// weights: a second run encodes nothing and gives the same trajectories.
 #[test]

@@ -140,9 +140,7 @@ pub struct Session {
     pub tokenizer: InstructionTokenizer,
     /// The frozen MiniLM encoder, for models that take text features.
     pub text_features: Option<vln_text::MiniLmText>,
-    /// Disk cache of this split's instruction features, named by task, split file and encoder
-    /// weights (`<cache>/text-<task>-<split>-<sha256 prefix>.safetensors`; the parts of train
-    /// share train's, [`vln_tasks::source_split`]).
+    /// Disk cache of this split's instruction features ([`vln_text::split_cache_file`]).
     text_cache: Option<PathBuf>,
     /// SHA-256 of `model.safetensors`, then of each ensemble member's file, read once (part of
     /// every variant's run id).
@@ -193,16 +191,9 @@ impl Session {
         let enc = vln_data::locate_text_encoder(text_encoder)?;
         let tokenizer = InstructionTokenizer::from_file(&enc.join("tokenizer.json"))?;
         let (text_features, text_cache) = if package.model.text_feature_size > 0 {
-            let sha = vln_data::io::sha256_file(&enc.join("model.safetensors"))?;
-            let file = format!(
-                "text-{}-{}-{}.safetensors",
-                task.name(),
-                vln_tasks::source_split(split),
-                &sha[..12]
-            );
             (
                 Some(vln_text::MiniLmText::load(&enc)?),
-                Some(vln_data::cache_dir().join(file)),
+                Some(vln_text::split_cache_file(task, split, &enc)?),
             )
         } else {
             (None, None)

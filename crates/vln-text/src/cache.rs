@@ -6,8 +6,9 @@ use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 use std::collections::{HashMap, HashSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::RwLock;
+use vln_tasks::Task;
 
 /// A [`TextFeatures`] over the frozen MiniLM encoder with an in-memory cache keyed by
 /// instruction text and token limit. Ids are `[CLS] … [SEP]` cut to `max_len` (upstream's
@@ -52,6 +53,21 @@ fn malformed(path: &Path, e: impl std::fmt::Display) -> TextError {
         path: path.to_path_buf(),
         msg: e.to_string(),
     }
+}
+
+/// The disk cache of one split's instruction features,
+/// `<cache>/text-<task>-<split file>-<encoder sha256 prefix>.safetensors`: keyed by the encoder's
+/// weights, so features of another encoder are never read, and by the split file
+/// ([`vln_tasks::source_split`]), so the parts of train share train's. `eval`, `compare`,
+/// `train` and the critic's rollouts all name it here.
+pub fn split_cache_file(task: Task, split: &str, encoder_dir: &Path) -> Result<PathBuf, TextError> {
+    let sha = vln_data::io::sha256_file(&encoder_dir.join("model.safetensors"))?;
+    Ok(vln_data::cache_dir().join(format!(
+        "text-{}-{}-{}.safetensors",
+        task.name(),
+        vln_tasks::source_split(split),
+        &sha[..12]
+    )))
 }
 
 /// A deterministic key for the disk cache (FNV-1a of max_len and the text).

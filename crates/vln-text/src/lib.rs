@@ -22,7 +22,7 @@ mod cache;
 mod minilm;
 mod sub_instructions;
 
-pub use cache::MiniLmText;
+pub use cache::{split_cache_file, MiniLmText};
 pub use minilm::{MiniLm, MINILM_DIM};
 pub use sub_instructions::{
     sentence_embedding, sub_instructions, SubInstructionEmbeddings, MAX_SUB_INSTRUCTIONS,

@@ -89,8 +89,9 @@ pub struct TrainArgs {
     /// fine-tune starts from exactly that model.
     #[arg(long)]
     pub view_room_match: bool,
-    /// Disk cache of the frozen instruction features (default: `text-<task>.safetensors` in the
-    /// cache folder); made on the first run, reused after.
+    /// Disk cache of the frozen instruction features (default: train's, the file `eval` of
+    /// train reads too, `text-<task>-train-<encoder sha256 prefix>.safetensors` in the cache
+    /// folder); made on the first run, reused and added to after.
     #[arg(long, value_name = "FILE")]
     pub text_cache: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
@@ -239,9 +240,10 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.view_text_match = a.view_text_match;
     o.view_room_match = a.view_room_match;
     o.model = Some(cfg);
-    o.text_cache = Some(a.text_cache.unwrap_or_else(|| {
-        vln_data::cache_dir().join(format!("text-{}.safetensors", a.task.name()))
-    }));
+    o.text_cache = Some(match a.text_cache {
+        Some(file) => file,
+        None => vln_text::split_cache_file(a.task, "train", &vln_data::locate_text_encoder(None)?)?,
+    });
     o.seed = a.seed;
     o.teacher_ratio = a.teacher_ratio;
     o.batch_size = a.batch_size;
