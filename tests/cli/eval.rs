@@ -177,10 +177,10 @@ fn isolated_cache(d: &Path) -> PathBuf {
     cache
 }
 
-/// `dart-vln eval --task r2r --split val_unseen ARGS --out OUT` with `DART_VLN_CACHE=cache`;
+/// `dart-vln eval --task r2r --split SPLIT ARGS --out OUT` with `DART_VLN_CACHE=cache`;
 /// returns the trajectory file and stderr.
-fn eval_with_cache(cache: &Path, out: &Path, args: &[&str]) -> (Vec<u8>, String) {
-    let mut a = vec!["eval", "--task", "r2r", "--split", "val_unseen"];
+fn eval_with_cache(cache: &Path, split: &str, out: &Path, args: &[&str]) -> (Vec<u8>, String) {
+    let mut a = vec!["eval", "--task", "r2r", "--split", split];
     a.extend_from_slice(args);
     a.extend(["--out", out.to_str().unwrap()]);
     let (ok, _, err) = dart_vln_env(&a, &[("DART_VLN_CACHE", cache.to_str().unwrap())]);
@@ -208,15 +208,7 @@ fn parts_of_train_share_trains_text_cache() {
     let cache = isolated_cache(&d);
     let captions = vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE);
     std::os::unix::fs::symlink(&captions, cache.join(vln_semantic::CAPTION_CACHE_FILE)).unwrap();
-    let run = |split: &str, out: &str| {
-        let out = d.join(out);
-        let mut a = vec!["eval", "--task", "r2r", "--split", split];
-        a.extend(args);
-        a.extend(["--out", out.to_str().unwrap()]);
-        let (ok, _, err) = dart_vln_env(&a, &[("DART_VLN_CACHE", cache.to_str().unwrap())]);
-        assert!(ok, "{err}");
-        err
-    };
+    let run = |split: &str, out: &str| eval_with_cache(&cache, split, &d.join(out), &args).1;
     for (split, out) in parts.iter().zip(["k1.json", "h1.json"]) {
         let err = run(split, out);
         assert!(
@@ -267,7 +259,7 @@ fn a_second_eval_encodes_no_instruction() {
     let cache = isolated_cache(&d);
     let captions = vln_data::cache_dir().join(vln_semantic::CAPTION_CACHE_FILE);
     std::os::unix::fs::symlink(&captions, cache.join(vln_semantic::CAPTION_CACHE_FILE)).unwrap();
-    let run = |out: &str| eval_with_cache(&cache, &d.join(out), &args);
+    let run = |out: &str| eval_with_cache(&cache, "val_unseen", &d.join(out), &args);
     let (first, err) = run("a.json");
     assert!(
         err.contains("0 of 12 instructions found") && err.contains("encoded and saved"),
@@ -321,6 +313,7 @@ fn the_caption_cache_is_built_for_the_scans_a_run_needs() {
     let run = |out: &str| {
         eval_with_cache(
             &cache,
+            "val_unseen",
             &d.join(out),
             &["--variant", "decay-only", "--limit", "2", "--model", m],
         )

@@ -240,10 +240,13 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.view_text_match = a.view_text_match;
     o.view_room_match = a.view_room_match;
     o.model = Some(cfg);
+    // Located once: the run loads this folder, and the cache is named by its weights.
+    let encoder = vln_data::locate_text_encoder(None)?;
     o.text_cache = Some(match a.text_cache {
         Some(file) => file,
-        None => vln_text::split_cache_file(a.task, "train", &vln_data::locate_text_encoder(None)?)?,
+        None => vln_text::split_cache_file(a.task, "train", &encoder)?,
     });
+    o.text_encoder = Some(encoder);
     o.seed = a.seed;
     o.teacher_ratio = a.teacher_ratio;
     o.batch_size = a.batch_size;
