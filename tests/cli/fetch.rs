@@ -13,6 +13,22 @@ fn shared_data() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
 }
 
+/// `dart-vln data fetch --dest DEST FROM --manifest MANIFEST -q`, FROM being `--mirror DIR|URL`
+/// or `--sources FILE`.
+fn fetch(dest: &Path, from: [&str; 2], manifest: &Path) -> (bool, String, String) {
+    dart_vln(&[
+        "data",
+        "fetch",
+        "--dest",
+        dest.to_str().unwrap(),
+        from[0],
+        from[1],
+        "--manifest",
+        manifest.to_str().unwrap(),
+        "-q",
+    ])
+}
+
 fn sha(bytes: &[u8]) -> String {
     Sha256::digest(bytes)
         .iter()
@@ -109,16 +125,7 @@ fn fetch_from_http_mirror_resumes_partial_and_skips_present() {
     std::fs::write(dest.join("R2R/R2R_val_seen.json.part"), &full[..1000]).unwrap();
     std::fs::copy(shared_data().join(FILES[1]), dest.join(FILES[1])).unwrap();
 
-    let (ok, out, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest.to_str().unwrap(),
-        "--mirror",
-        &base,
-        "--manifest",
-        m.to_str().unwrap(),
-    ]);
+    let (ok, out, err) = fetch(&dest, ["--mirror", &base], &m);
     assert!(ok, "{err}");
     assert!(
         out.contains("2 fetched (1 resumed), 1 already present"),
@@ -156,16 +163,7 @@ fn fetch_from_local_folder_and_refuse_altered_mirror_file() {
     let dir = tmp("fetch-local");
     let m = manifest(&dir, &FILES);
     let dest = dir.join("data");
-    let (ok, out, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest.to_str().unwrap(),
-        "--mirror",
-        shared_data().to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-    ]);
+    let (ok, out, err) = fetch(&dest, ["--mirror", shared_data().to_str().unwrap()], &m);
     assert!(ok, "{err}");
     assert!(out.contains("3 fetched (0 resumed)"), "{out}");
 
@@ -180,16 +178,7 @@ fn fetch_from_local_folder_and_refuse_altered_mirror_file() {
     std::fs::write(mirror.join(FILES[2]), text).unwrap();
     let (base, _) = serve(mirror);
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest2.to_str().unwrap(),
-        "--mirror",
-        &base,
-        "--manifest",
-        m.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = fetch(&dest2, ["--mirror", &base], &m);
     assert!(!ok);
     assert!(
         err.contains("8194nk5LbLH_connectivity.json: checksum mismatch"),
@@ -198,16 +187,11 @@ fn fetch_from_local_folder_and_refuse_altered_mirror_file() {
     assert!(!dest2.join(FILES[2]).exists() && !dest2.join(format!("{}.part", FILES[2])).exists());
     assert!(dest2.join(FILES[0]).is_file() && dest2.join(FILES[1]).is_file());
     // A file the mirror lacks is named too.
-    let (ok, _, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest2.to_str().unwrap(),
-        "--mirror",
-        dir.join("nowhere").to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = fetch(
+        &dest2,
+        ["--mirror", dir.join("nowhere").to_str().unwrap()],
+        &m,
+    );
     assert!(!ok && err.contains("not in mirror"), "{err}");
 }
 
@@ -253,17 +237,7 @@ fn fetch_merges_per_viewpoint_files_into_bboxes_json() {
         )
         .unwrap();
     }
-    let (ok, out, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest.to_str().unwrap(),
-        "--sources",
-        sources.to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-        "-q",
-    ]);
+    let (ok, out, err) = fetch(&dest, ["--sources", sources.to_str().unwrap()], &m);
     assert!(ok, "{err}");
     assert!(out.contains(&format!("{} fetched", files.len())), "{out}");
     assert!(
@@ -288,17 +262,7 @@ fn fetch_merges_per_viewpoint_files_into_bboxes_json() {
     let gone = all.keys().nth(777).unwrap();
     std::fs::remove_file(up.join(format!("{gone}.json"))).unwrap();
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest2.to_str().unwrap(),
-        "--sources",
-        sources.to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-        "-q",
-    ]);
+    let (ok, _, err) = fetch(&dest2, ["--sources", sources.to_str().unwrap()], &m);
     assert!(!ok);
     assert!(
         err.contains(&format!("REVERIE/BBoxes.json ({gone}.json): HTTP 404")),
@@ -346,17 +310,7 @@ fn fetch_extracts_a_file_from_a_zip_archive() {
     std::fs::create_dir_all(dest.join("REVERIE")).unwrap();
     let archive = std::fs::read(up.join("data.zip")).unwrap();
     std::fs::write(dest.join(format!("{rel}.zip.part")), &archive[..1000]).unwrap();
-    let (ok, out, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest.to_str().unwrap(),
-        "--sources",
-        sources.to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-        "-q",
-    ]);
+    let (ok, out, err) = fetch(&dest, ["--sources", sources.to_str().unwrap()], &m);
     assert!(ok, "{err}");
     assert!(out.contains("1 fetched (1 resumed)"), "{out}");
     assert!(log
@@ -378,17 +332,7 @@ fn fetch_extracts_a_file_from_a_zip_archive() {
     )
     .unwrap();
     let dest2 = dir.join("data2");
-    let (ok, _, err) = dart_vln(&[
-        "data",
-        "fetch",
-        "--dest",
-        dest2.to_str().unwrap(),
-        "--sources",
-        sources.to_str().unwrap(),
-        "--manifest",
-        m.to_str().unwrap(),
-        "-q",
-    ]);
+    let (ok, _, err) = fetch(&dest2, ["--sources", sources.to_str().unwrap()], &m);
     assert!(
         !ok && err.contains("REVERIE/REVERIE_train.json: no member named REVERIE_train.json"),
         "{err}"
