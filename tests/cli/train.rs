@@ -279,6 +279,38 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         "{err}"
     );
 
+    // Capacity: the width sets heads and feed-forward with it, the package records them, eval
+    // builds the model from its config; a width the heads cannot split, no cross-modal layer
+    // or a weight that is no number is refused up front.
+    let cfg = train_and_eval_captions(
+        &caps,
+        &env,
+        &d.join("run-wide"),
+        &["--hidden-size", "64", "--x-layers", "1"],
+        &d.join("traj-wide.json"),
+    );
+    let m = &cfg["model"];
+    assert_eq!(
+        [
+            &m["hidden_size"],
+            &m["num_attention_heads"],
+            &m["intermediate_size"],
+            &m["num_x_layers"]
+        ],
+        [64, 2, 256, 1],
+        "{cfg}"
+    );
+    for (flag, value) in [
+        ("--hidden-size", "100"),
+        ("--hidden-size", "0"),
+        ("--x-layers", "0"),
+    ] {
+        let run = d.join("run-wide-bad");
+        let (ok, err) = train_captions(&caps, &env, &run, &[flag, value]);
+        assert!(!ok && err.contains(&format!("{flag} {value}")), "{err}");
+        assert!(!run.join("config.json").exists());
+    }
+
     // The semantic setting has no view sentence to match: refused before its cache is read.
     let (ok, _, err) = dart_vln_env(
         &[

@@ -147,6 +147,13 @@ pub struct TrainArgs {
     /// a seeded subset of REVERIE train a quarter of an R2R run's stream. Train scans only.
     #[arg(long, value_name = "TASK:SHARE")]
     pub extra_train: Option<vln_train::ExtraTrain>,
+    /// Model width: hidden size H of every layer (a multiple of 32), with H / 32 attention
+    /// heads and a feed-forward width of 4·H (the shipped models: 128).
+    #[arg(long, default_value_t = 128)]
+    pub hidden_size: usize,
+    /// Cross-modal layers (the shipped models: 2).
+    #[arg(long, default_value_t = 2)]
+    pub x_layers: usize,
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
 }
@@ -158,11 +165,14 @@ pub enum Schedule {
 }
 
 pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
-    if !(a.goal_weight >= 0.0 && a.goal_weight.is_finite()) {
-        anyhow::bail!(
-            "--goal-weight {}: a weight must be finite and ≥ 0",
-            a.goal_weight
-        );
+    for (flag, w) in [
+        ("--goal-weight", a.goal_weight),
+        ("--path-cost-weight", a.path_cost_weight),
+        ("--scst-weight", a.scst_weight),
+    ] {
+        if !(w >= 0.0 && w.is_finite()) {
+            anyhow::bail!("{flag} {w}: a weight must be finite and ≥ 0");
+        }
     }
     if !(0.0..=1.0).contains(&a.near_goal_stop) {
         anyhow::bail!(
@@ -170,17 +180,14 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             a.near_goal_stop
         );
     }
-    if !(a.path_cost_weight >= 0.0 && a.path_cost_weight.is_finite()) {
+    if a.hidden_size == 0 || !a.hidden_size.is_multiple_of(32) {
         anyhow::bail!(
-            "--path-cost-weight {}: a weight must be finite and ≥ 0",
-            a.path_cost_weight
+            "--hidden-size {}: a positive multiple of 32 is expected (one head per 32 columns)",
+            a.hidden_size
         );
     }
-    if !(a.scst_weight >= 0.0 && a.scst_weight.is_finite()) {
-        anyhow::bail!(
-            "--scst-weight {}: a weight must be finite and ≥ 0",
-            a.scst_weight
-        );
+    if a.x_layers == 0 {
+        anyhow::bail!("--x-layers 0: at least one cross-modal layer is expected");
     }
     let semantic = match a.features {
         Some(f) => f,
@@ -225,6 +232,10 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.path_cost_weight = a.path_cost_weight;
     o.scst_weight = a.scst_weight;
     let mut cfg = vln_train::small_config(a.task, &features);
+    cfg.hidden_size = a.hidden_size;
+    cfg.num_attention_heads = a.hidden_size / 32;
+    cfg.intermediate_size = 4 * a.hidden_size;
+    cfg.num_x_layers = a.x_layers;
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
     }
