@@ -300,6 +300,32 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         [64, 2, 256, 1],
         "{cfg}"
     );
+    // A fine-tune takes its package's shape without the flags; a width given against the
+    // package is refused by the differing field.
+    let cfg = train_and_eval_captions(
+        &caps,
+        &env,
+        &d.join("run-wide-init"),
+        &["--lr", "0", "--init", d.join("run-wide").to_str().unwrap()],
+        &d.join("traj-wide-init.json"),
+    );
+    assert_eq!(cfg["model"], *m, "{cfg}");
+    assert!(weights("run-wide-init") == weights("run-wide"));
+    let (ok, err) = train_captions(
+        &caps,
+        &env,
+        &d.join("run-wide-init-bad"),
+        &[
+            "--hidden-size",
+            "128",
+            "--init",
+            d.join("run-wide").to_str().unwrap(),
+        ],
+    );
+    assert!(
+        !ok && err.contains("describes another model") && err.contains("hidden_size"),
+        "{err}"
+    );
     for (flag, value) in [
         ("--hidden-size", "100"),
         ("--hidden-size", "0"),

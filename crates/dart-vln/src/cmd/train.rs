@@ -4,6 +4,7 @@
 use crate::args::Setting;
 use crate::ctx::Ctx;
 use crate::feature_cache;
+use anyhow::Context;
 use std::path::PathBuf;
 use vln_data::Task;
 
@@ -148,12 +149,13 @@ pub struct TrainArgs {
     #[arg(long, value_name = "TASK:SHARE")]
     pub extra_train: Option<vln_train::ExtraTrain>,
     /// Model width: hidden size H of every layer (a multiple of 32), with H / 32 attention
-    /// heads and a feed-forward width of 4·H (the shipped models: 128).
-    #[arg(long, default_value_t = 128)]
-    pub hidden_size: usize,
-    /// Cross-modal layers (the shipped models: 2).
-    #[arg(long, default_value_t = 2)]
-    pub x_layers: usize,
+    /// heads and a feed-forward width of 4·H. Default: the `--init` package's shape, else
+    /// that of the shipped models (128).
+    #[arg(long)]
+    pub hidden_size: Option<usize>,
+    /// Cross-modal layers. Default: the `--init` package's, else the shipped models' (2).
+    #[arg(long)]
+    pub x_layers: Option<usize>,
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
 }
@@ -180,15 +182,24 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             a.near_goal_stop
         );
     }
-    if a.hidden_size == 0 || !a.hidden_size.is_multiple_of(32) {
+    if let Some(h) = a.hidden_size.filter(|h| *h == 0 || !h.is_multiple_of(32)) {
         anyhow::bail!(
-            "--hidden-size {}: a positive multiple of 32 is expected (one head per 32 columns)",
-            a.hidden_size
+            "--hidden-size {h}: a positive multiple of 32 is expected (one head per 32 columns)"
         );
     }
-    if a.x_layers == 0 {
+    if a.x_layers == Some(0) {
         anyhow::bail!("--x-layers 0: at least one cross-modal layer is expected");
     }
+    // A fine-tune keeps its package's shape unless told otherwise: a wider model's fine-tune
+    // need not repeat the flags, and a missing one cannot silently build another model.
+    let init_model = match &a.init {
+        Some(dir) => Some(
+            vln_nav::ModelPackage::open(dir)
+                .with_context(|| format!("--init {}", dir.display()))?
+                .model,
+        ),
+        None => None,
+    };
     let semantic = match a.features {
         Some(f) => f,
         None => {
@@ -232,10 +243,22 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.path_cost_weight = a.path_cost_weight;
     o.scst_weight = a.scst_weight;
     let mut cfg = vln_train::small_config(a.task, &features);
-    cfg.hidden_size = a.hidden_size;
-    cfg.num_attention_heads = a.hidden_size / 32;
-    cfg.intermediate_size = 4 * a.hidden_size;
-    cfg.num_x_layers = a.x_layers;
+    match (a.hidden_size, &init_model) {
+        (Some(h), _) => {
+            cfg.hidden_size = h;
+            cfg.num_attention_heads = h / 32;
+            cfg.intermediate_size = 4 * h;
+        }
+        (None, Some(m)) => {
+            cfg.hidden_size = m.hidden_size;
+            cfg.num_attention_heads = m.num_attention_heads;
+            cfg.intermediate_size = m.intermediate_size;
+        }
+        (None, None) => {}
+    }
+    if let Some(n) = a.x_layers.or(init_model.as_ref().map(|m| m.num_x_layers)) {
+        cfg.num_x_layers = n;
+    }
     if a.task == Task::Reverie && !a.og_text_match {
         cfg.og_text_match = false;
     }
