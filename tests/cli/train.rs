@@ -1,6 +1,7 @@
 //! `train` on a caption setting named by its parts, with the per-group view embedding: the
 //! package it writes records both and `eval` runs it; an unknown setting is refused by name;
-//! `--init` fine-tunes from a package's weights and refuses one of another model.
+//! `--init` fine-tunes from a package's weights and refuses one of another model; template
+//! episodes join a run's stream.
 
 use crate::common::{dart_vln, dart_vln_env, tmp};
 
@@ -335,6 +336,42 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         let (ok, err) = train_captions(&caps, &env, &run, &[flag, value]);
         assert!(!ok && err.contains(&format!("{flag} {value}")), "{err}");
         assert!(!run.join("config.json").exists());
+    }
+
+    // Template episodes: as many again as the run's own 3 (share 0.5), in the same scans, so
+    // the scans' caption features serve them; the share is recorded with the run's options;
+    // a share outside [0, 1) or a REVERIE run is refused before anything is written.
+    let (ok, err) = train_captions(
+        &caps,
+        &env,
+        &d.join("run-templates"),
+        &["--view-text-match", "--template-train", "0.5"],
+    );
+    assert!(ok, "{err}");
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(d.join("run-templates").join("train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["options"]["template_share"], 0.5, "{state}");
+    let log = std::fs::read_to_string(d.join("run-templates").join("train-log.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    assert_eq!(line["episodes"], 6, "3 own + 3 template episodes: {line}");
+    for (task, share) in [("r2r", "1"), ("r2r", "-0.1"), ("reverie", "0.2")] {
+        let run = d.join("run-templates-bad");
+        let (ok, _, err) = dart_vln_env(
+            &[
+                "train",
+                "--task",
+                task,
+                &format!("--template-train={share}"),
+                "--out",
+                run.to_str().unwrap(),
+            ],
+            &env,
+        );
+        let want = format!("--template-train {share}");
+        assert!(!ok && err.contains(&want), "{task} {share}: {err}");
+        assert!(!run.exists(), "nothing is written");
     }
 
     // The semantic setting has no view sentence to match: refused before its cache is read.

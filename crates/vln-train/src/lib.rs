@@ -14,6 +14,7 @@
 //! * [`PathCost`]: the path-cost policy gradient on sampled rollouts (`--path-cost-weight`);
 //! * `self_critic`: the self-critical SPL policy gradient on sampled rollouts, greedy walk as
 //!   baseline (`--scst-weight`);
+//! * `templates`: template episodes on sampled training-scan paths (`--template-train`);
 //! * `feature_dropout`: EnvDrop-style per-episode dropout of feature columns (`--feature-dropout`);
 //! * [`train_stop_critic`]: the STOP critic ([`vln_nav::StopHead`]) fitted to a frozen
 //!   navigator's own decisions;
@@ -44,6 +45,7 @@ mod schedule;
 mod self_critic;
 mod stop_critic;
 mod stream;
+mod templates;
 mod tokenizer;
 mod trainer;
 mod validate;

@@ -250,6 +250,11 @@ pub struct TrainOptions {
     /// up `share` of the stream. Left out of the recorded options when unset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub extra_train: Option<ExtraTrain>,
+    /// Share of the stream (in [0, 1), R2R only) made of template episodes: paths sampled in
+    /// the training scans with instructions written from their turns, room labels and goal
+    /// view (see `templates`). A function of the seed. Left out of the recorded options when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub template_share: f64,
 }
 
 /// Another task's training episodes mixed into a run's stream ([`TrainOptions::extra_train`]).
@@ -326,6 +331,7 @@ impl TrainOptions {
             stop_weight: 1.0,
             goal_weight: 0.0,
             near_goal_stop: 0.0,
+            template_share: 0.0,
             path_cost_weight: 0.0,
             scst_weight: 0.0,
             clip_norm: 10.0,

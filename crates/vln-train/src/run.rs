@@ -129,9 +129,20 @@ impl Inputs {
         if let Some(n) = opts.limit {
             train_eps.truncate(n);
         }
+        let scans = ScanSet::new(data.connectivity_dir());
+        let n_own = train_eps.len();
+        if opts.template_share > 0.0 {
+            let more = template_share_episodes(&data, &scans, opts, &train_eps)?;
+            tracing::info!(
+                "{} template episodes mixed in ({:.0} % of the stream)",
+                more.len(),
+                100.0 * more.len() as f64 / (more.len() + n_own).max(1) as f64
+            );
+            train_eps.extend(more);
+        }
         if let Some(extra) = &opts.extra_train {
             let held: Vec<&str> = held.iter().map(String::as_str).collect();
-            let more = extra_episodes(&data, opts.task, extra, train_eps.len(), &held, opts.seed)?;
+            let more = extra_episodes(&data, opts.task, extra, n_own, &held, opts.seed)?;
             tracing::info!(
                 "{} {} train episodes mixed in ({:.0} % of the stream)",
                 more.len(),
@@ -141,7 +152,6 @@ impl Inputs {
             train_eps.extend(more);
         }
         let val_eps = fixed_subset(&val_all, opts.val_episodes);
-        let scans = ScanSet::new(data.connectivity_dir());
         let obs = opts.features.open()?;
         let tok = zero_id_tokenizer()?;
         let enc_dir = vln_data::locate_text_encoder(opts.text_encoder.as_deref())?;
@@ -201,6 +211,25 @@ fn extra_episodes(
             ..e
         })
         .collect())
+}
+
+/// The `--template-train` episodes of an R2R run: `template_share` of a stream made with the
+/// run's `own` episodes, sampled in their scans (so never a held-out or val scan).
+fn template_share_episodes(
+    data: &DataDir,
+    scans: &ScanSet,
+    opts: &TrainOptions,
+    own: &[Episode],
+) -> Result<Vec<Episode>> {
+    let share = opts.template_share;
+    if !(0.0..1.0).contains(&share) || opts.task != Task::R2r {
+        return Err(TrainError::Other(format!(
+            "--template-train {share}: template episodes are R2R episodes (no target object) and \
+             their share must lie in [0, 1)"
+        )));
+    }
+    let want = (share / (1.0 - share) * own.len() as f64).round() as usize;
+    crate::templates::template_episodes(data, scans, own, want, opts.seed)
 }
 
 /// Instruction features: once, frozen, cached. The disk cache (if any) is loaded for all

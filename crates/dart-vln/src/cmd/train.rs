@@ -148,6 +148,13 @@ pub struct TrainArgs {
     /// a seeded subset of REVERIE train a quarter of an R2R run's stream. Train scans only.
     #[arg(long, value_name = "TASK:SHARE")]
     pub extra_train: Option<vln_train::ExtraTrain>,
+    /// R2R: make this share of the stream template episodes — paths of 4–6 hops sampled in the
+    /// training scans, each instruction written from the path's turns, the room labels along it
+    /// (scene annotations) and the goal view's BLIP caption and most confident DETR class, e.g.
+    /// "Turn right, go out of the bedroom then enter the hallway and stop next to the couch."
+    /// Seeded; 0 = off.
+    #[arg(long, default_value_t = 0.0, value_name = "SHARE")]
+    pub template_train: f64,
     /// Model width: hidden size H of every layer (a multiple of 32), with H / 32 attention
     /// heads and a feed-forward width of 4·H. Default: the `--init` package's shape, else
     /// that of the shipped models (128).
@@ -175,6 +182,13 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
         if !(w >= 0.0 && w.is_finite()) {
             anyhow::bail!("{flag} {w}: a weight must be finite and ≥ 0");
         }
+    }
+    if !(0.0..1.0).contains(&a.template_train) || (a.template_train > 0.0 && a.task != Task::R2r) {
+        anyhow::bail!(
+            "--template-train {}: a share in [0, 1) of an R2R run is expected (template episodes \
+             have no target object)",
+            a.template_train
+        );
     }
     if !(0.0..=1.0).contains(&a.near_goal_stop) {
         anyhow::bail!(
@@ -298,6 +312,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     o.init = a.init;
     o.keep_checkpoints = a.keep_checkpoints;
     o.extra_train = a.extra_train;
+    o.template_share = a.template_train;
     o.limit = a.limit;
     o.threads = a.threads;
     o.progress_bar = !ctx.quiet;
