@@ -148,7 +148,9 @@ fn sample_path(scan: &Scan, rng: &mut Rng) -> Option<Vec<usize>> {
             continue;
         }
         let goal = goals[rng.below_float(goals.len())];
-        let path = scan.shortest_path(start, goal)?;
+        let Some(path) = scan.shortest_path(start, goal) else {
+            continue;
+        };
         if HOPS.contains(&(path.len() - 1)) && scan.distance(start, goal) >= MIN_WALK {
             return Some(path);
         }
@@ -194,7 +196,8 @@ fn describe(
 }
 
 /// `n` template episodes in the scans of `own` (each scan as often as it has episodes there),
-/// a function of `seed`; ids `template:<scan>:<k>`, so they never collide with R2R's.
+/// a function of `seed`; ids `template:<scan>:<k>`, so they never collide with R2R's. A scan
+/// where [`sample_path`] finds no path gives fewer (the caller logs how many were made).
 pub(crate) fn template_episodes(
     data: &DataDir,
     scans: &ScanSet,
