@@ -54,7 +54,7 @@ pub use average::{average_packages, ensemble_packages};
 pub use error::{Result, TrainError};
 pub use goal_head::GoalHead;
 pub use hyper::Hyper;
-pub use options::{small_config, ExtraTrain, Features, TrainOptions};
+pub use options::{check_template_share, small_config, ExtraTrain, Features, TrainOptions};
 pub use package::TrainState;
 pub use path_cost::PathCost;
 pub use policy::TrainPolicy;

@@ -300,6 +300,24 @@ impl std::str::FromStr for ExtraTrain {
     }
 }
 
+/// `--template-train SHARE` must lie in [0, 1), and only an R2R run takes it (template episodes
+/// have no target object); the one check for the command line and for callers of the crate.
+pub fn check_template_share(task: Task, share: f64) -> std::result::Result<(), String> {
+    if (0.0..1.0).contains(&share) && (share == 0.0 || task == Task::R2r) {
+        Ok(())
+    } else {
+        Err(format!(
+            "--template-train {share}: a share in [0, 1) of an R2R run is expected (template \
+             episodes have no target object)"
+        ))
+    }
+}
+
+/// How many added episodes make up `share` of a stream that also holds `n_own` of the run's own.
+pub(crate) fn share_count(share: f64, n_own: usize) -> usize {
+    (share / (1.0 - share) * n_own as f64).round() as usize
+}
+
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }

@@ -198,7 +198,7 @@ fn extra_episodes(
         .filter(|e| e.has_reference() && !held_scans.contains(&e.scan.as_str()))
         .collect();
     vln_rng::Rng::derive(seed, 0x45_58_54_52, 1).shuffle(&mut eps);
-    let want = (extra.share / (1.0 - extra.share) * n_own as f64).round() as usize;
+    let want = crate::options::share_count(extra.share, n_own);
     eps.truncate(want);
     let prefix = extra.task.name();
     Ok(eps
@@ -221,14 +221,8 @@ fn template_share_episodes(
     opts: &TrainOptions,
     own: &[Episode],
 ) -> Result<Vec<Episode>> {
-    let share = opts.template_share;
-    if !(0.0..1.0).contains(&share) || opts.task != Task::R2r {
-        return Err(TrainError::Other(format!(
-            "--template-train {share}: template episodes are R2R episodes (no target object) and \
-             their share must lie in [0, 1)"
-        )));
-    }
-    let want = (share / (1.0 - share) * own.len() as f64).round() as usize;
+    crate::check_template_share(opts.task, opts.template_share).map_err(TrainError::Other)?;
+    let want = crate::options::share_count(opts.template_share, own.len());
     crate::templates::template_episodes(data, scans, own, want, opts.seed)
 }
 

@@ -178,9 +178,8 @@ fn describe(
         .iter()
         .map(|&v| rooms.room(scan.id(), &scan.viewpoint(v).id))
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    // The level view nearest the last hop's heading (views 12..24 look at 0° elevation).
-    let ix = 12 + (facing / (PI / 6.0)).round() as usize % 12;
-    let view = &captions.views(&vp(path.len() - 1).id)?[ix];
+    // The level view nearest the last hop's heading.
+    let view = &captions.views(&vp(path.len() - 1).id)?[geometry::closest_view(facing, 0.0)];
     let goal_object = view
         .detections
         .iter()

@@ -183,13 +183,7 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
             anyhow::bail!("{flag} {w}: a weight must be finite and ≥ 0");
         }
     }
-    if !(0.0..1.0).contains(&a.template_train) || (a.template_train > 0.0 && a.task != Task::R2r) {
-        anyhow::bail!(
-            "--template-train {}: a share in [0, 1) of an R2R run is expected (template episodes \
-             have no target object)",
-            a.template_train
-        );
-    }
+    vln_train::check_template_share(a.task, a.template_train).map_err(anyhow::Error::msg)?;
     if !(0.0..=1.0).contains(&a.near_goal_stop) {
         anyhow::bail!(
             "--near-goal-stop {}: a share must lie in [0, 1]",
