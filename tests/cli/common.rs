@@ -69,6 +69,7 @@ pub fn tiny_model_on(
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: Vec::new(),
         view_room_match: Vec::new(),
+        view_text_profile: false,
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,

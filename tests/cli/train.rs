@@ -199,6 +199,37 @@ fn a_grouped_caption_model_without_objects_trains_and_evaluates() {
         [extra, room_extra],
         "{groups:?}"
     );
+    assert!(cfg.get("view_text_profile").is_none(), "{cfg}");
+
+    // And instruction-profile columns after them: recorded, counted (one more group), applied.
+    let cfg = train_and_eval_captions(
+        &caps,
+        &env,
+        &d.join("run-profile"),
+        &[
+            "--group-view-features",
+            "--view-text-match",
+            "--view-room-match",
+            "--view-text-profile",
+        ],
+        &d.join("traj-profile.json"),
+    );
+    assert_eq!(cfg["view_text_profile"], true, "{cfg}");
+    let profile_extra = ranges.len() * vln_nav::text_match::PROFILE_COLS;
+    assert_eq!(
+        cfg["model"]["image_feat_size"],
+        vln_semantic::CAPTION_VIEW_DIM + extra + room_extra + profile_extra
+    );
+    let groups: Vec<usize> =
+        serde_json::from_value(cfg["model"]["image_feat_groups"].clone()).unwrap();
+    assert_eq!(groups.last(), Some(&profile_extra), "{groups:?}");
+    // The profile reads the text-match ranges: without them the flag is refused.
+    let (ok, err) = train_captions(&caps, &env, &d.join("run-bad"), &["--view-text-profile"]);
+    assert!(!ok && err.contains("--view-text-match"), "{err}");
+    assert!(
+        !d.join("run-bad").exists(),
+        "nothing is written for refused flags"
+    );
 
     // Fine-tuning: `--init` starts from that package's weights, so at lr 0 the written
     // weights are its own; a package of another model is refused by its differing fields.

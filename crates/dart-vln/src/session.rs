@@ -259,6 +259,9 @@ impl Session {
         if !self.package.view_room_match.is_empty() {
             d.push_str("; plus per-view room-match columns (whether the instruction names the view's room labels: anywhere, in its first step, in its last)");
         }
+        if self.package.view_text_profile {
+            d.push_str("; plus per-view instruction-profile columns (the same cosines at 1/4, 1/2 and 3/4 of the instruction's steps)");
+        }
         d
     }
 

@@ -113,6 +113,10 @@ pub struct NavConfig {
     /// room, appended after the text-match columns (a property of the trained model; empty =
     /// none).
     pub view_room_match: Vec<[usize; 2]>,
+    /// Each [`NavConfig::view_text_match`] range also gets [`text_match::PROFILE_COLS`]
+    /// columns of its match with the middle of the instruction, appended last (a property of
+    /// the trained model).
+    pub view_text_profile: bool,
     /// Decoding: STOP wherever STOP's probability reaches this, even where a node scores
     /// higher (a property of the trained model, chosen on val seen; `None` = upstream's plain
     /// argmax). Applied after DART's anti-loop; never during training's own action choice.
@@ -148,6 +152,7 @@ impl NavConfig {
             stop_pos,
             view_text_match,
             view_room_match,
+            view_text_profile,
             stop_threshold,
             stop_patience,
             distance_penalty,
@@ -159,6 +164,9 @@ impl NavConfig {
         );
         if !view_room_match.is_empty() {
             s.push_str(&format!(" view_room_match: {view_room_match:?}"));
+        }
+        if *view_text_profile {
+            s.push_str(" view_text_profile: true");
         }
         if let Some(t) = stop_threshold {
             s.push_str(&format!(" stop_threshold: {t:?}"));
@@ -185,6 +193,7 @@ impl Default for NavConfig {
             stop_pos: env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
             view_room_match: Vec::new(),
+            view_text_profile: false,
             stop_threshold: None,
             stop_patience: None,
             distance_penalty: None,

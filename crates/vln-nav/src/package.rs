@@ -55,6 +55,10 @@ pub struct ModelPackage {
     /// columns.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub view_room_match: Vec<[usize; 2]>,
+    /// See [`crate::NavConfig::view_text_profile`]; `model.image_feat_size` counts the appended
+    /// columns.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub view_text_profile: bool,
     /// See [`crate::NavConfig::stop_threshold`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop_threshold: Option<f32>,
@@ -159,6 +163,7 @@ impl ModelPackage {
             stop_pos: self.stop_pos,
             view_text_match: self.view_text_match.clone(),
             view_room_match: self.view_room_match.clone(),
+            view_text_profile: self.view_text_profile,
             stop_threshold: self.stop_threshold,
             stop_patience: self.stop_patience,
             distance_penalty: self.distance_penalty,
@@ -183,6 +188,7 @@ mod tests {
             stop_pos: crate::env::StopPosFeature::Upstream,
             view_text_match: Vec::new(),
             view_room_match: vec![[3, 7]],
+            view_text_profile: true,
             stop_threshold: Some(0.4),
             stop_patience: Some(3),
             distance_penalty: Some(0.02),

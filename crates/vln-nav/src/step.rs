@@ -572,8 +572,8 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         })
     }
 
-    /// Appends the instruction-match and then the room-match columns the model was trained
-    /// with (if any); gives the STOP critic's summary of the instruction-match columns
+    /// Appends the instruction-match, the room-match and then the instruction-profile columns
+    /// the model was trained with (if any); gives the STOP critic's summary of the instruction-match columns
     /// ([`text_match::here_columns`]).
     fn match_text(&self, obs: &mut Observation) -> Result<[f32; text_match::HERE_COLS], NavError> {
         let bad = |msg: String| NavError::Input {
@@ -593,6 +593,12 @@ impl<'n, 'a, 'p> Rollout<'n, 'a, 'p> {
         let here = text_match::here_columns(obs, self.nav.cfg.view_text_match.len(), 0);
         if let Some(m) = &self.rooms {
             room_match::append_room_columns(obs, rooms, m);
+        }
+        if self.nav.cfg.view_text_profile {
+            // `match_sentences` checked the ranges and the sentence embeddings.
+            if let Some(sub) = &self.text.sub {
+                text_match::append_profile_columns(obs, &self.nav.cfg.view_text_match, sub);
+            }
         }
         Ok(here)
     }

@@ -73,6 +73,51 @@ pub fn append_match_columns(
     });
 }
 
+/// Columns appended per matched range by [`append_profile_columns`]: the cosine with the
+/// instruction at 1/4, 1/2 and 3/4 of its steps.
+pub const PROFILE_COLS: usize = 3;
+
+/// Where in the instruction [`profile_columns`] reads the similarity (0 = first step, 1 = last).
+const PROFILE_AT: [f32; PROFILE_COLS] = [0.25, 0.5, 0.75];
+
+/// The similarity profile of one embedding `e` over the instruction's steps, read at
+/// [`PROFILE_AT`] by linear interpolation between neighbouring steps (one step: its cosine
+/// everywhere; none: zeros).
+///
+/// Why: [`match_columns`] gives the first, the last and the best step; a view that matches a
+/// middle step well, and another step better, says so nowhere. At fixed fractions of the
+/// instruction the columns mean the same for instructions of any number of steps.
+pub fn profile_columns(e: &[f32], sub: &SubInstructionEmbeddings) -> [f32; PROFILE_COLS] {
+    let sims: Vec<f32> = sub.parts.iter().map(|p| cosine(e, p)).collect();
+    let n = sims.len();
+    if n == 0 {
+        return [0.0; PROFILE_COLS];
+    }
+    PROFILE_AT.map(|q| {
+        let x = q * (n - 1) as f32;
+        let i = (x.floor() as usize).min(n - 1);
+        let f = x - i as f32;
+        let j = (i + 1).min(n - 1);
+        sims[i] * (1.0 - f) + sims[j] * f
+    })
+}
+
+/// Appends the profile columns of each range of `ranges` to every view row of `obs` (the view
+/// width grows by `ranges.len() · PROFILE_COLS`); the ranges are those of
+/// [`append_match_columns`], inside the observed view feature.
+pub fn append_profile_columns(
+    obs: &mut Observation,
+    ranges: &[[usize; 2]],
+    sub: &SubInstructionEmbeddings,
+) {
+    obs.append_view_columns(ranges.len() * PROFILE_COLS, |row| {
+        ranges
+            .iter()
+            .flat_map(|&[a, b]| profile_columns(&row[a..b], sub))
+            .collect::<Vec<f32>>()
+    });
+}
+
 /// Match ranges [`here_columns`] summarises (the caption and the crop captions).
 pub const HERE_RANGES: usize = 2;
 
@@ -143,5 +188,48 @@ mod tests {
         obs.append_view_columns(2, |_| [5.0, 5.0]);
         assert_eq!(here_columns(&obs, 1, 2), [1.0, 1.0, 0.8, 0.0, 0.0, 0.0]);
         assert_eq!(here_columns(&obs, 0, 2), [0.0; HERE_COLS]);
+    }
+
+    #[test]
+    fn the_profile_reads_the_middle_steps_at_fixed_fractions() {
+        let unit = |k: usize| {
+            let mut v = vec![0.0; 5];
+            v[k] = 1.0;
+            v
+        };
+        // Five steps: the fractions 1/4, 1/2, 3/4 fall on steps 1, 2 and 3.
+        let sub = SubInstructionEmbeddings {
+            whole: unit(4),
+            parts: (0..5).map(unit).collect(),
+        };
+        assert_eq!(profile_columns(&unit(2), &sub), [0.0, 1.0, 0.0]);
+        assert_eq!(profile_columns(&unit(3), &sub), [0.0, 0.0, 1.0]);
+        // Three steps: 1/4 lies halfway between the first and the middle one.
+        let three = SubInstructionEmbeddings {
+            whole: unit(4),
+            parts: (0..3).map(unit).collect(),
+        };
+        assert_eq!(profile_columns(&unit(1), &three), [0.5, 1.0, 0.5]);
+        assert_eq!(profile_columns(&unit(0), &three), [0.5, 0.0, 0.0]);
+        // One step: its cosine everywhere; none: zeros.
+        let one = SubInstructionEmbeddings {
+            whole: unit(0),
+            parts: vec![unit(0)],
+        };
+        assert_eq!(profile_columns(&unit(0), &one), [1.0; 3]);
+        let none = SubInstructionEmbeddings {
+            whole: unit(0),
+            parts: Vec::new(),
+        };
+        assert_eq!(profile_columns(&unit(0), &none), [0.0; 3]);
+        let mut obs = Observation {
+            views: [unit(1), unit(2)].concat(),
+            view_dim: 5,
+            ..Default::default()
+        };
+        append_profile_columns(&mut obs, &[[0, 5]], &three);
+        assert_eq!(obs.view_dim, 8);
+        assert_eq!(&obs.views[5..8], &[0.5, 1.0, 0.5]);
+        assert_eq!(&obs.views[13..16], &[0.0, 0.0, 0.5]);
     }
 }

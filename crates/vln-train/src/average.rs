@@ -141,12 +141,13 @@ fn refuse_other_models(
 }
 
 /// The config.json fields that make the model (the rest are loop and decoding settings).
-const MODEL_FIELDS: [&str; 6] = [
+const MODEL_FIELDS: [&str; 7] = [
     "model",
     "features",
     "stop_pos",
     "view_text_match",
     "view_room_match",
+    "view_text_profile",
     "max_instr_len",
 ];
 

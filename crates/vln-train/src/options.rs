@@ -80,6 +80,18 @@ impl Features {
         )
     }
 
+    /// Widens `cfg`'s view input by the instruction-profile columns of this setting (appended
+    /// after any room-match columns; see [`vln_nav::text_match::profile_columns`]). Only with
+    /// the text-match columns, whose ranges it profiles.
+    pub fn add_text_profile(&self, cfg: &mut GridMMConfig) -> crate::Result<()> {
+        let extra = self.text_match_ranges(true).len() * vln_nav::text_match::PROFILE_COLS;
+        self.widen(
+            cfg,
+            extra,
+            "--view-text-profile needs a caption setting (views with captions)",
+        )
+    }
+
     /// `extra` appended view columns in `cfg` (one more group when it embeds groups apart);
     /// none means this setting has nothing to match (`needs` says what it lacks).
     fn widen(&self, cfg: &mut GridMMConfig, extra: usize, needs: &str) -> crate::Result<()> {
@@ -228,6 +240,11 @@ pub struct TrainOptions {
     /// recorded options when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub view_room_match: bool,
+    /// Append instruction-profile columns after those (see
+    /// [`vln_nav::text_match::profile_columns`]; needs `view_text_match`); the model config must
+    /// count them ([`Features::add_text_profile`]). Left out of the recorded options when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub view_text_profile: bool,
     /// Model config (default: [`small_config`]).
     pub model: Option<GridMMConfig>,
     /// Encode all training instructions before the first epoch (else on first use, cached the
@@ -357,6 +374,7 @@ impl TrainOptions {
             holdout_scans: 0,
             view_text_match: false,
             view_room_match: false,
+            view_text_profile: false,
             model: None,
             precompute_text: true,
             progress_bar: true,

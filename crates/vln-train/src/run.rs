@@ -340,7 +340,8 @@ fn start_or_resume(
 const VIEW_WEIGHT: &str = "img_embeddings.img_linear.weight";
 
 /// Loads the weights of the package in `dir` into `trainer`, whose model it must describe, or
-/// describe with room-match columns added (`--view-room-match` from a package without them):
+/// describe with room-match and/or instruction-profile columns added (`--view-room-match`,
+/// `--view-text-profile` from a package without them; both are appended last, in that order):
 /// then the view weight gets zero columns for them, so the run starts from exactly that model.
 fn init_from(
     trainer: &mut Trainer,
@@ -349,19 +350,33 @@ fn init_from(
     opts: &TrainOptions,
 ) -> Result<()> {
     let pkg = ModelPackage::open(dir)?;
-    // With --view-room-match from a package without the columns: its model as this run widens
-    // it (the one widening path), and how many columns that adds.
-    let widen = opts.view_room_match && pkg.view_room_match.is_empty();
+    // The columns this run appends that the package lacks: its model as this run widens it
+    // (the one widening path), and how many columns that adds.
+    let add_rooms = opts.view_room_match && pkg.view_room_match.is_empty();
+    let add_profile = opts.view_text_profile && !pkg.view_text_profile;
+    let widen = add_rooms || add_profile;
     let mut theirs = pkg.model.clone();
     if widen {
         if !theirs.image_feat_groups.is_empty() {
             return Err(crate::TrainError::Other(format!(
-                "--init {} with --view-room-match: its model embeds view column groups apart; \
+                "--init {} with new view columns: its model embeds view column groups apart; \
                  only a single view embedding can be widened",
                 dir.display()
             )));
         }
-        opts.features.add_room_match(&mut theirs)?;
+        if add_rooms && pkg.view_text_profile {
+            return Err(crate::TrainError::Other(format!(
+                "--init {} with --view-room-match: its instruction-profile columns would have \
+                 to move; only columns appended last can be added",
+                dir.display()
+            )));
+        }
+        if add_rooms {
+            opts.features.add_room_match(&mut theirs)?;
+        }
+        if add_profile {
+            opts.features.add_text_profile(&mut theirs)?;
+        }
     }
     let extra = theirs.image_feat_size - pkg.model.image_feat_size;
     let (want, got) = (
@@ -410,6 +425,7 @@ fn trained_package(opts: &TrainOptions, model: GridMMConfig) -> ModelPackage {
         stop_pos: vln_nav::env::StopPosFeature::Upstream,
         view_text_match: opts.features.text_match_ranges(opts.view_text_match),
         view_room_match: opts.features.room_match_ranges(opts.view_room_match),
+        view_text_profile: opts.view_text_profile,
         stop_threshold: None,
         stop_patience: None,
         distance_penalty: None,
@@ -579,7 +595,7 @@ mod tests {
     }
 
     #[test]
-    fn room_match_init_widens_the_view_weight_with_zero_columns() {
+    fn room_match_and_profile_init_widens_the_view_weight_with_zero_columns() {
         let root = std::env::temp_dir().join(format!("vln-train-widen-{}", std::process::id()));
         let (narrow_dir, out) = (root.join("narrow"), root.join("out"));
         std::fs::create_dir_all(&narrow_dir).unwrap();
@@ -653,8 +669,52 @@ mod tests {
             .to_string();
         assert!(err.contains("--view-room-match needs"), "{err}");
 
-        // Without the flag the narrower package describes another model.
+        // Room-match and instruction-profile columns at once: both start at zero weight.
+        opts.view_text_profile = true;
+        let mut both = wide.clone();
+        features.add_text_profile(&mut both).unwrap();
+        let both_extra = both.image_feat_size - narrow.image_feat_size;
+        assert_eq!(both_extra, extra + 2 * vln_nav::text_match::PROFILE_COLS);
+        let mut t2 = Trainer::new(&both, 9, 1e-3, 0.0).unwrap();
+        init_from(&mut t2, &narrow_dir, &both, &opts).unwrap();
+        let view = |t: &Trainer| {
+            t.opt
+                .vars()
+                .find(|(n, _)| *n == VIEW_WEIGHT)
+                .map(|(_, v)| v.as_tensor().clone())
+                .unwrap()
+        };
+        let (old, new) = (view(&t0), view(&t2));
+        let d = old.dim(1).unwrap();
+        let sum = |t: candle_core::Tensor| {
+            t.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert_eq!(sum(new.narrow(1, d, both_extra).unwrap()), 0.0);
+        assert_eq!(sum((&old - &new.narrow(1, 0, d).unwrap()).unwrap()), 0.0);
+
+        // A package with profile columns cannot get room-match columns: they would go before.
+        let profiled_dir = root.join("profiled");
+        std::fs::create_dir_all(&profiled_dir).unwrap();
+        let mut profiled = narrow.clone();
+        features.add_text_profile(&mut profiled).unwrap();
+        let pkg: ModelPackage = serde_json::from_value(serde_json::json!(
+            {"model": profiled, "features": "captions", "view_text_profile": true}
+        ))
+        .unwrap();
+        pkg.write_config(&profiled_dir).unwrap();
+        let err = init_from(&mut t2, &profiled_dir, &both, &opts)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("would have to move"), "{err}");
+
+        // Without the flags the narrower package describes another model.
         opts.view_room_match = false;
+        opts.view_text_profile = false;
         let err = init_from(&mut t1, &narrow_dir, &wide, &opts)
             .unwrap_err()
             .to_string();

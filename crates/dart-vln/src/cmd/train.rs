@@ -90,6 +90,12 @@ pub struct TrainArgs {
     /// fine-tune starts from exactly that model.
     #[arg(long)]
     pub view_room_match: bool,
+    /// With `--view-text-match`: append as well, for the caption and the crop-caption mean, the
+    /// cosine with the instruction at 1/4, 1/2 and 3/4 of its steps (interpolated between
+    /// neighbouring steps), after any room-match columns (package field `view_text_profile`).
+    /// With `--init` from a model without them, they start at zero weight.
+    #[arg(long, requires = "view_text_match")]
+    pub view_text_profile: bool,
     /// Disk cache of the frozen instruction features (default: train's, the file `eval` of
     /// train reads too, `text-<task>-train-<encoder sha256 prefix>.safetensors` in the cache
     /// folder); made on the first run, reused and added to after.
@@ -279,8 +285,12 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
     if a.view_room_match {
         features.add_room_match(&mut cfg)?;
     }
+    if a.view_text_profile {
+        features.add_text_profile(&mut cfg)?;
+    }
     o.view_text_match = a.view_text_match;
     o.view_room_match = a.view_room_match;
+    o.view_text_profile = a.view_text_profile;
     o.model = Some(cfg);
     // Located once: the run loads this folder, and the cache is named by its weights.
     let encoder = vln_data::locate_text_encoder(None)?;

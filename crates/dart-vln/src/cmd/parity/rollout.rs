@@ -225,6 +225,7 @@ pub fn check(
                 stop_pos: vln_nav::env::StopPosFeature::Upstream,
                 view_text_match: Vec::new(),
                 view_room_match: Vec::new(),
+                view_text_profile: false,
                 stop_threshold: None,
                 stop_patience: None,
                 distance_penalty: None,
