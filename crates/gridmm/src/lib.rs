@@ -25,6 +25,7 @@
 mod autograd;
 pub mod bench;
 pub mod config;
+mod dropout;
 pub mod error;
 mod fast;
 mod flops;
@@ -37,6 +38,7 @@ mod prof;
 pub mod weights;
 
 pub use config::GridMMConfig;
+pub use dropout::with_dropout;
 pub use error::{GridMMError, Result, ShapeMismatch, WeightReport};
 pub use grid::{GridPadding, GridPatches, GridReadout};
 pub use model::{

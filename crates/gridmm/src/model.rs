@@ -644,7 +644,8 @@ impl GridMM {
                 .forward(&ie.loc_linear.forward(&inp.loc_fts)?)?)?
         .add(&ie.nav_type_embedding.forward_ids(&inp.nav_types)?)?
         .broadcast_add(&tok1)?;
-        let x = ie.layer_norm.forward(&x)?;
+        // Upstream's embedding dropout (training only, see `with_dropout`).
+        let x = crate::dropout::apply(&ie.layer_norm.forward(&x)?)?;
         let masks = seq_masks(&lens, &self.device)?;
         if masks.dim(1)? != l {
             return Err(GridMMError::Input(format!(

@@ -333,6 +333,11 @@ impl DenseResidualLn {
         })
     }
     pub fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        if crate::dropout::active() {
+            // BertSelfOutput / BertOutput: LN(dropout(dense(x)) + residual).
+            let y = crate::dropout::apply(&self.dense.forward(x)?)?;
+            return self.ln.forward(&(y + residual)?);
+        }
         self.ln
             .forward(&self.dense.forward_fused(x, Some(residual), Act::None)?)
     }
@@ -594,6 +599,16 @@ impl PreNormEncoderLayer {
         let k = qkv.narrow(D::Minus1, h, h)?;
         let v = qkv.narrow(D::Minus1, 2 * h, h)?;
         let a = sdpa(&q, &k, &v, Some(kpm), self.heads)?;
+        if crate::dropout::active() {
+            // PyTorch's layer: x + dropout1(attention), x + dropout2(FFN) (and a dropout
+            // inside the FFN, after the activation).
+            let x = (x + crate::dropout::apply(&self.out_proj.forward(&a)?)?)?;
+            let f = self
+                .linear1
+                .forward_fused(&self.norm2.forward(&x)?, None, Act::GeluErf)?;
+            let f = self.linear2.forward(&crate::dropout::apply(&f)?)?;
+            return x + crate::dropout::apply(&f)?;
+        }
         let x = self.out_proj.forward_fused(&a, Some(x), Act::None)?;
         let f = self
             .linear1

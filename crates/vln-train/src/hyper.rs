@@ -39,6 +39,10 @@ pub struct Hyper {
     /// `feature_dropout`).
     #[serde(default)]
     pub feature_dropout: f64,
+    /// Dropout on the model's hidden states during each training episode's walk (0 = off; see
+    /// `gridmm::with_dropout`).
+    #[serde(default)]
+    pub dropout: f64,
     pub seed: u64,
 }
 

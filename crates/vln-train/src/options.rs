@@ -227,6 +227,11 @@ pub struct TrainOptions {
     /// EnvDrop-style feature dropout: per episode, this share of view and grid-slot feature
     /// columns is zeroed (0 = off).
     pub feature_dropout: f64,
+    /// Upstream-style dropout on the model's hidden states while training (0 = off; see
+    /// `gridmm::with_dropout`). Left out of the recorded options when 0, so runs from before
+    /// the flag still resume.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub dropout: f64,
     /// Hold these many training scans out of training and validate on their episodes instead
     /// of `val_split` (0 = off): a generalisation check that never reads val unseen.
     pub holdout_scans: usize,
@@ -371,6 +376,7 @@ impl TrainOptions {
             scst_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
+            dropout: 0.0,
             holdout_scans: 0,
             view_text_match: false,
             view_room_match: false,

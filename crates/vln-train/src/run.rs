@@ -456,6 +456,7 @@ fn rollout_ctx<'a>(opts: &TrainOptions, inputs: &'a Inputs) -> TrainCtx<'a> {
             scst_weight: opts.scst_weight,
             clip_norm: opts.clip_norm,
             feature_dropout: opts.feature_dropout,
+            dropout: opts.dropout,
             seed: opts.seed,
         },
     }

@@ -227,7 +227,12 @@ impl Trainer {
         };
         let t0 = Instant::now();
         let text = nav.encode_text(ep)?;
-        let walked = nav.run_with(ep, &text, Some(&mut pol))?;
+        // Dropout only on the walk that is trained: the text was encoded above without it, and
+        // the self-critical baseline below is the greedy model's.
+        let masks = Rng::derive(ctx.hyper.seed, key, 4);
+        let walked = gridmm::with_dropout(ctx.hyper.dropout as f32, masks, || {
+            nav.run_with(ep, &text, Some(&mut pol))
+        })?;
         // The self-critical baseline: the same model's greedy walk of this instruction.
         let scst = match &pol.sampled_logps {
             Some(logps) => {

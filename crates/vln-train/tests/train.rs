@@ -145,6 +145,7 @@ fn ctx<'a>(e: &'a Env, text: &'a FakeText, teacher_ratio: f64) -> TrainCtx<'a> {
             scst_weight: 0.0,
             clip_norm: 10.0,
             feature_dropout: 0.0,
+            dropout: 0.0,
             seed: 5,
         },
     }
@@ -398,6 +399,23 @@ fn feature_dropout_changes_the_step_reproducibly() {
         (la - l0).abs() > 1e-4,
         "dropout must change the loss: {l0} vs {la}"
     );
+}
+
+#[test]
+fn hidden_dropout_changes_the_step_reproducibly_and_only_in_training() {
+    let e = env();
+    let loss = |p: f64| first_step_loss(&e, |h| h.dropout = p);
+    let (l0, n0) = loss(0.0);
+    let (la, na) = loss(0.1);
+    let (lb, _) = loss(0.1);
+    assert_eq!(n0, na, "teacher forcing: the same supervised steps");
+    assert_eq!(la, lb, "the masks are functions of (seed, episode)");
+    assert!(
+        (la - l0).abs() > 1e-4,
+        "dropout must change the loss: {l0} vs {la}"
+    );
+    // A second batch of the same fresh model at p 0 is the first's: no scope outlives a step.
+    assert_eq!(loss(0.0), (l0, n0));
 }
 
 /// Trainer with the goal head, `steps` teacher-forced batch steps at goal weight `w`: the

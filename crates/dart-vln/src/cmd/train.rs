@@ -123,6 +123,11 @@ pub struct TrainArgs {
     /// columns is zeroed, the same columns at every view and step (0 = off).
     #[arg(long, default_value_t = 0.0, value_name = "P")]
     pub feature_dropout: f64,
+    /// Dropout on the model's hidden states while training, as upstream trains (0.1 there):
+    /// after the panorama embedding and on every layer's attention and FFN outputs; never at
+    /// evaluation (0 = off).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    pub dropout: f64,
     /// Continue from the last checkpoint in --out. A checkpoint is saved as one unit (a save cut
     /// off part-way is completed or dropped); files from different saves are refused.
     #[arg(long)]
@@ -311,6 +316,10 @@ pub fn run(ctx: &Ctx, a: TrainArgs) -> anyhow::Result<()> {
         );
     }
     o.feature_dropout = a.feature_dropout;
+    if !(0.0..1.0).contains(&a.dropout) {
+        anyhow::bail!("--dropout {}: a rate in [0, 1) is expected", a.dropout);
+    }
+    o.dropout = a.dropout;
     o.holdout_scans = a.holdout_scans;
     o.resume = a.resume;
     o.init = a.init;
