@@ -65,10 +65,21 @@ pub fn append_match_columns(
     ranges: &[[usize; 2]],
     sub: &SubInstructionEmbeddings,
 ) {
-    obs.append_view_columns(ranges.len() * MATCH_COLS, |row| {
+    append_per_range(obs, ranges, sub, match_columns);
+}
+
+/// Appends `columns` of each range of `ranges` (inside the observed view feature) to every
+/// view row of `obs`.
+fn append_per_range<const N: usize>(
+    obs: &mut Observation,
+    ranges: &[[usize; 2]],
+    sub: &SubInstructionEmbeddings,
+    columns: fn(&[f32], &SubInstructionEmbeddings) -> [f32; N],
+) {
+    obs.append_view_columns(ranges.len() * N, |row| {
         ranges
             .iter()
-            .flat_map(|&[a, b]| match_columns(&row[a..b], sub))
+            .flat_map(|&[a, b]| columns(&row[a..b], sub))
             .collect::<Vec<f32>>()
     });
 }
@@ -110,12 +121,7 @@ pub fn append_profile_columns(
     ranges: &[[usize; 2]],
     sub: &SubInstructionEmbeddings,
 ) {
-    obs.append_view_columns(ranges.len() * PROFILE_COLS, |row| {
-        ranges
-            .iter()
-            .flat_map(|&[a, b]| profile_columns(&row[a..b], sub))
-            .collect::<Vec<f32>>()
-    });
+    append_per_range(obs, ranges, sub, profile_columns);
 }
 
 /// Match ranges [`here_columns`] summarises (the caption and the crop captions).

@@ -385,37 +385,31 @@ fn near_goal_stop_moves_target_mass_to_stop_only_where_stopping_succeeds() {
     );
 }
 
-#[test]
-fn feature_dropout_changes_the_step_reproducibly() {
-    let e = env();
-    // Teacher-forced: same decisions, so only the features differ between the runs.
-    let loss = |p: f64| first_step_loss(&e, |h| h.feature_dropout = p);
+/// A teacher-forced step (same decisions, so only the dropped values differ) with a dropout
+/// rate `p` set by `set`: it repeats exactly and differs from rate 0, which is also repeated.
+fn assert_dropout_changes_the_step_reproducibly(e: &Env, p: f64, set: fn(&mut Hyper, f64)) {
+    let loss = |p: f64| first_step_loss(e, |h| set(h, p));
     let (l0, n0) = loss(0.0);
-    let (la, na) = loss(0.4);
-    let (lb, _) = loss(0.4);
+    let (la, na) = loss(p);
+    let (lb, _) = loss(p);
     assert_eq!(n0, na, "teacher forcing: the same supervised steps");
     assert_eq!(la, lb, "the masks are functions of (seed, episode)");
     assert!(
         (la - l0).abs() > 1e-4,
         "dropout must change the loss: {l0} vs {la}"
     );
+    // No mask outlives its step: a later step at rate 0 is the first's.
+    assert_eq!(loss(0.0), (l0, n0));
 }
 
 #[test]
-fn hidden_dropout_changes_the_step_reproducibly_and_only_in_training() {
-    let e = env();
-    let loss = |p: f64| first_step_loss(&e, |h| h.dropout = p);
-    let (l0, n0) = loss(0.0);
-    let (la, na) = loss(0.1);
-    let (lb, _) = loss(0.1);
-    assert_eq!(n0, na, "teacher forcing: the same supervised steps");
-    assert_eq!(la, lb, "the masks are functions of (seed, episode)");
-    assert!(
-        (la - l0).abs() > 1e-4,
-        "dropout must change the loss: {l0} vs {la}"
-    );
-    // A second batch of the same fresh model at p 0 is the first's: no scope outlives a step.
-    assert_eq!(loss(0.0), (l0, n0));
+fn feature_dropout_changes_the_step_reproducibly() {
+    assert_dropout_changes_the_step_reproducibly(&env(), 0.4, |h, p| h.feature_dropout = p);
+}
+
+#[test]
+fn hidden_dropout_changes_the_step_reproducibly() {
+    assert_dropout_changes_the_step_reproducibly(&env(), 0.1, |h, p| h.dropout = p);
 }
 
 /// Trainer with the goal head, `steps` teacher-forced batch steps at goal weight `w`: the
